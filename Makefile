@@ -1,0 +1,29 @@
+# Two commands: `make demo` and `make test`. Each creates .venv if missing.
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+
+.PHONY: demo test bench clean
+
+# torch first, pinned to the CPU build that lies on this machine's disk (FIELD-NOTES): an open range
+# would pull a multi-GB CUDA build. On a GPU box, install your CUDA torch into .venv before `make`.
+$(STAMP): pyproject.toml
+	test -d $(VENV) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install -q torch==2.13.0
+	$(PY) -m pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(PY) -m sopd.demo
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+bench: $(STAMP)
+	$(PY) benchmarks/serving_overhead.py
+	$(PY) benchmarks/wire_size.py
+
+clean:
+	rm -rf $(VENV) .pytest_cache build *.egg-info

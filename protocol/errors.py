@@ -1,0 +1,100 @@
+"""The typed error every component raises and every transport carries: code, message, param."""
+
+from __future__ import annotations
+
+from enum import Enum
+
+from pydantic import BaseModel, ValidationError
+
+
+class ErrorCode(str, Enum):
+    """Machine-readable error codes. Transports map them to status codes in one place."""
+
+    INVALID_REQUEST = "invalid_request"  # a field is wrong; `param` names it
+    UNSUPPORTED_VERSION = "unsupported_version"  # protocol version this server does not speak
+    INVALID_FRAME = "invalid_frame"  # binary frame malformed or truncated
+    UNSUPPORTED_MEDIA_TYPE = "unsupported_media_type"
+    IMAGE_NOT_FOUND = "image_not_found"  # referenced by hash, not held: re-send the bytes
+    INVALID_IMAGE = "invalid_image"  # corrupt, too large, decompression bomb
+    TOO_LONG = "too_long"  # prompt + answer over the maximum sequence length
+    PAYLOAD_TOO_LARGE = "payload_too_large"  # body over the server's size limit
+    NOT_READY = "not_ready"  # model still loading
+    OVERLOADED = "overloaded"  # queue full; retry later
+    INTERNAL = "internal_error"
+
+    @property
+    def retryable(self) -> bool:
+        return self in (ErrorCode.NOT_READY, ErrorCode.OVERLOADED, ErrorCode.INTERNAL)
+
+
+class ErrorInfo(BaseModel):
+    """What a caller needs to fix a request: `param` is a field path such as `answers[0][3]`."""
+
+    message: str
+    type: str = "invalid_request_error"
+    param: str | None = None
+    code: ErrorCode = ErrorCode.INVALID_REQUEST
+
+
+class ErrorReply(BaseModel):
+    error: ErrorInfo
+
+
+class SopdError(Exception):
+    """A domain error with a code; raised by schema checks, the engine and the clients alike."""
+
+    def __init__(self, code: ErrorCode, message: str, param: str | None = None, *, status: int | None = None):
+        super().__init__(f"[{code.value}] {message}" + (f" (param: {param})" if param else ""))
+        self.code = code
+        self.message = message
+        self.param = param
+        self.status = status  # set by clients from the HTTP reply; servers map `code` instead
+
+    @property
+    def info(self) -> ErrorInfo:
+        kind = "server_error" if self.code in (ErrorCode.INTERNAL, ErrorCode.NOT_READY, ErrorCode.OVERLOADED) else "invalid_request_error"
+        return ErrorInfo(message=self.message, type=kind, param=self.param, code=self.code)
+
+    @classmethod
+    def from_info(cls, info: ErrorInfo, status: int | None = None) -> "SopdError":
+        return cls(info.code, info.message, info.param, status=status)
+
+
+class FieldError(ValueError):
+    """Raised inside schema validators when the precise field path is known (e.g. answers[2][7])."""
+
+    def __init__(self, param: str, message: str):
+        super().__init__(message)
+        self.param = param
+        self.message = message
+
+
+def field_path(loc: tuple) -> str:
+    """('answers', 0, 3) -> 'answers[0][3]'; union branch and discriminator segments are dropped."""
+    out, prev = "", None
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        elif "[" in part or "-" in part or part == "str" or (isinstance(prev, int) and part in _PART_TAGS):
+            pass  # branch names such as 'list[...]', 'function-after' or a content part's tag
+        else:
+            out += ("." if out else "") + part
+        prev = part
+    return out
+
+
+_PART_TAGS = {"text", "image"}
+
+
+def from_validation_error(exc: ValidationError) -> SopdError:
+    """The most specific pydantic error as an INVALID_REQUEST (or UNSUPPORTED_VERSION) naming its field."""
+    # With unions (content: str | list[part]) pydantic reports every branch: the deepest is the real one.
+    err = max(exc.errors(include_url=False), key=lambda e: len(e["loc"]))
+    param = field_path(tuple(err["loc"]))
+    ctx_error = (err.get("ctx") or {}).get("error")
+    if isinstance(ctx_error, FieldError):
+        param = ctx_error.param
+        return SopdError(ErrorCode.INVALID_REQUEST, f"{param}: {ctx_error.message}", param)
+    message = err["msg"].removeprefix("Value error, ")
+    code = ErrorCode.UNSUPPORTED_VERSION if param == "version" else ErrorCode.INVALID_REQUEST
+    return SopdError(code, f"{param}: {message}" if param else message, param or None)

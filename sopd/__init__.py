@@ -1,0 +1,1 @@
+"""sopd: command line, tiny model presets, the ad hoc query tool and the demo."""

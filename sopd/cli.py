@@ -1,0 +1,50 @@
+"""The `sopd` console script: one argparse tree; each component registers its own subcommand."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="sopd", description="Selective on-policy distillation with a remote teacher.")
+    groups = parser.add_subparsers(dest="group", required=True)
+
+    models = groups.add_parser("models", help="model presets").add_subparsers(dest="cmd", required=True)
+    teacher = groups.add_parser("teacher", help="run or query a teacher service").add_subparsers(dest="cmd", required=True)
+    student = groups.add_parser("student", help="train a student against a teacher").add_subparsers(dest="cmd", required=True)
+
+    # Imports stay inside: `sopd teacher query` must not pay for torch.
+    from sopd import query
+
+    query.add_cli(teacher)
+    if _wants(("models",)):
+        from sopd.models import tiny
+
+        tiny.add_cli(models)
+    if _wants(("teacher", "serve")):
+        from teacher_server import serve
+
+        serve.add_cli(teacher)
+    if _wants(("student",)):
+        from student_worker import train
+
+        train.add_cli(student)
+    return parser
+
+
+def _wants(prefix: tuple[str, ...]) -> bool:
+    """Register heavy subcommands only when asked for (or for --help listings)."""
+    argv = [a for a in sys.argv[1:] if not a.startswith("-")]
+    return not argv or tuple(argv[: len(prefix)]) == prefix or argv[:1] == [prefix[0]] and len(argv) == 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    if argv is not None:
+        sys.argv = [sys.argv[0], *argv]
+    args = build_parser().parse_args()
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

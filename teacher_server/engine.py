@@ -1,0 +1,342 @@
+"""The scoring engine: a frozen teacher turned into a pure function from ScoreRequest to ScoreReply.
+
+Knows nothing of HTTP or zenoh. Two steps, so a batcher can sit between them:
+
+1. `prepare(request)` (any thread, CPU): check the request against the model, render the chat with
+   the teacher's own processor and chat template, resolve images by hash (raising IMAGE_NOT_FOUND
+   for a hash it no longer holds), and count the tokens the request will cost.
+2. `score(batch)` (one thread, the device): one forward over every answer of every request,
+   hidden states kept only at answer positions, the output head applied in chunks of positions, and
+   each chunk reduced to top-k, tail mass, exact entropy and the sampled token's log-prob, so memory
+   stays bounded with a 151,936-token vocabulary.
+
+Position i of an answer is the distribution that predicts answer token i, i.e. the logits at
+sequence position prompt_len + i - 1. Everything returned is of log_softmax(z / temperature).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from protocol.errors import ErrorCode, SopdError
+from protocol.fingerprint import fingerprint, tokenizer_vocab
+from protocol.schema import Limits, Message, ScoreReply, ScoreRequest, TeacherInfo, TokenizerFingerprint
+from sopd.models.loading import load_model, load_processor
+from teacher_server.images import ImageCache, ProcessedImage, decode_image
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class EngineConfig:
+    """Everything that shapes the engine; the CLI flags of `sopd teacher serve` map onto it."""
+
+    model: str
+    dtype: str = "auto"  # auto = bfloat16 on CUDA, float32 on CPU
+    device: str = "auto"  # auto = cuda if available
+    revision: str | None = None
+    max_seq_len: int | None = None  # default: the model's max_position_embeddings, capped at 32768
+    max_top_k: int = 256
+    max_answers: int = 64
+    max_images: int = 16
+    max_image_pixels: int = 16_777_216  # decoded pixels per image, checked before decoding
+    max_batch_tokens: int = 16_384  # the batcher's token budget; also a single request's ceiling
+    chunk_positions: int = 256  # positions per head+reduction chunk: [chunk, V] fp32 at a time
+    image_cache_bytes: int = 2 << 30
+    feature_cache_entries: int = 256  # vision-tower outputs kept on device, by sha256
+
+
+@dataclass
+class Prepared:
+    """A validated, rendered request waiting for the device."""
+
+    request: ScoreRequest
+    prompt_ids: list[int]
+    images: list[ProcessedImage]  # in prompt order, duplicates kept
+    received_at: float = field(default_factory=time.perf_counter)
+
+    @property
+    def n_tokens(self) -> int:
+        return sum(len(self.prompt_ids) + len(a) for a in self.request.answers)
+
+
+def _resolve_device(device: str) -> torch.device:
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+def _resolve_dtype(dtype: str, device: torch.device) -> torch.dtype:
+    if dtype == "auto":
+        return torch.bfloat16 if device.type == "cuda" else torch.float32
+    try:
+        return {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}[dtype]
+    except KeyError:
+        raise ValueError(f"dtype must be auto, float32, bfloat16 or float16, got {dtype!r}") from None
+
+
+def reduce_logits(
+    logits: torch.Tensor, targets: torch.Tensor, temperature: float, top_k: int, want_full: bool
+) -> dict[str, torch.Tensor]:
+    """logits [n, V] (any dtype), targets [n] -> the per-position reply fields, fp32.
+
+    The tail is the exact log-mass outside the top-k (logsumexp over the rest), not log1p(-sum),
+    which loses all precision when the top-k hold nearly everything.
+    """
+    logp = torch.log_softmax(logits.float() / temperature, dim=-1)
+    entropy = -(logp.exp() * logp).sum(-1)
+    sampled = logp.gather(-1, targets[:, None]).squeeze(-1)
+    out = {"entropy": entropy, "sampled_logprob": sampled}
+    if top_k > 0:
+        vals, ids = logp.topk(top_k, dim=-1)
+        rest = logp.scatter(-1, ids, float("-inf"))
+        out.update(topk_ids=ids, topk_logprobs=vals, tail_logprob=torch.logsumexp(rest, dim=-1))
+    else:
+        out["tail_logprob"] = torch.zeros_like(entropy)  # all mass is in the tail: log 1
+    if want_full:
+        out["full_logprobs"] = logp
+    return out
+
+
+class TeacherEngine:
+    def __init__(self, config: EngineConfig):
+        self.config = config
+        self.device = _resolve_device(config.device)
+        self.dtype = _resolve_dtype(config.dtype, self.device)
+        t0 = time.perf_counter()
+        self.model = load_model(config.model, dtype=str(self.dtype).removeprefix("torch."), device=str(self.device))
+        self.processor = load_processor(config.model)
+        self.tokenizer = getattr(self.processor, "tokenizer", self.processor)
+        log.info("loaded %s (%s, %s) in %.1fs", config.model, self.dtype, self.device, time.perf_counter() - t0)
+        for p in self.model.parameters():
+            p.requires_grad_(False)  # frozen: scoring is a pure function
+
+        mcfg = self.model.config
+        text_cfg = getattr(mcfg, "text_config", mcfg)
+        self.is_vision = hasattr(mcfg, "vision_config")
+        self.vocab_size = self.model.get_output_embeddings().weight.shape[0]
+        max_pos = getattr(text_cfg, "max_position_embeddings", 32768)
+        self.max_seq_len = config.max_seq_len or min(max_pos, 32768)
+        self.image_token_id = getattr(mcfg, "image_token_id", None)
+        self.pad_id = self.tokenizer.pad_token_id if self.tokenizer.pad_token_id is not None else 0
+        self.image_processor = getattr(self.processor, "image_processor", None)
+        self.merge_size = getattr(self.image_processor, "merge_size", 1)
+        self.image_token = getattr(self.processor, "image_token", None)
+        self.images = ImageCache(config.image_cache_bytes)
+        self._features: OrderedDict[str, tuple] = OrderedDict()  # sha256 -> per-image vision outputs
+        self._feature_type = None
+        vocab, special = tokenizer_vocab(self.tokenizer)
+        self._vocab, self._special = vocab, special
+        self.fingerprint: TokenizerFingerprint = fingerprint(vocab, special)
+        self.name = Path(config.model).name if Path(config.model).exists() else config.model
+
+    # ---- info ------------------------------------------------------------------------------
+
+    def info(self) -> TeacherInfo:
+        c = self.config
+        return TeacherInfo(
+            model=self.name,
+            revision=c.revision,
+            model_type=self.model.config.model_type,
+            dtype=str(self.dtype).removeprefix("torch."),
+            device=str(self.device),
+            vocab_size=self.vocab_size,
+            is_vision=self.is_vision,
+            image_patch_size=getattr(self.image_processor, "patch_size", None),
+            tokenizer=self.fingerprint,
+            limits=Limits(
+                max_top_k=c.max_top_k,
+                max_answers=c.max_answers,
+                max_images=c.max_images,
+                max_image_pixels=c.max_image_pixels,
+                max_body_bytes=0,  # filled in by the transport, which owns that limit
+                max_seq_len=self.max_seq_len,
+                max_batch_tokens=c.max_batch_tokens,
+            ),
+        )
+
+    def vocab(self) -> tuple[dict[str, int], dict[str, int]]:
+        return self._vocab, self._special
+
+    def tokenize(self, text: str, add_special_tokens: bool = False) -> tuple[list[int], list[str]]:
+        ids = self.tokenizer(text, add_special_tokens=add_special_tokens)["input_ids"]
+        return ids, self.token_texts(ids)
+
+    def token_texts(self, ids: list[int]) -> list[str]:
+        return [self.tokenizer.decode([i]) for i in ids]
+
+    # ---- 1. prepare -------------------------------------------------------------------------
+
+    def prepare(self, req: ScoreRequest) -> Prepared:
+        c = self.config
+        if req.top_k > min(c.max_top_k, self.vocab_size):
+            raise SopdError(ErrorCode.INVALID_REQUEST, f"top_k: {req.top_k} is above this server's limit of {min(c.max_top_k, self.vocab_size)}", "top_k")
+        if req.return_full_logprobs and req.n_answer_tokens * self.vocab_size > 64 * 2**20:
+            raise SopdError(ErrorCode.INVALID_REQUEST, f"return_full_logprobs: {req.n_answer_tokens} positions x {self.vocab_size} vocabulary is over 64M values; use top_k", "return_full_logprobs")
+        if len(req.answers) > c.max_answers:
+            raise SopdError(ErrorCode.INVALID_REQUEST, f"answers: {len(req.answers)} answers, over this server's limit of {c.max_answers}", "answers")
+        for i, ans in enumerate(req.answers):
+            j = int(np.argmax(np.asarray(ans) >= self.vocab_size))
+            if ans[j] >= self.vocab_size:
+                raise SopdError(ErrorCode.INVALID_REQUEST, f"answers[{i}][{j}]: token id {ans[j]} is outside the teacher's vocabulary (size {self.vocab_size})", f"answers[{i}][{j}]")
+        images = self._resolve_images(req)
+        prompt_ids = self._render(req.messages, images)
+        for i, ans in enumerate(req.answers):
+            if len(prompt_ids) + len(ans) > self.max_seq_len:
+                raise SopdError(ErrorCode.TOO_LONG, f"answers[{i}]: prompt ({len(prompt_ids)} tokens) + answer ({len(ans)}) is over the maximum sequence length {self.max_seq_len}", f"answers[{i}]")
+        prepared = Prepared(req, prompt_ids, images)
+        if prepared.n_tokens > c.max_batch_tokens:
+            raise SopdError(ErrorCode.TOO_LONG, f"answers: the request needs {prepared.n_tokens} tokens (prompt x answers), over the batch budget {c.max_batch_tokens}; send fewer answers per request", "answers")
+        return prepared
+
+    def _resolve_images(self, req: ScoreRequest) -> list[ProcessedImage]:
+        hashes = req.image_hashes()
+        if not hashes:
+            return []
+        if not self.is_vision:
+            raise SopdError(ErrorCode.INVALID_REQUEST, f"messages: this teacher ({self.name}) is text-only and takes no images", "messages")
+        if len(hashes) > self.config.max_images:
+            raise SopdError(ErrorCode.INVALID_REQUEST, f"messages: {len(hashes)} images, over this server's limit of {self.config.max_images}", "messages")
+        for i, blob in enumerate(req.images):
+            if blob.sha256 not in self.images:
+                img = decode_image(blob.data, max_pixels=self.config.max_image_pixels, param=f"images[{i}]")
+                self.images.put(self._process_image(blob.sha256, img))
+        out = []
+        for m_i, msg in enumerate(req.messages):
+            for p_i, part in enumerate(msg.content if isinstance(msg.content, list) else []):
+                if part.type != "image":
+                    continue
+                item = self.images.get(part.sha256)
+                if item is None:
+                    raise SopdError(ErrorCode.IMAGE_NOT_FOUND, f"messages[{m_i}].content[{p_i}]: image {part.sha256} is not held by this teacher; send its bytes in images", f"messages[{m_i}].content[{p_i}]")
+                out.append(item)
+        return out
+
+    def _process_image(self, sha256: str, img) -> ProcessedImage:
+        feats = self.image_processor(images=[img], return_tensors="pt")
+        grid = tuple(int(x) for x in feats["image_grid_thw"][0])
+        n_tokens = grid[0] * grid[1] * grid[2] // self.merge_size**2
+        return ProcessedImage(sha256, feats["pixel_values"], grid, n_tokens)
+
+    def _render(self, messages: list[Message], images: list[ProcessedImage]) -> list[int]:
+        """Render with the teacher's chat template, then expand each image placeholder to the
+        number of tokens the teacher's own image processor gives (this is what differs between
+        Qwen3-VL and Qwen2.5-VL for the same picture)."""
+        chat = []
+        for m in messages:
+            if isinstance(m.content, str):
+                content = m.content if not self.is_vision else [{"type": "text", "text": m.content}]
+            elif self.is_vision:
+                content = [{"type": "image"} if p.type == "image" else {"type": "text", "text": p.text} for p in m.content]
+            else:
+                content = "".join(p.text for p in m.content)
+            chat.append({"role": m.role, "content": content})
+        text = self.processor.apply_chat_template(chat, add_generation_prompt=True, tokenize=False)
+        if images:
+            pieces = text.split(self.image_token)
+            if len(pieces) - 1 != len(images):
+                raise SopdError(ErrorCode.INTERNAL, f"chat template produced {len(pieces) - 1} image placeholders for {len(images)} images")
+            text = pieces[0] + "".join(self.image_token * img.n_tokens + rest for img, rest in zip(images, pieces[1:]))
+        return self.tokenizer(text, add_special_tokens=False)["input_ids"]
+
+    # ---- 2. score ---------------------------------------------------------------------------
+
+    @torch.inference_mode()
+    def score(self, batch: list[Prepared]) -> list[ScoreReply]:
+        t0 = time.perf_counter()
+        # (a) one row per answer, right-padded: causal attention makes the padding invisible to
+        # every real position, and right padding keeps position ids 0..len-1 for text models.
+        rows, prompt_lens, answers, row_images = [], [], [], []
+        for p in batch:
+            for ans in p.request.answers:
+                rows.append(p.prompt_ids + ans)
+                prompt_lens.append(len(p.prompt_ids))
+                answers.append(ans)
+                row_images.extend(p.images)
+        width = max(len(r) for r in rows)
+        input_ids = torch.full((len(rows), width), self.pad_id, dtype=torch.long)
+        attention_mask = torch.zeros((len(rows), width), dtype=torch.long)
+        for b, r in enumerate(rows):
+            input_ids[b, : len(r)] = torch.tensor(r)
+            attention_mask[b, : len(r)] = 1
+        inputs = {"input_ids": input_ids.to(self.device), "attention_mask": attention_mask.to(self.device)}
+        if row_images:
+            inputs.update(self._vision_inputs(row_images, input_ids))
+
+        # (b) one forward of the body; the head runs only where answers are predicted.
+        hidden = self.model.model(**inputs).last_hidden_state
+        b_idx = torch.cat([torch.full((len(a),), b) for b, a in enumerate(answers)])
+        t_idx = torch.cat([torch.arange(len(a)) + pl - 1 for pl, a in zip(prompt_lens, answers)])
+        h = hidden[b_idx.to(self.device), t_idx.to(self.device)]  # [N, H]
+        del hidden
+        targets = torch.tensor([t for a in answers for t in a], device=self.device)
+
+        # (c) chunked head + reduction, one pass per request group (each may ask a different T, k).
+        head = self.model.get_output_embeddings()
+        replies, start = [], 0
+        for p in batch:
+            req = p.request
+            n = req.n_answer_tokens
+            parts: dict[str, list[torch.Tensor]] = {}
+            for s in range(start, start + n, self.config.chunk_positions):
+                e = min(s + self.config.chunk_positions, start + n)
+                red = reduce_logits(head(h[s:e]), targets[s:e], req.temperature, req.top_k, req.return_full_logprobs)
+                for k, v in red.items():
+                    parts.setdefault(k, []).append(v)
+            start += n
+            replies.append(self._reply(p, {k: torch.cat(v) for k, v in parts.items()}, t0))
+        return replies
+
+    def _vision_inputs(self, row_images: list[ProcessedImage], input_ids: torch.Tensor) -> dict:
+        """Vision-tower outputs per distinct image, computed once per image and cached by sha256,
+        then laid out in prompt order; the model gets them as `mm_encoder_outputs`."""
+        missing = [im for im in dict((im.sha256, im) for im in row_images).values() if im.sha256 not in self._features]
+        if missing:
+            pixels = torch.cat([im.pixel_values for im in missing]).to(self.device, self.dtype)
+            grids = torch.tensor([im.grid_thw for im in missing], device=self.device)
+            out = self.model.model.get_image_features(pixels, grids, return_dict=True)
+            self._feature_type = type(out)
+            deep = getattr(out, "deepstack_features", None)
+            for j, im in enumerate(missing):
+                self._features[im.sha256] = (out.pooler_output[j], [layer[j] for layer in deep] if deep else None)
+        for im in row_images:
+            self._features.move_to_end(im.sha256)
+        feats = [self._features[im.sha256] for im in row_images]
+        kwargs = {"pooler_output": tuple(f[0] for f in feats)}
+        if feats[0][1] is not None:
+            kwargs["deepstack_features"] = [tuple(f[1][layer] for f in feats) for layer in range(len(feats[0][1]))]
+        while len(self._features) > self.config.feature_cache_entries:
+            self._features.popitem(last=False)
+        return {
+            "image_grid_thw": torch.tensor([im.grid_thw for im in row_images], device=self.device),
+            "mm_token_type_ids": (input_ids == self.image_token_id).int().to(self.device),
+            "mm_encoder_outputs": {"image": self._feature_type(**kwargs)},
+        }
+
+    def _reply(self, p: Prepared, red: dict[str, torch.Tensor], t0: float) -> ScoreReply:
+        req = p.request
+        lp_dtype = np.float16 if req.logprobs_dtype == "float16" else np.float32
+        n, k = req.n_answer_tokens, req.top_k
+        cpu = {k_: v.cpu() for k_, v in red.items()}
+        return ScoreReply(
+            request_id=req.request_id,
+            model=self.name,
+            temperature=req.temperature,
+            top_k=k,
+            lengths=[len(a) for a in req.answers],
+            topk_ids=cpu["topk_ids"].numpy().astype(np.int32) if k else np.zeros((n, 0), np.int32),
+            topk_logprobs=cpu["topk_logprobs"].numpy().astype(lp_dtype) if k else np.zeros((n, 0), lp_dtype),
+            tail_logprob=cpu["tail_logprob"].numpy(),
+            entropy=cpu["entropy"].numpy(),
+            sampled_logprob=cpu["sampled_logprob"].numpy(),
+            full_logprobs=cpu["full_logprobs"].numpy().astype(lp_dtype) if "full_logprobs" in cpu else None,
+            queue_ms=(t0 - p.received_at) * 1e3,
+            compute_ms=(time.perf_counter() - t0) * 1e3,
+        )

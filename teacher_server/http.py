@@ -1,0 +1,252 @@
+"""The HTTP transport: decode, hand to the batcher, encode. Errors map to status codes here only.
+
+`POST /v1/score` takes the binary frame (`application/vnd.sopd.frame`) or JSON by Content-Type
+and answers in the encoding the Accept header asks for (default: the request's). The engine is
+loaded after the socket is bound, so `/healthz` answers at once and `/readyz` turns 200 when the
+model is in memory.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from contextlib import asynccontextmanager
+from dataclasses import dataclass, field
+from typing import Callable
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, Response
+from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from starlette.concurrency import run_in_threadpool
+
+from protocol import codec
+from protocol.errors import ErrorCode, ErrorReply, SopdError, field_path
+from protocol.schema import (
+    DetokenizeReply,
+    DetokenizeRequest,
+    TeacherInfo,
+    TokenizeReply,
+    TokenizeRequest,
+    VocabReply,
+)
+from teacher_server.batcher import Batcher
+from teacher_server.engine import EngineConfig, Prepared, TeacherEngine
+
+log = logging.getLogger(__name__)
+
+STATUS = {
+    ErrorCode.INVALID_REQUEST: 400,
+    ErrorCode.UNSUPPORTED_VERSION: 400,
+    ErrorCode.INVALID_FRAME: 400,
+    ErrorCode.INVALID_IMAGE: 400,
+    ErrorCode.TOO_LONG: 400,
+    ErrorCode.IMAGE_NOT_FOUND: 409,  # the server's state lacks it: re-send the bytes
+    ErrorCode.PAYLOAD_TOO_LARGE: 413,
+    ErrorCode.UNSUPPORTED_MEDIA_TYPE: 415,
+    ErrorCode.NOT_READY: 503,
+    ErrorCode.OVERLOADED: 503,
+    ErrorCode.INTERNAL: 500,
+}
+
+
+@dataclass
+class ServeConfig:
+    """The whole teacher service configuration: the engine's plus the transport's own."""
+
+    engine: EngineConfig
+    host: str = "127.0.0.1"
+    port: int = 8000
+    max_body_bytes: int = 256 << 20
+    max_wait_ms: float = 5.0
+    max_queue: int = 1024
+
+
+class Metrics:
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry()
+        r = self.registry
+        self.requests = Counter("sopd_requests", "Score requests by outcome", ["code"], registry=r)
+        self.tokens = Counter("sopd_answer_tokens", "Answer tokens scored", registry=r)
+        self.batch_size = Histogram("sopd_batch_requests", "Requests per device batch", buckets=(1, 2, 4, 8, 16, 32, 64), registry=r)
+        self.batch_tokens = Histogram("sopd_batch_tokens", "Tokens per device batch", buckets=(256, 1024, 4096, 16384, 65536), registry=r)
+        self.batch_seconds = Histogram("sopd_batch_seconds", "Device time per batch", registry=r)
+        self.queue_depth = Gauge("sopd_queue_depth", "Requests queued or on the device", registry=r)
+        self.latency = Histogram("sopd_request_seconds", "End-to-end /v1/score latency", registry=r)
+        self.image_cache = Gauge("sopd_image_cache_bytes", "Processed images held", registry=r)
+
+
+@dataclass
+class _State:
+    config: ServeConfig
+    engine: TeacherEngine | None = None
+    batcher: Batcher | None = None
+    load_error: str | None = None
+    metrics: Metrics = field(default_factory=Metrics)
+
+    def ready_engine(self) -> TeacherEngine:
+        if self.engine is None:
+            msg = f"model failed to load: {self.load_error}" if self.load_error else "model is still loading"
+            raise SopdError(ErrorCode.NOT_READY, msg)
+        return self.engine
+
+
+def _error(e: SopdError) -> JSONResponse:
+    headers = {"Retry-After": "1"} if e.code in (ErrorCode.NOT_READY, ErrorCode.OVERLOADED) else None
+    return JSONResponse(ErrorReply(error=e.info).model_dump(mode="json"), status_code=STATUS[e.code], headers=headers)
+
+
+def _reply_type(request: Request, request_type: str) -> str:
+    accept = request.headers.get("accept", "")
+    if codec.BINARY in accept:
+        return codec.BINARY
+    if codec.JSON in accept:
+        return codec.JSON
+    return request_type
+
+
+async def _read_body(request: Request, limit: int) -> bytes:
+    declared = request.headers.get("content-length")
+    if declared is not None and declared.isdigit() and int(declared) > limit:
+        raise SopdError(ErrorCode.PAYLOAD_TOO_LARGE, f"body is {declared} bytes, over the limit of {limit}")
+    chunks, size = [], 0
+    async for chunk in request.stream():  # a chunked upload has no Content-Length: count as it comes
+        size += len(chunk)
+        if size > limit:
+            raise SopdError(ErrorCode.PAYLOAD_TOO_LARGE, f"body is over the limit of {limit} bytes")
+        chunks.append(chunk)
+    return b"".join(chunks)
+
+
+def create_app(config: ServeConfig, engine_factory: Callable[[EngineConfig], TeacherEngine] = TeacherEngine) -> FastAPI:
+    state = _State(config)
+    m = state.metrics
+
+    async def load() -> None:
+        try:
+            engine = await asyncio.to_thread(engine_factory, config.engine)
+        except Exception as e:  # noqa: BLE001 - reported by /readyz and every request
+            log.exception("model failed to load")
+            state.load_error = f"{type(e).__name__}: {e}"
+            return
+        batcher: Batcher[Prepared, object] = Batcher(
+            engine.score, lambda p: p.n_tokens, max_batch_tokens=config.engine.max_batch_tokens, max_wait_ms=config.max_wait_ms, max_queue=config.max_queue
+        )
+        batcher.stats.on_batch = lambda n, tok, dt: (m.batch_size.observe(n), m.batch_tokens.observe(tok), m.batch_seconds.observe(dt))
+        batcher.start()
+        state.batcher, state.engine = batcher, engine
+        log.info("ready: %s", engine.name)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        loader = asyncio.create_task(load())
+        yield
+        loader.cancel()
+        if state.batcher is not None:
+            await state.batcher.stop()  # drain: queued requests finish before exit
+
+    app = FastAPI(
+        title="sopd teacher",
+        version="1",
+        lifespan=lifespan,
+        description="Scores student answers with a frozen teacher: per answer token, the tempered top-k, tail mass, exact entropy and sampled-token log-prob.",
+    )
+    app.state.sopd = state
+
+    @app.exception_handler(SopdError)
+    async def _sopd_error(request: Request, e: SopdError):
+        return _error(e)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(request: Request, e: RequestValidationError):
+        err = e.errors()[0]
+        param = field_path(tuple(x for x in err["loc"] if x != "body"))
+        return _error(SopdError(ErrorCode.INVALID_REQUEST, f"{param}: {err['msg']}", param or None))
+
+    @app.exception_handler(Exception)
+    async def _internal(request: Request, e: Exception):
+        log.exception("internal error")
+        return _error(SopdError(ErrorCode.INTERNAL, f"{type(e).__name__}: {e}"))
+
+    @app.post(
+        "/v1/score",
+        summary="Score answers with the teacher",
+        openapi_extra={
+            "requestBody": {
+                "required": True,
+                "content": {
+                    codec.JSON: {"schema": {"$ref": "#/components/schemas/ScoreRequest"}},
+                    codec.BINARY: {"schema": {"type": "string", "format": "binary"}, "description": "the sopd frame (see protocol/codec.py)"},
+                },
+            },
+            "responses": {"200": {"content": {codec.JSON: {"schema": {"$ref": "#/components/schemas/ScoreReply"}}, codec.BINARY: {}}}},
+        },
+    )
+    async def score(request: Request) -> Response:
+        t0 = time.perf_counter()
+        try:
+            content_type = request.headers.get("content-type", codec.JSON).split(";")[0].strip()
+            if content_type not in (codec.BINARY, codec.JSON):
+                raise SopdError(ErrorCode.UNSUPPORTED_MEDIA_TYPE, f"content-type {content_type!r}; send {codec.BINARY} or {codec.JSON}")
+            body = await _read_body(request, config.max_body_bytes)
+            engine = state.ready_engine()
+            req = codec.decode_request(body, content_type)
+            prepared = await run_in_threadpool(engine.prepare, req)  # image decode/render off the event loop
+            m.queue_depth.set(state.batcher.depth + 1)
+            reply = await state.batcher.submit(prepared)
+            m.queue_depth.set(state.batcher.depth)
+            out_type = _reply_type(request, content_type)
+            payload = await run_in_threadpool(codec.encode_reply, reply, out_type)
+        except SopdError as e:
+            m.requests.labels(code=e.code.value).inc()
+            return _error(e)
+        m.requests.labels(code="ok").inc()
+        m.tokens.inc(req.n_answer_tokens)
+        m.latency.observe(time.perf_counter() - t0)
+        return Response(payload, media_type=out_type, headers={"x-request-id": reply.request_id})
+
+    @app.get("/v1/info", response_model=TeacherInfo)
+    async def info() -> TeacherInfo:
+        out = state.ready_engine().info()
+        out.limits.max_body_bytes = config.max_body_bytes
+        return out
+
+    @app.get("/v1/vocab", response_model=VocabReply)
+    async def vocab() -> VocabReply:
+        v, special = state.ready_engine().vocab()
+        return VocabReply(vocab=v, special_tokens=special)
+
+    @app.post("/v1/tokenize", response_model=TokenizeReply)
+    async def tokenize(body: TokenizeRequest) -> TokenizeReply:
+        ids, tokens = state.ready_engine().tokenize(body.text, body.add_special_tokens)
+        return TokenizeReply(ids=ids, tokens=tokens)
+
+    @app.post("/v1/detokenize", response_model=DetokenizeReply)
+    async def detokenize(body: DetokenizeRequest) -> DetokenizeReply:
+        engine = state.ready_engine()
+        bad = [i for i in body.ids if not 0 <= i < engine.vocab_size]
+        if bad:
+            raise SopdError(ErrorCode.INVALID_REQUEST, f"ids: {bad[0]} is outside the vocabulary (size {engine.vocab_size})", "ids")
+        return DetokenizeReply(text=engine.tokenizer.decode(body.ids), tokens=engine.token_texts(body.ids))
+
+    @app.get("/healthz")
+    async def healthz() -> dict:
+        return {"status": "ok"}
+
+    @app.get("/readyz")
+    async def readyz() -> Response:
+        if state.engine is None:
+            detail = {"status": "failed" if state.load_error else "loading", "error": state.load_error}
+            return JSONResponse(detail, status_code=503)
+        return JSONResponse({"status": "ready", "model": state.engine.name})
+
+    @app.get("/metrics")
+    async def metrics() -> Response:
+        if state.batcher is not None:
+            m.queue_depth.set(state.batcher.depth)
+        if state.engine is not None:
+            m.image_cache.set(state.engine.images.nbytes)
+        return Response(generate_latest(m.registry), media_type=CONTENT_TYPE_LATEST)
+
+    return app

@@ -1,0 +1,139 @@
+"""`sopd teacher serve`: bind the socket, answer health, load the model, serve, drain on SIGTERM.
+
+Also `BackgroundServer`, the same server on a thread of the calling process (tests, benchmarks,
+the demo): a real uvicorn on a real socket, not an in-process ASGI shortcut.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import socket
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import uvicorn
+
+from teacher_server.engine import EngineConfig
+from teacher_server.http import ServeConfig, create_app
+
+log = logging.getLogger("sopd.teacher")
+
+
+def bind(host: str, port: int) -> socket.socket:
+    """Bind before the model loads, so the port is ours and health answers at once (port 0 = any free)."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.bind((host, port))
+    sock.set_inheritable(True)
+    return sock
+
+
+def _uvicorn(config: ServeConfig, log_level: str = "info") -> uvicorn.Server:
+    app = create_app(config)
+    return uvicorn.Server(
+        uvicorn.Config(app, log_level=log_level, timeout_graceful_shutdown=30, access_log=False, lifespan="on")
+    )
+
+
+class BackgroundServer:
+    """A real teacher server on a free loopback port, run on a thread; `with` stops it."""
+
+    def __init__(self, config: ServeConfig, *, ready_timeout: float = 120.0, log_level: str = "warning"):
+        self.sock = bind(config.host, config.port)
+        self.port = self.sock.getsockname()[1]
+        self.url = f"http://{config.host}:{self.port}"
+        self.server = _uvicorn(config, log_level)
+        self.server.install_signal_handlers = lambda: None  # not the main thread
+        self.thread = threading.Thread(target=lambda: asyncio.run(self.server.serve(sockets=[self.sock])), daemon=True)
+        self.thread.start()
+        self._wait_ready(ready_timeout)
+
+    def _wait_ready(self, timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            try:
+                r = httpx.get(self.url + "/readyz", timeout=2.0)
+                if r.status_code == 200:
+                    return
+                if r.json().get("status") == "failed":
+                    raise RuntimeError(f"teacher failed to load: {r.json().get('error')}")
+            except httpx.TransportError:
+                pass
+            if not self.thread.is_alive():
+                raise RuntimeError("teacher server thread exited during start-up")
+            time.sleep(0.05)
+        raise TimeoutError(f"teacher at {self.url} not ready after {timeout}s")
+
+    @property
+    def app(self):
+        return self.server.config.app
+
+    def stop(self) -> None:
+        self.server.should_exit = True
+        self.thread.join(timeout=30)
+        self.sock.close()
+
+    def __enter__(self) -> "BackgroundServer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+# ---- CLI --------------------------------------------------------------------------------------
+
+
+def add_cli(subparsers) -> None:
+    p = subparsers.add_parser("serve", help="serve a frozen teacher over HTTP", description=__doc__)
+    p.add_argument("--model", required=True, help="model folder (Hugging Face format) or hub id")
+    p.add_argument("--revision", default=None)
+    p.add_argument("--host", default="127.0.0.1", help="bind address (default loopback; use 0.0.0.0 in a container)")
+    p.add_argument("--port", type=int, default=8000, help="0 = any free port (see --port-file)")
+    p.add_argument("--port-file", type=Path, default=None, help="write the bound port here once listening")
+    p.add_argument("--dtype", default="auto", choices=["auto", "float32", "bfloat16", "float16"])
+    p.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1, ...")
+    p.add_argument("--max-seq-len", type=int, default=None, help="prompt + answer tokens (default: the model's, capped at 32768)")
+    p.add_argument("--max-top-k", type=int, default=256)
+    p.add_argument("--max-answers", type=int, default=64, help="answers per request")
+    p.add_argument("--max-images", type=int, default=16, help="images per request")
+    p.add_argument("--max-image-pixels", type=int, default=16_777_216, help="decoded pixels per image (bomb guard)")
+    p.add_argument("--max-batch-tokens", type=int, default=16_384, help="token budget of one device batch")
+    p.add_argument("--max-wait-ms", type=float, default=5.0, help="longest a request waits for batch-mates")
+    p.add_argument("--max-body-mb", type=float, default=256.0)
+    p.add_argument("--chunk-positions", type=int, default=256, help="positions per [chunk, V] head+reduction")
+    p.add_argument("--image-cache-mb", type=float, default=2048.0)
+    p.add_argument("--log-level", default="info")
+    p.set_defaults(func=serve_main)
+
+
+def serve_main(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    engine = EngineConfig(
+        model=args.model,
+        dtype=args.dtype,
+        device=args.device,
+        revision=args.revision,
+        max_seq_len=args.max_seq_len,
+        max_top_k=args.max_top_k,
+        max_answers=args.max_answers,
+        max_images=args.max_images,
+        max_image_pixels=args.max_image_pixels,
+        max_batch_tokens=args.max_batch_tokens,
+        chunk_positions=args.chunk_positions,
+        image_cache_bytes=int(args.image_cache_mb * 2**20),
+    )
+    config = ServeConfig(engine, host=args.host, port=args.port, max_body_bytes=int(args.max_body_mb * 2**20), max_wait_ms=args.max_wait_ms)
+    sock = bind(config.host, config.port)
+    port = sock.getsockname()[1]
+    if args.port_file:
+        tmp = args.port_file.with_suffix(".tmp")
+        tmp.write_text(str(port))
+        tmp.rename(args.port_file)
+    log.info("listening on http://%s:%d (model loads in the background; /readyz says when)", config.host, port)
+    _uvicorn(config, args.log_level).run(sockets=[sock])  # SIGTERM/SIGINT: stop accepting, drain, exit
+    return 0

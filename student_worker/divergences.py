@@ -1,0 +1,692 @@
+"""Divergences, token selection and normalisation for selective on-policy distillation (pure torch).
+
+Shapes: ``N`` answer positions (all answers of a batch concatenated), ``V`` vocabulary, ``k`` top-k.
+Position ``i`` is the distribution that predicts answer token ``i``.
+
+The teacher arrives already tempered, ``log_softmax(z_t / lam)``, in one of two forms (see
+`TeacherTargets`): the full ``[N, V]`` log-probs, or top-k ids and log-probs plus the log of the
+remaining tail mass. The student's raw logits are tempered here with the same ``lam`` and upcast to
+fp32 (fp64 stays fp64, so gradcheck works). On the top-k form every divergence is computed on
+``k + 1`` bins (the k teacher tokens + one tail bin): a lower bound of the full-vocabulary value
+(grouping bins never increases a divergence), exact when the tail is empty.
+
+Entry points:
+
+- `distillation_loss(student_logits, targets, config)`: selection -> chunked divergence -> sum and
+  counts -> normalised loss, returned as a `DistillationResult`.
+- `sft_loss(student_logits, target_ids)`: plain cross entropy with the same result type.
+- the building blocks (`forward_kl`, `reverse_kl`, `generalized_jsd`, `jsd`, `topk_bins`,
+  `select_*`, `normalize_loss`) for tests, metrics and other callers.
+
+Conventions that hold everywhere here:
+
+- Divergence functions take ``(student_logprobs, teacher_logprobs)`` (the torchtune/TRL argument
+  order) and return one fp32 value per row; P is the teacher, Q the student.
+- Log-probs are floored at ``LOG_FLOOR = -1e4`` nats before use. ``exp(-1e4)`` is exactly 0 in
+  fp32 and fp64, so ``0 * log 0 = 0`` comes out without NaN in values or gradients. The one visible
+  effect: where the teacher puts exactly zero mass and the student does not, reverse KL is large
+  and finite (about ``q * 1e4``) instead of ``+inf``; JSD and forward KL are unaffected.
+- The teacher target is renormalised after the upcast, so the fp16 rounding of the wire cannot make
+  a divergence negative.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+__all__ = [
+    "LOG_FLOOR",
+    "METHODS",
+    "DistillationResult",
+    "DivergenceConfig",
+    "TeacherTargets",
+    "distillation_loss",
+    "divergence_per_position",
+    "forward_kl",
+    "generalized_jsd",
+    "jsd",
+    "normalize_loss",
+    "renormalize_logprobs",
+    "reverse_kl",
+    "select_all",
+    "select_entropy_above",
+    "select_tokens",
+    "select_top_fraction",
+    "sft_loss",
+    "tail_logprob_from_topk",
+    "teacher_bins",
+    "teacher_entropy",
+    "tempered_logprobs",
+    "topk_bins",
+]
+
+LOG_FLOOR = -1.0e4
+"""Log-probs below this are treated as zero mass (exp(-1e4) == 0 in fp32 and fp64)."""
+
+DivergenceName = Literal["jsd", "generalized_jsd", "forward_kl", "reverse_kl"]
+SelectName = Literal["all", "entropy", "top_fraction"]
+NormalizeName = Literal["selected", "tokens", "sum"]
+
+
+def _compute_dtype(dtype: torch.dtype) -> torch.dtype:
+    """fp32 for bf16/fp16/fp32 inputs; fp64 stays fp64."""
+    return torch.promote_types(dtype, torch.float32)
+
+
+def _floor(logp: Tensor) -> Tensor:
+    return logp.clamp(min=LOG_FLOOR)
+
+
+def _log1mexp(x: Tensor) -> Tensor:
+    """log(1 - exp(x)) for x <= 0, accurate at both ends (Maechler 2012); -inf at x == 0."""
+    x = x.clamp(max=0.0)
+    return torch.where(x > -math.log(2.0), torch.log(-torch.expm1(x)), torch.log1p(-torch.exp(x)))
+
+
+# --------------------------------------------------------------------------------------------------
+# Teacher targets
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class TeacherTargets:
+    """The teacher's tempered distributions at the N answer positions, in one of two forms.
+
+    Full form: ``logprobs`` [N, V] = log_softmax(z_t / lam).
+    Top-k form: ``topk_ids`` [N, k] (int32/int64, unique per row), ``topk_logprobs`` [N, k] (any float
+    dtype, fp16 on the wire) and ``tail_logprob`` [N] = log(1 - sum exp(topk_logprobs)), -inf when the
+    tail is empty; computed from ``topk_logprobs`` when left out (less accurate after fp16 rounding).
+
+    Either form may carry ``entropy`` [N] (the exact full-vocabulary tempered entropy, needed by the
+    entropy selections on the top-k form), ``sampled_logprob`` [N] (the tempered teacher log-prob of
+    the token the student sampled) and ``temperature`` (checked against the loss's ``lam``).
+    Tensors keep the dtype they arrive in; the loss upcasts chunk by chunk.
+    """
+
+    logprobs: Tensor | None = None
+    topk_ids: Tensor | None = None
+    topk_logprobs: Tensor | None = None
+    tail_logprob: Tensor | None = None
+    entropy: Tensor | None = None
+    sampled_logprob: Tensor | None = None
+    temperature: float | None = None
+
+    def __post_init__(self) -> None:
+        has_full = self.logprobs is not None
+        has_topk = self.topk_ids is not None or self.topk_logprobs is not None
+        if has_full == has_topk:
+            raise ValueError(
+                "TeacherTargets needs exactly one form: `logprobs` [N, V], or `topk_ids` + "
+                "`topk_logprobs` [N, k] (+ `tail_logprob` [N])"
+            )
+        if has_full:
+            if self.logprobs.dim() != 2:
+                raise ValueError(f"logprobs must be [N, V], got shape {tuple(self.logprobs.shape)}")
+            n = self.logprobs.shape[0]
+        else:
+            if self.topk_ids is None or self.topk_logprobs is None:
+                raise ValueError("the top-k form needs both `topk_ids` and `topk_logprobs`")
+            if self.topk_ids.dim() != 2 or self.topk_ids.shape != self.topk_logprobs.shape:
+                raise ValueError(
+                    f"topk_ids {tuple(self.topk_ids.shape)} and topk_logprobs "
+                    f"{tuple(self.topk_logprobs.shape)} must both be [N, k]"
+                )
+            if self.topk_ids.dtype not in (torch.int32, torch.int64):
+                raise ValueError(f"topk_ids must be int32 or int64, got {self.topk_ids.dtype}")
+            n = self.topk_ids.shape[0]
+            if self.tail_logprob is None:
+                self.tail_logprob = tail_logprob_from_topk(self.topk_logprobs)
+        for name in ("tail_logprob", "entropy", "sampled_logprob"):
+            value = getattr(self, name)
+            if value is not None and tuple(value.shape) != (n,):
+                raise ValueError(f"{name} must be [N] = [{n}], got shape {tuple(value.shape)}")
+
+    @property
+    def is_topk(self) -> bool:
+        return self.logprobs is None
+
+    @property
+    def num_positions(self) -> int:
+        return (self.logprobs if self.logprobs is not None else self.topk_ids).shape[0]
+
+    def tensors(self) -> tuple[Tensor, ...]:
+        """The per-position tensors the divergence reads: (logprobs,) or (ids, logprobs, tail)."""
+        if self.is_topk:
+            return (self.topk_ids, self.topk_logprobs, self.tail_logprob)
+        return (self.logprobs,)
+
+    def to(self, device: torch.device | str, *, non_blocking: bool = False) -> TeacherTargets:
+        """A copy with every tensor on ``device`` (dtypes kept: fp16 stays fp16 until the loss)."""
+        return self._map(lambda t: t.to(device, non_blocking=non_blocking))
+
+    def index_select(self, rows: Tensor) -> TeacherTargets:
+        """The targets at positions ``rows`` [n] (int64)."""
+        return self._map(lambda t: t.index_select(0, rows))
+
+    def _map(self, fn: Callable[[Tensor], Tensor]) -> TeacherTargets:
+        tensors = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return dataclasses.replace(self, **{k: fn(v) for k, v in tensors.items() if isinstance(v, Tensor)})
+
+
+def tail_logprob_from_topk(topk_logprobs: Tensor) -> Tensor:
+    """[N, k] -> [N] fp32: log(1 - sum_j exp(topk_logprobs_j)), -inf when the top-k hold all mass."""
+    lse = topk_logprobs.to(_compute_dtype(topk_logprobs.dtype)).logsumexp(-1)
+    return _log1mexp(lse)
+
+
+# --------------------------------------------------------------------------------------------------
+# Log-prob preparation
+# --------------------------------------------------------------------------------------------------
+
+
+def tempered_logprobs(student_logits: Tensor, lam: float) -> Tensor:
+    """[N, V] raw logits (any float dtype) -> [N, V] log_softmax(z / lam) in fp32 (fp64 kept)."""
+    z = student_logits.to(_compute_dtype(student_logits.dtype))
+    return torch.log_softmax(z / lam, dim=-1)
+
+
+def renormalize_logprobs(logprobs: Tensor, dtype: torch.dtype = torch.float32) -> Tensor:
+    """[..., B] log-probs (any dtype, -inf allowed) -> floored and renormalised in ``dtype``.
+
+    Wire rounding (fp16) leaves the mass off by ~1e-3; renormalising makes every divergence >= 0.
+    """
+    x = _floor(logprobs.to(dtype))
+    return x - x.logsumexp(-1, keepdim=True)
+
+
+def topk_bins(student_logprobs: Tensor, topk_ids: Tensor) -> Tensor:
+    """Student log-probs on the teacher's k + 1 bins.
+
+    student_logprobs [N, V] tempered log-probs, topk_ids [N, k] unique per row -> [N, k + 1]:
+    the log-probs gathered at ``topk_ids`` and, last, the tail log(sum_{j not in top-k} q_j).
+    The tail is a logsumexp over the non-top-k entries (not log(1 - sum): that loses all precision
+    when the top-k hold almost all mass); it is -inf when k = V. The -inf row's NaN gradient lands
+    only on masked entries, which masked_fill's backward sets to 0.
+    """
+    ids = topk_ids.long()
+    gathered = student_logprobs.gather(-1, ids)
+    in_topk = torch.zeros_like(student_logprobs, dtype=torch.bool).scatter_(-1, ids, True)
+    tail = student_logprobs.masked_fill(in_topk, float("-inf")).logsumexp(-1, keepdim=True)
+    return torch.cat([gathered, tail], dim=-1)
+
+
+def teacher_bins(topk_logprobs: Tensor, tail_logprob: Tensor, dtype: torch.dtype = torch.float32) -> Tensor:
+    """[N, k] top-k log-probs + [N] tail -> [N, k + 1] renormalised teacher log-probs in ``dtype``."""
+    bins = torch.cat([topk_logprobs.to(dtype), tail_logprob.to(dtype).unsqueeze(-1)], dim=-1)
+    return renormalize_logprobs(bins, dtype)
+
+
+def teacher_entropy(logprobs: Tensor, *, chunk_size: int | None = None) -> Tensor:
+    """[N, B] teacher log-probs -> [N] entropy -sum p log p in fp32 (no grad; chunked over rows)."""
+    dtype = _compute_dtype(logprobs.dtype)
+    with torch.no_grad():
+        parts = []
+        for block in logprobs.split(chunk_size or max(1, logprobs.shape[0]), dim=0):
+            lp = renormalize_logprobs(block, dtype)
+            parts.append(-(lp.exp() * lp).sum(-1))
+        return torch.cat(parts) if parts else logprobs.new_zeros(0, dtype=dtype)
+
+
+# --------------------------------------------------------------------------------------------------
+# Divergences: (student_logprobs [N, B], teacher_logprobs [N, B]) -> [N], P = teacher, Q = student
+# --------------------------------------------------------------------------------------------------
+
+
+def _kl(logp: Tensor, logq: Tensor) -> Tensor:
+    """sum_b p_b (log p_b - log q_b) over the last dim; inputs already floored."""
+    return (logp.exp() * (logp - logq)).sum(-1)
+
+
+def forward_kl(student_logprobs: Tensor, teacher_logprobs: Tensor) -> Tensor:
+    """KL(P || Q) = sum_b p_b log(p_b / q_b): mass-covering. [N, B], [N, B] -> [N]."""
+    return _kl(_floor(teacher_logprobs), _floor(student_logprobs))
+
+
+def reverse_kl(student_logprobs: Tensor, teacher_logprobs: Tensor) -> Tensor:
+    """KL(Q || P) = sum_b q_b log(q_b / p_b): mode-seeking, the OPD objective. [N, B] x2 -> [N]."""
+    return _kl(_floor(student_logprobs), _floor(teacher_logprobs))
+
+
+def generalized_jsd(student_logprobs: Tensor, teacher_logprobs: Tensor, beta: float = 0.5) -> Tensor:
+    """Generalised JSD of Agarwal et al. (GKD, arXiv 2306.13649 eq. 1). [N, B], [N, B] -> [N].
+
+    JSD(beta) = beta * KL(P || M) + (1 - beta) * KL(Q || M),  M = beta * P + (1 - beta) * Q,
+    with P the teacher and Q the student: DESIGN.md's formula, and the convention of TRL's
+    ``GKDTrainer.generalized_jsd_loss`` (beta weights the teacher, both in the mixture and on
+    KL(teacher || M); the mixture is formed in log space).
+
+    Endpoints, as TRL special-cases them: beta = 0 returns forward KL(P || Q) and beta = 1 returns
+    reverse KL(Q || P). The formula itself tends to 0 at both ends (M collapses onto Q resp. P);
+    forward/reverse KL are the limits of JSD(beta) / beta and JSD(beta) / (1 - beta). So the loss
+    scale jumps at the endpoints: JSD(1e-3) is about 1e-3 * KL(P || Q), not KL(P || Q).
+    beta = 0.5 is `jsd`. M is computed in log space with logaddexp (no [2, N, B] stack).
+    """
+    if not 0.0 <= beta <= 1.0:
+        raise ValueError(f"beta must be in [0, 1], got {beta}")
+    if beta == 0.0:
+        return forward_kl(student_logprobs, teacher_logprobs)
+    if beta == 1.0:
+        return reverse_kl(student_logprobs, teacher_logprobs)
+    lp, lq = _floor(teacher_logprobs), _floor(student_logprobs)
+    log_m = torch.logaddexp(lp + math.log(beta), lq + math.log1p(-beta))
+    return beta * _kl(lp, log_m) + (1.0 - beta) * _kl(lq, log_m)
+
+
+def jsd(student_logprobs: Tensor, teacher_logprobs: Tensor) -> Tensor:
+    """The paper's (temperature) JSD: 1/2 KL(P || M) + 1/2 KL(Q || M), M = (P + Q) / 2. -> [N]."""
+    return generalized_jsd(student_logprobs, teacher_logprobs, 0.5)
+
+
+_DIVERGENCES: dict[str, Callable[[Tensor, Tensor, float], Tensor]] = {
+    "jsd": lambda s, t, beta: jsd(s, t),
+    "generalized_jsd": generalized_jsd,
+    "forward_kl": lambda s, t, beta: forward_kl(s, t),
+    "reverse_kl": lambda s, t, beta: reverse_kl(s, t),
+}
+
+
+# --------------------------------------------------------------------------------------------------
+# Configuration
+# --------------------------------------------------------------------------------------------------
+
+METHODS: dict[str, dict[str, Any]] = {
+    "sopd": {"divergence": "jsd", "select": "entropy"},  # the paper's method
+    "jsd": {"divergence": "jsd", "select": "all"},  # ablation: no mask
+    "opd": {"divergence": "reverse_kl", "select": "all"},  # standard on-policy distillation
+    "gkd": {"divergence": "generalized_jsd", "select": "all"},  # set beta
+    "fkl": {"divergence": "forward_kl", "select": "all"},
+    "rkl": {"divergence": "reverse_kl", "select": "all"},
+    "kd": {"divergence": "forward_kl", "select": "all"},  # the trainer supplies fixed answers
+}
+"""Method name -> DivergenceConfig fields. "sft" has no teacher: use `sft_loss`."""
+
+
+@dataclass(frozen=True)
+class DivergenceConfig:
+    """How the per-token distillation loss is computed. Validated on construction.
+
+    divergence: "jsd" | "generalized_jsd" | "forward_kl" | "reverse_kl"
+    beta: generalized_jsd weight, 0 = forward KL ... 1 = reverse KL (see `generalized_jsd`)
+    lam: temperature applied to the student logits; must equal the teacher's (checked when the
+        targets carry their temperature)
+    select: "all" | "entropy" (teacher entropy > tau) | "top_fraction" (top rho of the batch)
+    tau: entropy threshold in nats, on the tempered teacher distribution
+    rho: fraction of valid positions kept by "top_fraction"
+    normalize: "selected" (divide by selected tokens) | "tokens" (by valid tokens) | "sum"
+    chunk_size: positions per chunk; peak extra memory is a few [chunk_size, V] fp32 tensors.
+        None = one pass with ordinary autograd (memory O(N V), but double backward works).
+    """
+
+    divergence: DivergenceName = "jsd"
+    beta: float = 0.5
+    lam: float = 2.0
+    select: SelectName = "entropy"
+    tau: float = 1.5
+    rho: float = 0.5
+    normalize: NormalizeName = "selected"
+    chunk_size: int | None = 256
+
+    def __post_init__(self) -> None:
+        if self.divergence not in _DIVERGENCES:
+            raise ValueError(f"divergence must be one of {sorted(_DIVERGENCES)}, got {self.divergence!r}")
+        if self.select not in ("all", "entropy", "top_fraction"):
+            raise ValueError(f"select must be 'all', 'entropy' or 'top_fraction', got {self.select!r}")
+        if self.normalize not in ("selected", "tokens", "sum"):
+            raise ValueError(f"normalize must be 'selected', 'tokens' or 'sum', got {self.normalize!r}")
+        if not 0.0 <= self.beta <= 1.0:
+            raise ValueError(f"beta must be in [0, 1], got {self.beta}")
+        if not (self.lam > 0.0 and math.isfinite(self.lam)):
+            raise ValueError(f"lam (temperature) must be a positive number, got {self.lam}")
+        if not 0.0 <= self.rho <= 1.0:
+            raise ValueError(f"rho must be in [0, 1], got {self.rho}")
+        if math.isnan(self.tau):
+            raise ValueError("tau must be a number (nats), got nan")
+        if self.chunk_size is not None and self.chunk_size < 1:
+            raise ValueError(f"chunk_size must be >= 1 or None, got {self.chunk_size}")
+
+    @classmethod
+    def for_method(cls, method: str, **overrides: Any) -> DivergenceConfig:
+        """The config of a named method (`METHODS`), e.g. ``for_method("gkd", beta=0.9)``."""
+        if method == "sft":
+            raise ValueError("sft has no teacher divergence: use sft_loss(student_logits, target_ids)")
+        if method not in METHODS:
+            raise ValueError(f"unknown method {method!r}; choose one of {sorted(METHODS)} or 'sft'")
+        return cls(**{**METHODS[method], **overrides})
+
+
+@dataclass
+class DistillationResult:
+    """What one loss call returns.
+
+    loss: [] normalised per ``normalize`` (carries the gradient)
+    loss_sum: [] sum of the selected per-token values (carries the gradient): all-reduce it with the
+        counts and call `normalize_loss` once when the normaliser spans ranks or micro-batches
+    n_selected / n_tokens: selected / valid positions in this call
+    mean_teacher_entropy: over valid positions, None when the entropy is unknown
+    mask: [N] bool, the selected positions
+    per_token: [N] detached per-token values (fp32; fp64 for fp64 logits), 0 where not selected
+    """
+
+    loss: Tensor
+    loss_sum: Tensor
+    n_selected: int
+    n_tokens: int
+    mean_teacher_entropy: float | None
+    mask: Tensor
+    per_token: Tensor
+
+
+# --------------------------------------------------------------------------------------------------
+# Token selection: each returns an [N] bool mask, False on invalid (padding) positions
+# --------------------------------------------------------------------------------------------------
+
+
+def _valid_or_all(valid: Tensor | None, n: int, device: torch.device) -> Tensor:
+    if valid is None:
+        return torch.ones(n, dtype=torch.bool, device=device)
+    if tuple(valid.shape) != (n,):
+        raise ValueError(f"valid must be [N] = [{n}], got shape {tuple(valid.shape)}")
+    return valid.to(device=device, dtype=torch.bool)
+
+
+def select_all(num_positions: int, valid: Tensor | None = None, *, device: torch.device | str | None = None) -> Tensor:
+    """Every valid position. -> [N] bool."""
+    if valid is not None:
+        return _valid_or_all(valid, num_positions, valid.device)
+    return torch.ones(num_positions, dtype=torch.bool, device=device)
+
+
+def select_entropy_above(entropy: Tensor, tau: float, valid: Tensor | None = None) -> Tensor:
+    """The SOPD mask: valid positions whose teacher entropy is strictly above ``tau``. [N] -> [N] bool."""
+    return (entropy > tau) & _valid_or_all(valid, entropy.shape[0], entropy.device)
+
+
+def select_top_fraction(entropy: Tensor, rho: float, valid: Tensor | None = None) -> Tensor:
+    """The ceil(rho * n_valid) valid positions with the highest teacher entropy. [N] -> [N] bool.
+
+    An adaptive threshold that does not depend on vocabulary size or temperature. At least one
+    position is kept when rho > 0 and any is valid. Ties are broken by position (earlier first,
+    a stable sort), so the count is exact. The fraction is per call (per rank under DDP).
+    """
+    keep = _valid_or_all(valid, entropy.shape[0], entropy.device)
+    n_valid = int(keep.sum())
+    count = min(n_valid, math.ceil(rho * n_valid - 1e-9)) if rho > 0 else 0
+    mask = torch.zeros_like(keep)
+    if count > 0:
+        scores = entropy.masked_fill(~keep, float("-inf"))
+        order = torch.sort(scores, descending=True, stable=True).indices
+        mask[order[:count]] = True
+    return mask
+
+
+def select_tokens(config: DivergenceConfig, valid: Tensor, entropy: Tensor | None) -> Tensor:
+    """Dispatch on ``config.select``: valid [N] bool, entropy [N] or None -> [N] bool."""
+    if config.select == "all":
+        return select_all(valid.shape[0], valid)
+    if entropy is None:
+        raise ValueError(
+            f"select={config.select!r} needs the teacher entropy: ask the teacher for it "
+            "(TeacherTargets.entropy) or send full logprobs; or use select='all'"
+        )
+    if config.select == "entropy":
+        return select_entropy_above(entropy, config.tau, valid)
+    return select_top_fraction(entropy, config.rho, valid)
+
+
+def _entropy_of(targets: TeacherTargets, chunk_size: int | None) -> Tensor | None:
+    """The teacher entropy [N]: as sent, else computed from full logprobs, else None."""
+    if targets.entropy is not None:
+        return targets.entropy
+    if targets.logprobs is not None:
+        return teacher_entropy(targets.logprobs, chunk_size=chunk_size)
+    return None
+
+
+# --------------------------------------------------------------------------------------------------
+# Normalisation
+# --------------------------------------------------------------------------------------------------
+
+
+def normalize_loss(loss_sum: Tensor, n_selected: int | Tensor, n_tokens: int | Tensor, mode: NormalizeName) -> Tensor:
+    """Divide once: "selected" -> sum / n_selected, "tokens" -> sum / n_tokens, "sum" -> sum.
+
+    Counts of 0 divide by 1, so an empty selection gives a 0 loss that still backpropagates (zero
+    gradients, no NaN). Under DDP (which averages gradients over ranks): all-reduce the counts,
+    then ``normalize_loss(local_sum, global_count, ...) * world_size``.
+    """
+    if mode == "sum":
+        return loss_sum
+    if mode not in ("selected", "tokens"):
+        raise ValueError(f"normalize must be 'selected', 'tokens' or 'sum', got {mode!r}")
+    count = n_selected if mode == "selected" else n_tokens
+    if isinstance(count, Tensor):
+        return loss_sum / count.clamp(min=1).to(loss_sum.dtype)
+    return loss_sum / max(int(count), 1)
+
+
+# --------------------------------------------------------------------------------------------------
+# Per-position divergence and the chunked row-sum
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _RowFn:
+    """The per-row divergence: (z [n, V] raw student logits, *teacher tensors at those rows) -> [n]."""
+
+    divergence: str
+    beta: float
+    lam: float
+
+    def __call__(self, z: Tensor, *teacher: Tensor) -> Tensor:
+        student = tempered_logprobs(z, self.lam)
+        if len(teacher) == 3:  # top-k form: (ids, logprobs, tail)
+            ids, topk_lp, tail = teacher
+            student, target = topk_bins(student, ids), teacher_bins(topk_lp, tail, student.dtype)
+        else:
+            target = renormalize_logprobs(teacher[0], student.dtype)
+        return _DIVERGENCES[self.divergence](student, target, self.beta)
+
+
+def divergence_per_position(student_logits: Tensor, targets: TeacherTargets, config: DivergenceConfig) -> Tensor:
+    """[N, V] raw student logits + targets -> [N] fp32 divergence at every position, unchunked.
+
+    Ordinary autograd over the whole batch: the reference for the chunked path, and fine for small V.
+    """
+    return _RowFn(config.divergence, config.beta, config.lam)(student_logits, *targets.tensors())
+
+
+def _chunk_loop(
+    logits: Tensor,
+    rows: Tensor,
+    chunk_size: int,
+    row_fn: Callable[..., Tensor],
+    row_args: tuple[Tensor, ...],
+    grad: Tensor | None,
+) -> Tensor:
+    """row_fn over ``rows`` a chunk at a time -> values [N] (0 outside ``rows``), no graph kept.
+
+    With ``grad`` [N, V] given, each chunk's gradient of sum(values) is written into it as well.
+    """
+    values = torch.zeros(logits.shape[0], dtype=_compute_dtype(logits.dtype), device=logits.device)
+    # a contiguous selection (e.g. select="all") is read through views, not [chunk, V] copies
+    first = int(rows[0]) if rows.numel() else 0
+    contiguous = int(rows[-1]) - first + 1 == rows.numel() if rows.numel() else True
+    for lo in range(0, rows.numel(), chunk_size):
+        chunk = rows[lo : lo + chunk_size]
+        if contiguous:
+            z = logits.detach()[first + lo : first + lo + chunk.numel()]
+            args = [a[first + lo : first + lo + chunk.numel()] for a in row_args]
+        else:
+            z = logits.detach().index_select(0, chunk)
+            args = [a.index_select(0, chunk) for a in row_args]
+        if grad is None:
+            with torch.no_grad():
+                v = row_fn(z, *args)
+        else:
+            with torch.enable_grad():
+                z.requires_grad_(True)
+                v = row_fn(z, *args)
+                (g,) = torch.autograd.grad(v.sum(), z)
+            grad.index_copy_(0, chunk, g)
+        values.index_copy_(0, chunk, v.detach())
+        del z, v  # free this chunk's graph before the next one
+    return values
+
+
+class _ChunkedRowSum(torch.autograd.Function):
+    """sum over ``rows`` of row_fn(logits[rows]), a chunk of rows at a time.
+
+    The gradient of each chunk is computed in the forward pass (a local forward + backward) and
+    written into one [N, V] buffer in the logits' dtype: that buffer *is* the logits' gradient, so
+    no [chunk, V] fp32 intermediate outlives its chunk and nothing is recomputed. backward scales the
+    buffer in place by the incoming scalar and hands it over, so the graph can be backpropagated
+    once (retain_graph cannot reuse it; use chunk_size=None for that).
+    """
+
+    @staticmethod
+    def forward(ctx, logits: Tensor, rows: Tensor, chunk_size: int, row_fn: Callable[..., Tensor], *row_args: Tensor):
+        ctx.n_args = len(row_args)
+        ctx.grad = torch.zeros_like(logits)
+        values = _chunk_loop(logits, rows, chunk_size, row_fn, row_args, ctx.grad)
+        ctx.mark_non_differentiable(values)
+        return values.sum(), values
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_sum: Tensor, _grad_values: Tensor):
+        grad = ctx.grad
+        if grad is None:
+            raise RuntimeError(
+                "the chunked distillation loss can be backpropagated once; recompute it, or set "
+                "chunk_size=None for ordinary autograd (retain_graph, double backward)"
+            )
+        ctx.grad = None
+        grad.mul_(grad_sum)  # in place (0-dim fp32 scale, no bf16 rounding of it): now the logits' gradient
+        return (grad, None, None, None) + (None,) * ctx.n_args
+
+
+def _row_sum(
+    row_fn: Callable[..., Tensor], logits: Tensor, rows: Tensor, row_args: tuple[Tensor, ...], chunk_size: int | None
+) -> tuple[Tensor, Tensor]:
+    """-> (loss_sum [], per_token [N] detached, 0 outside ``rows``)."""
+    if chunk_size is not None:
+        if torch.is_grad_enabled() and logits.requires_grad:
+            return _ChunkedRowSum.apply(logits, rows, chunk_size, row_fn, *row_args)
+        values = _chunk_loop(logits, rows, chunk_size, row_fn, row_args, grad=None)  # eval: no gradient work
+        return values.sum(), values
+    n = logits.shape[0]
+    if rows.numel() != n:  # the index_select copy is skipped when every row is used
+        logits = logits.index_select(0, rows)
+        row_args = tuple(a.index_select(0, rows) for a in row_args)
+    v = row_fn(logits, *row_args)
+    per_token = torch.zeros(n, dtype=v.dtype, device=v.device).index_copy_(0, rows, v.detach())
+    return v.sum(), per_token
+
+
+# --------------------------------------------------------------------------------------------------
+# Entry points
+# --------------------------------------------------------------------------------------------------
+
+
+def distillation_loss(
+    student_logits: Tensor,
+    targets: TeacherTargets,
+    config: DivergenceConfig | None = None,
+    *,
+    valid: Tensor | None = None,
+    **overrides: Any,
+) -> DistillationResult:
+    """The masked, normalised distillation loss of one batch.
+
+    student_logits [N, V] raw (any float dtype; tempered by ``config.lam`` and upcast here),
+    targets: the teacher at the same N positions, valid [N] bool (False = padding, never counted).
+    ``overrides`` replace config fields: ``distillation_loss(logits, targets, tau=2.0)``.
+
+    1. select positions (on the teacher only, so unselected rows are never computed);
+    2. per-token divergence of the selected rows, ``config.chunk_size`` rows at a time;
+    3. loss_sum and counts, normalised once.
+    """
+    config = dataclasses.replace(config or DivergenceConfig(), **overrides)
+    n, vocab = student_logits.shape
+    if targets.num_positions != n:
+        raise ValueError(f"targets cover {targets.num_positions} positions but the logits have {n}")
+    if targets.temperature is not None and not math.isclose(targets.temperature, config.lam, rel_tol=1e-6):
+        raise ValueError(
+            f"the teacher tempered at {targets.temperature} but lam={config.lam}: request the same "
+            "temperature from the teacher, or set lam to it"
+        )
+    if targets.is_topk:
+        if n and int(targets.topk_ids.max()) >= vocab:
+            raise ValueError(f"topk_ids reach {int(targets.topk_ids.max())} but the student vocabulary has {vocab}")
+    elif targets.logprobs.shape[1] != vocab:
+        raise ValueError(f"teacher logprobs have V={targets.logprobs.shape[1]} but the student has V={vocab}")
+    targets = targets.to(student_logits.device)
+    valid = _valid_or_all(valid, n, student_logits.device)
+
+    # 1. selection
+    entropy = _entropy_of(targets, config.chunk_size)
+    mask = select_tokens(config, valid, entropy)
+    rows = mask.nonzero().squeeze(1)  # host sync: the chunk loop needs the count anyway
+
+    # 2. divergences
+    row_fn = _RowFn(config.divergence, config.beta, config.lam)
+    loss_sum, per_token = _row_sum(row_fn, student_logits, rows, targets.tensors(), config.chunk_size)
+
+    # 3. normalisation and report
+    n_selected, n_tokens = int(rows.numel()), int(valid.sum())
+    mean_entropy = None
+    if entropy is not None and n_tokens:
+        mean_entropy = float(entropy[valid].to(_compute_dtype(entropy.dtype)).mean())
+    return DistillationResult(
+        loss=normalize_loss(loss_sum, n_selected, n_tokens, config.normalize),
+        loss_sum=loss_sum,
+        n_selected=n_selected,
+        n_tokens=n_tokens,
+        mean_teacher_entropy=mean_entropy,
+        mask=mask,
+        per_token=per_token,
+    )
+
+
+def _cross_entropy_rows(z: Tensor, target_ids: Tensor) -> Tensor:
+    return F.cross_entropy(z.to(_compute_dtype(z.dtype)), target_ids.long(), reduction="none")
+
+
+def sft_loss(
+    student_logits: Tensor,
+    target_ids: Tensor,
+    *,
+    valid: Tensor | None = None,
+    chunk_size: int | None = 256,
+) -> DistillationResult:
+    """Cross entropy (temperature 1) against ``target_ids`` [N], normalised by valid tokens.
+
+    student_logits [N, V]; negative ids (e.g. -100) count as padding. Same chunking as the
+    distillation loss; n_selected == n_tokens and mean_teacher_entropy is None.
+    """
+    n = student_logits.shape[0]
+    if tuple(target_ids.shape) != (n,):
+        raise ValueError(f"target_ids must be [N] = [{n}], got shape {tuple(target_ids.shape)}")
+    target_ids = target_ids.to(student_logits.device)
+    mask = _valid_or_all(valid, n, student_logits.device) & (target_ids >= 0)
+    rows = mask.nonzero().squeeze(1)
+    safe_ids = target_ids.clamp(min=0)
+    loss_sum, per_token = _row_sum(_cross_entropy_rows, student_logits, rows, (safe_ids,), chunk_size)
+    n_tokens = int(rows.numel())
+    return DistillationResult(
+        loss=normalize_loss(loss_sum, n_tokens, n_tokens, "tokens"),
+        loss_sum=loss_sum,
+        n_selected=n_tokens,
+        n_tokens=n_tokens,
+        mean_teacher_entropy=None,
+        mask=mask,
+        per_token=per_token,
+    )

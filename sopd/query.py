@@ -17,9 +17,9 @@ from protocol.errors import ErrorCode, SopdError
 from protocol.schema import ImagePart, Message, TextPart, sha256_hex
 
 
-def query(teacher: str, prompt: str, answer: str, *, image: Path | None = None, top_k: int = 5, temperature: float = 2.0, system: str | None = None) -> dict:
+def query(teacher: str, prompt: str, answer: str, *, image: Path | None = None, top_k: int = 5, temperature: float = 2.0, system: str | None = None, timeout: float = 10.0) -> dict:
     """The JSON object `--json` prints (see the README for its fields)."""
-    with TeacherClient(teacher, retry=RetryPolicy(deadline_s=10.0)) as client:
+    with TeacherClient(teacher, timeout=timeout, retry=RetryPolicy(deadline_s=timeout)) as client:
         model = client.info().model
         ids = client.tokenize(answer).ids
         if not ids:
@@ -69,16 +69,17 @@ def add_cli(subparsers) -> None:
     p.add_argument("--top-k", type=int, default=5)
     p.add_argument("--temperature", type=float, default=2.0)
     p.add_argument("--json", action="store_true", help="print exactly one JSON object")
+    p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the teacher, retries included")
     p.set_defaults(func=_main)
 
 
 def _main(args: argparse.Namespace) -> int:
     try:
-        result = query(args.teacher, args.prompt, args.answer, image=args.image, top_k=args.top_k, temperature=args.temperature, system=args.system)
+        result = query(args.teacher, args.prompt, args.answer, image=args.image, top_k=args.top_k, temperature=args.temperature, system=args.system, timeout=args.timeout)
     except SopdError as e:
         print(f"error: {e.message}" + (f" (param: {e.param})" if e.param else ""), file=sys.stderr)
         return 2
-    except OSError as e:
+    except (OSError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     if args.json:

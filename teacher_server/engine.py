@@ -207,7 +207,7 @@ class TeacherEngine:
         for i, blob in enumerate(req.images):
             if blob.sha256 not in self.images:
                 img = decode_image(blob.data, max_pixels=self.config.max_image_pixels, param=f"images[{i}]")
-                self.images.put(self._process_image(blob.sha256, img))
+                self.images.put(self._process_image(blob.sha256, img, param=f"images[{i}]"))
         out = []
         for m_i, msg in enumerate(req.messages):
             for p_i, part in enumerate(msg.content if isinstance(msg.content, list) else []):
@@ -219,8 +219,11 @@ class TeacherEngine:
                 out.append(item)
         return out
 
-    def _process_image(self, sha256: str, img) -> ProcessedImage:
-        feats = self.image_processor(images=[img], return_tensors="pt")
+    def _process_image(self, sha256: str, img, param: str) -> ProcessedImage:
+        try:
+            feats = self.image_processor(images=[img], return_tensors="pt")
+        except ValueError as e:  # e.g. aspect ratio over 200, refused by the processor's resize
+            raise SopdError(ErrorCode.INVALID_IMAGE, f"{param}: {e}", param) from None
         grid = tuple(int(x) for x in feats["image_grid_thw"][0])
         n_tokens = grid[0] * grid[1] * grid[2] // self.merge_size**2
         return ProcessedImage(sha256, feats["pixel_values"], grid, n_tokens)

@@ -25,6 +25,8 @@ from protocol import codec
 from protocol.errors import ErrorCode, ErrorReply, SopdError, field_path
 from protocol.schema import (
     DetokenizeReply,
+    ScoreReply,
+    ScoreRequest,
     DetokenizeRequest,
     TeacherInfo,
     TokenizeReply,
@@ -119,6 +121,23 @@ async def _read_body(request: Request, limit: int) -> bytes:
     return b"".join(chunks)
 
 
+def _openapi(app: FastAPI) -> dict:
+    """FastAPI's schema plus the score models: /v1/score reads its raw body (binary or JSON), so
+    FastAPI cannot see them on its own."""
+    if app.openapi_schema is None:
+        from fastapi.openapi.utils import get_openapi
+
+        schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+        comps = schema.setdefault("components", {}).setdefault("schemas", {})
+        ref = "#/components/schemas/{model}"
+        for model, mode in ((ScoreRequest, "validation"), (ScoreReply, "serialization"), (ErrorReply, "serialization")):
+            js = model.model_json_schema(ref_template=ref, mode=mode)
+            comps.update(js.pop("$defs", {}))
+            comps[model.__name__] = js
+        app.openapi_schema = schema
+    return app.openapi_schema
+
+
 def create_app(config: ServeConfig, engine_factory: Callable[[EngineConfig], TeacherEngine] = TeacherEngine) -> FastAPI:
     state = _State(config)
     m = state.metrics
@@ -153,6 +172,7 @@ def create_app(config: ServeConfig, engine_factory: Callable[[EngineConfig], Tea
         description="Scores student answers with a frozen teacher: per answer token, the tempered top-k, tail mass, exact entropy and sampled-token log-prob.",
     )
     app.state.sopd = state
+    app.openapi = lambda: _openapi(app)
 
     @app.exception_handler(SopdError)
     async def _sopd_error(request: Request, e: SopdError):

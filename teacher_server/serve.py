@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import logging
+import signal
 import socket
 import threading
 import time
@@ -135,5 +136,8 @@ def serve_main(args: argparse.Namespace) -> int:
         tmp.write_text(str(port))
         tmp.rename(args.port_file)
     log.info("listening on http://%s:%d (model loads in the background; /readyz says when)", config.host, port)
-    _uvicorn(config, args.log_level).run(sockets=[sock])  # SIGTERM/SIGINT: stop accepting, drain, exit
+    # uvicorn drains on SIGTERM, restores the previous handler and re-raises the signal; with the
+    # default handler that is exit -15. A drained shutdown is a clean one: make the re-raise a no-op.
+    signal.signal(signal.SIGTERM, lambda signum, frame: None)
+    _uvicorn(config, args.log_level).run(sockets=[sock])
     return 0

@@ -1,0 +1,1 @@
+"""Student side: rollouts, divergences and masks, the training loop."""

@@ -1,0 +1,296 @@
+"""The student trainer's one typed config: defaults < YAML file < command-line flags, validated.
+
+Every field is a flag (`lr` -> `--lr`, `max_steps` -> `--max-steps`, booleans as
+`--flag/--no-flag`) and a YAML key of the same name. The whole config is written into every
+checkpoint (`config.yaml`, with the launch command in its header), and `--resume DIR` starts from
+the checkpoint's config, so a resumed run is the same run unless a flag says otherwise.
+
+Defaults are the paper's: lr 1e-5, cosine schedule, warm-up 0.1 of the steps, lambda 2.0,
+tau 1.5, 5 epochs, the `sopd` method (temperature JSD on tokens whose tempered teacher entropy
+exceeds tau).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import difflib
+import shlex
+import sys
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+METHODS = ("sopd", "opd", "gkd", "fkl", "rkl", "jsd", "kd", "sft")
+ON_POLICY = ("sopd", "opd", "gkd", "fkl", "rkl", "jsd")  # the student samples its own answers
+SELECTIONS = ("auto", "all", "entropy", "quantile")
+NORMALIZE = ("selected", "tokens", "sum")
+SCHEDULES = ("cosine", "linear", "constant")
+PARALLEL = ("ddp", "fsdp")
+EVAL_ANSWERS = ("auto", "reference", "sampled")
+
+
+class ConfigError(ValueError):
+    """A config value is wrong; the message names the field and says what is allowed."""
+
+
+def _f(default, help: str = "", **kw):
+    """A field with its help text (shown by `--help`); mutable defaults via default_factory."""
+    if isinstance(default, (list, dict)):
+        return field(default_factory=lambda d=default: type(d)(d), metadata={"help": help, **kw})
+    return field(default=default, metadata={"help": help, **kw})
+
+
+@dataclass
+class TrainConfig:
+    # ---- what to train, against whom, on what -------------------------------------------------
+    model: str | None = _f(None, "student model folder (Hugging Face format)", metavar="DIR")
+    teacher: str | None = _f(None, "teacher URL, or a comma-separated list of URLs (not needed for sft)", metavar="ADDR")
+    data: str | None = _f(None, "training data: a JSONL file or a folder of JSONL files", metavar="DATA")
+    out: str | None = _f(None, "output folder: checkpoints, metrics.jsonl, curves.png", metavar="DIR")
+    eval_data: str | None = _f(None, "held-out JSONL: the training divergence on fixed answers to it is logged as eval_loss", metavar="DATA")
+    eval_answers: str = _f("auto", "held-out answers: reference | sampled (drawn once from the student at the first eval) | auto (sampled for on-policy methods)", choices=EVAL_ANSWERS)
+    eval_every: int = _f(0, "evaluate every N optimizer steps (0 = only before the first and after the last step)")
+    eval_max_records: int = _f(64, "at most this many held-out records are evaluated")
+
+    # ---- method ---------------------------------------------------------------------------------
+    method: str = _f("sopd", "sopd | opd | gkd | fkl | rkl | jsd | kd | sft", choices=METHODS)
+    temperature: float = _f(2.0, "lambda: both distributions are softmax(z / lambda) inside the divergence")
+    tau: float = _f(1.5, "entropy threshold (nats, tempered teacher) for selection=entropy")
+    selection: str = _f("auto", "token selection: auto (the method's own) | all | entropy (H > tau) | quantile (top rho of H)", choices=SELECTIONS)
+    rho: float = _f(0.5, "fraction of a batch's positions kept by selection=quantile (highest teacher entropy)")
+    beta: float = _f(0.5, "gkd: beta*KL(T||M) + (1-beta)*KL(S||M), M = beta*T + (1-beta)*S")
+    normalize: str = _f("selected", "loss normaliser over the global batch: selected tokens | all answer tokens | sum", choices=NORMALIZE)
+    top_k: int = _f(20, "teacher top-k entries per position (the rest is one tail bucket)")
+    full_logprobs: bool = _f(False, "ask the teacher for full log-probs (exact divergence; small vocabularies only)")
+
+    # ---- rollouts -------------------------------------------------------------------------------
+    samples_per_prompt: int = _f(1, "n: answers sampled per prompt (sent in one teacher request)")
+    sample_temperature: float = _f(1.0, "sampling temperature of the student's rollouts")
+    top_p: float = _f(1.0, "nucleus sampling of the rollouts (1 = off)")
+    max_new_tokens: int = _f(256, "longest sampled answer, in tokens (EOS included)")
+
+    # ---- optimisation ---------------------------------------------------------------------------
+    epochs: int = _f(5, "passes over the training data (ignored when max_steps is set)")
+    max_steps: int | None = _f(None, "stop after this many optimizer steps (overrides epochs)")
+    batch_size: int = _f(4, "prompts per rank per micro-batch")
+    grad_accum: int = _f(1, "micro-batches per optimizer step")
+    lr: float = _f(1e-5, "peak learning rate (AdamW)")
+    schedule: str = _f("cosine", "learning-rate schedule after warm-up: cosine | linear | constant", choices=SCHEDULES)
+    warmup: float = _f(0.1, "warm-up as a fraction of all optimizer steps")
+    min_lr_ratio: float = _f(0.0, "floor of the decay, as a fraction of lr")
+    weight_decay: float = _f(0.0, "AdamW weight decay")
+    adam_betas: list = _f([0.9, 0.999], "AdamW betas")
+    adam_eps: float = _f(1e-8, "AdamW epsilon")
+    max_grad_norm: float = _f(1.0, "clip the global gradient norm to this (0 = no clipping)")
+    seed: int = _f(0, "seed of data order, rollouts and initialisation")
+
+    # ---- model and precision --------------------------------------------------------------------
+    device: str = _f("auto", "auto | cpu | cuda (auto = cuda:LOCAL_RANK when available)")
+    autocast_bf16: bool = _f(True, "bf16 autocast for forward passes on GPU (weights and optimizer stay fp32)")
+    gradient_checkpointing: bool = _f(False, "recompute activations in backward (less memory, ~30% slower)")
+    freeze_vision: bool = _f(False, "train the language model only; the vision tower stays fixed")
+    lora: bool = _f(False, "train LoRA adapters (peft) instead of all weights")
+    lora_r: int = _f(16, "LoRA rank")
+    lora_alpha: int = _f(32, "LoRA alpha")
+    lora_dropout: float = _f(0.0, "LoRA dropout")
+    lora_targets: list = _f(["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"], "module names that get LoRA adapters")
+    parallel: str = _f("ddp", "multi-process strategy under torchrun: ddp | fsdp (FSDP2 fully_shard, for large students)", choices=PARALLEL)
+
+    # ---- teacher --------------------------------------------------------------------------------
+    teacher_timeout: float = _f(60.0, "seconds one teacher HTTP request may take")
+    teacher_deadline: float = _f(300.0, "seconds to keep retrying an unreachable/overloaded teacher before stopping with a checkpoint")
+    allow_tokenizer_superset: bool = _f(False, "accept a teacher tokenizer that contains the student's (answers are kept to shared tokens)")
+    teacher_workers: int = _f(8, "concurrent teacher requests per rank (one request per prompt)")
+
+    # ---- checkpoints and logs -------------------------------------------------------------------
+    save_every: int = _f(0, "checkpoint every N optimizer steps (0 = only at the end and on SIGTERM)")
+    keep_last: int = _f(2, "checkpoints kept (older ones are deleted; 0 = keep all)")
+    resume: str | None = _f(None, "resume from a checkpoint folder (or an out folder: its latest checkpoint)", metavar="DIR")
+    log_every: int = _f(1, "write a metrics line every N optimizer steps")
+    progress: bool = _f(True, "tqdm progress bar on rank 0")
+
+    # ---- checks -----------------------------------------------------------------------------
+
+    def validate(self) -> "TrainConfig":
+        """Raise ConfigError naming the first wrong field; returns self."""
+        for name in ("model", "data", "out"):
+            if not getattr(self, name):
+                raise ConfigError(f"{name}: required (--{_flag(name)} or `{name}:` in the YAML file)")
+        if self.method != "sft" and not self.teacher:
+            raise ConfigError(f"teacher: required for method {self.method!r} (--teacher URL[,URL...]); only sft trains without one")
+        for name, spec in _fields().items():
+            choices = spec.metadata.get("choices")
+            if choices and getattr(self, name) not in choices:
+                raise ConfigError(f"{name}: {getattr(self, name)!r} is not one of {' | '.join(choices)}")
+        positive = ("temperature", "sample_temperature", "lr", "batch_size", "grad_accum", "samples_per_prompt", "max_new_tokens", "epochs", "teacher_timeout", "teacher_deadline", "teacher_workers", "log_every")
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"{name}: must be > 0, got {getattr(self, name)}")
+        non_negative = ("tau", "top_k", "weight_decay", "max_grad_norm", "save_every", "keep_last", "eval_every", "eval_max_records", "min_lr_ratio")
+        for name in non_negative:
+            if getattr(self, name) < 0:
+                raise ConfigError(f"{name}: must be >= 0, got {getattr(self, name)}")
+        if self.max_steps is not None and self.max_steps <= 0:
+            raise ConfigError(f"max_steps: must be > 0, got {self.max_steps}")
+        for name in ("rho", "top_p"):
+            if not 0 < getattr(self, name) <= 1:
+                raise ConfigError(f"{name}: must be in (0, 1], got {getattr(self, name)}")
+        for name in ("beta", "warmup", "min_lr_ratio"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ConfigError(f"{name}: must be in [0, 1], got {getattr(self, name)}")
+        if len(self.adam_betas) != 2 or not all(0 <= b < 1 for b in self.adam_betas):
+            raise ConfigError(f"adam_betas: two numbers in [0, 1), got {self.adam_betas}")
+        if self.top_k == 0 and not self.full_logprobs and self.method not in ("sft",):
+            raise ConfigError("top_k: 0 gives no distribution to distil from; set top_k > 0 or --full-logprobs")
+        if self.lora and self.lora_r <= 0:
+            raise ConfigError(f"lora_r: must be > 0 with --lora, got {self.lora_r}")
+        if self.method == "sft" and self.selection not in ("auto", "all"):
+            raise ConfigError(f"selection: {self.selection!r} needs teacher entropies; sft has no teacher (use auto)")
+        return self
+
+    @property
+    def on_policy(self) -> bool:
+        return self.method in ON_POLICY
+
+    @property
+    def teacher_urls(self) -> list[str]:
+        return [u.strip() for u in (self.teacher or "").split(",") if u.strip()]
+
+    # ---- YAML -------------------------------------------------------------------------------
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def to_yaml(self, command: list[str] | None = None) -> str:
+        """YAML of every field; the launch command goes into the header as a comment."""
+        header = "# sopd student train config\n"
+        if command:
+            header += "# launched with: " + shlex.join(command) + "\n"
+        return header + yaml.safe_dump(self.to_dict(), sort_keys=False)
+
+    def save(self, path: str | Path, command: list[str] | None = None) -> None:
+        Path(path).write_text(self.to_yaml(command))
+
+    @classmethod
+    def from_dict(cls, data: dict, *, source: str = "config") -> "TrainConfig":
+        return cls(**_coerce_all(data, source))
+
+    @classmethod
+    def load(cls, path: str | Path) -> "TrainConfig":
+        return cls.from_dict(_read_yaml(path), source=str(path))
+
+
+# ---------------------------------------------------------------------------------------------
+# Fields, coercion, CLI
+# ---------------------------------------------------------------------------------------------
+
+
+def _fields() -> dict[str, dataclasses.Field]:
+    return {f.name: f for f in dataclasses.fields(TrainConfig)}
+
+
+def _flag(name: str) -> str:
+    return name.replace("_", "-")
+
+
+def _base_type(name: str):
+    """The non-None type of a field annotation: 'int | None' -> int."""
+    hint = typing.get_type_hints(TrainConfig)[name]
+    args = [a for a in typing.get_args(hint) if a is not type(None)]
+    return args[0] if args else hint
+
+
+def _coerce(name: str, value, source: str):
+    """A YAML/CLI value into the field's type, or ConfigError naming the field and the source."""
+    typ = _base_type(name)
+    if value is None:
+        if _fields()[name].default is None:
+            return None
+        raise ConfigError(f"{source}: {name}: may not be empty")
+    try:
+        if typ is bool:
+            if isinstance(value, bool):
+                return value
+            if str(value).lower() in ("true", "yes", "1", "on"):
+                return True
+            if str(value).lower() in ("false", "no", "0", "off"):
+                return False
+            raise ValueError(value)
+        if typ is list:
+            if isinstance(value, str):
+                value = [v for v in value.split(",") if v]
+            if not isinstance(value, (list, tuple)):
+                raise ValueError(value)
+            default = _fields()[name].default_factory()
+            elem = type(default[0]) if default else str
+            return [elem(v) for v in value]
+        if typ is int and isinstance(value, float) and not value.is_integer():
+            raise ValueError(value)
+        if typ in (int, float) and isinstance(value, bool):
+            raise ValueError(value)
+        if typ is float and isinstance(value, str):
+            return float(value)  # YAML reads 1e-5 (no dot) as a string
+        return typ(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{source}: {name}: expected {typ.__name__}, got {value!r}") from None
+
+
+def _coerce_all(data: dict, source: str) -> dict:
+    known = _fields()
+    out = {}
+    for key, value in data.items():
+        if key not in known:
+            near = difflib.get_close_matches(key, known, n=1)
+            hint = f" (did you mean {near[0]!r}?)" if near else ""
+            raise ConfigError(f"{source}: unknown key {key!r}{hint}")
+        out[key] = _coerce(key, value, source)
+    return out
+
+
+def _read_yaml(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file {path} does not exist")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: not valid YAML: {e}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping of config keys, got {type(data).__name__}")
+    return data
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """`--config FILE.yaml` plus one flag per field. Flags default to None (= not given), so
+    that only flags actually typed override the YAML file and the checkpoint's config."""
+    parser.add_argument("--config", type=Path, help="YAML file of config keys (flags override it)")
+    for name, spec in _fields().items():
+        typ = _base_type(name)
+        default = spec.default if spec.default is not dataclasses.MISSING else spec.default_factory()
+        help_text = f"{spec.metadata['help']} (default: {default})"
+        flag = "--" + _flag(name)
+        if typ is bool:
+            parser.add_argument(flag, dest=name, action=argparse.BooleanOptionalAction, default=None, help=help_text)
+        elif typ is list:
+            parser.add_argument(flag, dest=name, default=None, metavar="A,B,...", help=help_text)
+        else:
+            choices = spec.metadata.get("choices")
+            metavar = spec.metadata.get("metavar") or (None if choices else typ.__name__.upper())
+            parser.add_argument(flag, dest=name, default=None, metavar=metavar, help=help_text, choices=choices)
+
+
+def from_args(args: argparse.Namespace, base: TrainConfig | None = None) -> TrainConfig:
+    """Build the config: `base` (e.g. a checkpoint's) or defaults, then --config, then flags."""
+    data = base.to_dict() if base is not None else {}
+    if getattr(args, "config", None):
+        data.update(_coerce_all(_read_yaml(args.config), str(args.config)))
+    flags = {name: getattr(args, name) for name in _fields() if getattr(args, name, None) is not None}
+    data.update(_coerce_all(flags, "command line"))
+    return TrainConfig(**data)
+
+
+def launch_command() -> list[str]:
+    return [Path(sys.argv[0]).name, *sys.argv[1:]]

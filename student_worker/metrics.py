@@ -1,0 +1,126 @@
+"""Training visibility: one JSONL line per step, a tqdm bar, and a PNG of the curves at the end.
+
+Only rank 0 writes; the other ranks get a logger whose methods do nothing, so the loop calls it
+unconditionally. Each line is a flat JSON object with `kind` ("train" or "eval") and `step`.
+On resume the file is cut back to the resumed step, so every step appears once even when a
+killed run had logged steps past its last checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+# The curves drawn at the end, in this order, when the log has them.
+CURVES = (
+    ("loss", "loss"),
+    ("eval_loss", "held-out divergence"),
+    ("selected_frac", "selected-token fraction"),
+    ("teacher_entropy", "mean teacher entropy (nats)"),
+    ("teacher_ms", "teacher latency (ms)"),
+    ("tokens_per_s", "answer tokens / s"),
+    ("lr", "learning rate"),
+    ("grad_norm", "gradient norm"),
+)
+
+
+def read_jsonl(path: str | Path) -> list[dict]:
+    path = Path(path)
+    if not path.exists():
+        return []
+    out = []
+    for line in path.read_text().splitlines():
+        line = line.strip()
+        if line:
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError:
+                break  # a line cut by a kill: everything before it is good
+    return out
+
+
+class MetricsLogger:
+    def __init__(self, path: str | Path, *, total_steps: int, start_step: int = 0, progress: bool = True):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        kept = [r for r in read_jsonl(self.path) if r.get("step", 0) <= start_step] if start_step else []
+        with self.path.open("w") as fh:
+            fh.writelines(json.dumps(r) + "\n" for r in kept)
+        self._fh = self.path.open("a", buffering=1)  # line-buffered: a kill keeps every full line
+        self._bar = None
+        if progress:
+            from tqdm import tqdm
+
+            self._bar = tqdm(total=total_steps, initial=start_step, desc="train", unit="step", dynamic_ncols=True)
+
+    def log(self, record: dict) -> None:
+        self._fh.write(json.dumps({k: _clean(v) for k, v in record.items()}) + "\n")
+        if self._bar is not None and record.get("kind") == "train":
+            self._bar.update(record["step"] - self._bar.n)
+            self._bar.set_postfix(loss=f"{record['loss']:.4f}", sel=f"{record.get('selected_frac', 1.0):.2f}", refresh=False)
+        elif self._bar is not None and record.get("kind") == "eval":
+            self._bar.write(f"step {record['step']}: eval_loss {record['eval_loss']:.4f}")
+
+    def write(self, text: str) -> None:
+        """A message that does not break the progress bar."""
+        if self._bar is not None:
+            self._bar.write(text)
+        else:
+            print(text, flush=True)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+        self._fh.close()
+
+
+class NullLogger:
+    """What ranks other than 0 get."""
+
+    def log(self, record: dict) -> None:
+        pass
+
+    def write(self, text: str) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def _clean(v):
+    if isinstance(v, float) and not math.isfinite(v):
+        return None  # JSON has no inf/nan
+    return v
+
+
+def plot_curves(jsonl: str | Path, png: str | Path) -> Path | None:
+    """Draw every known curve the log holds, one panel each; None when there is nothing to draw."""
+    import matplotlib
+
+    matplotlib.use("Agg")  # no display; must precede pyplot
+    import matplotlib.pyplot as plt
+
+    records = read_jsonl(jsonl)
+    panels = []
+    for key, title in CURVES:
+        points = [(r["step"], r[key]) for r in records if r.get(key) is not None]
+        if points:
+            panels.append((title, points))
+    if not panels:
+        return None
+    cols = min(4, len(panels))
+    rows = math.ceil(len(panels) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 3 * rows), squeeze=False)
+    for ax in axes.flat[len(panels):]:
+        ax.axis("off")
+    for ax, (title, points) in zip(axes.flat, panels):
+        xs, ys = zip(*points)
+        ax.plot(xs, ys, marker="o" if len(xs) < 30 else None, markersize=3)
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("step")
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(png, dpi=100)
+    plt.close(fig)
+    return Path(png)

@@ -1,0 +1,794 @@
+"""`sopd student train`: distil a frozen remote teacher into a student, on the student's own samples.
+
+One recipe, setup -> train -> cleanup, the same under `python` and `torchrun`:
+
+    sopd student train --teacher http://t1:8000,http://t2:8000 --model Qwen2.5-VL-3B \\
+        --data train.jsonl --out runs/sopd [--config run.yaml] [--method sopd] [--max-steps N]
+    torchrun --nproc-per-node 8 -m student_worker.train --teacher ... --model ... --data ... --out ...
+
+One optimizer step = `grad_accum` micro-batches; a micro-batch is `batch_size` prompts per rank:
+
+1. rollouts: n answers per prompt from the current student (sft/kd: the reference answer);
+2. the teacher requests go out (one per prompt, all in flight on a thread pool) ...
+3. ... while the student runs its own forward on prompt + answers;
+4. join the teacher replies (the client retries while the teacher is away; the step waits, it is
+   never skipped); per-token divergence summed over the selected tokens;
+5. backward of that *sum*; after the last micro-batch the gradients are divided once by the global
+   count of selected tokens (all ranks, all micro-batches), so the step is exactly the step of one
+   process on the global batch. DDP and FSDP average gradients over ranks, which the loss undoes by
+   multiplying by world_size;
+6. clip, AdamW, LR schedule; metrics; checkpoint every `save_every` steps and on SIGTERM.
+
+If a teacher stays away longer than `teacher_deadline`, the run stops with a checkpoint of the last
+completed step and exit code 3; `--resume OUT` continues it. SIGTERM (or a first Ctrl-C) finishes
+the current step, writes a checkpoint and exits with code 143.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import json
+import math
+import signal
+import sys
+import time
+from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from protocol.client import RetryPolicy, TeacherClient
+from protocol.errors import ErrorCode, SopdError
+from protocol.fingerprint import compare, fingerprint, tokenizer_vocab
+from protocol.schema import TeacherInfo
+from student_worker import checkpoint
+from student_worker import distributed as dist_utils
+from student_worker.config import ConfigError, TrainConfig, from_args, launch_command
+from student_worker.data import DataError, ShardedBatches, load_records
+from student_worker.divergences import METHODS as DIVERGENCE_METHODS
+from student_worker.divergences import DivergenceConfig, TeacherTargets, distillation_loss, sft_loss
+from student_worker.metrics import MetricsLogger, NullLogger, plot_curves
+from student_worker.rollout import (
+    SamplingConfig,
+    StudentPrompt,
+    answer_logits,
+    build_answer_batch,
+    is_vision_processor,
+    reference_answer,
+    render_prompt,
+    rollout_seed,
+    sample_answers,
+    teacher_messages,
+    tokenizer_of,
+)
+
+EXIT_OK, EXIT_USAGE, EXIT_TEACHER, EXIT_SIGNAL = 0, 2, 3, 143
+EVAL_EPOCH = 2**31 - 1  # the rollout-seed "epoch" of held-out samples (training epochs never reach it)
+
+
+class AttachError(RuntimeError):
+    """The teacher cannot score this student's answers (tokenizer, vocabulary, modality)."""
+
+
+class StepAborted(RuntimeError):
+    """The step could not complete on some rank: teacher past its deadline, or a stop signal."""
+
+    def __init__(self, reason: str, teacher_error: str | None = None):
+        super().__init__(reason)
+        self.reason, self.teacher_error = reason, teacher_error
+
+
+# ---------------------------------------------------------------------------------------------
+# Attach check
+# ---------------------------------------------------------------------------------------------
+
+
+def attach_check(info: TeacherInfo, get_vocab, tokenizer, *, student_rows: int, allow_superset: bool,
+                 full_logprobs: bool, needs_images: bool) -> tuple[int, ...]:
+    """Check that the teacher reads the student's token ids as the same tokens; returns the ids
+    the student must never sample (empty when nothing needs suppressing).
+
+    get_vocab: called only on a fingerprint mismatch (fetches the teacher's `/v1/vocab`).
+    Raises AttachError with what differs and what to do.
+    """
+    vocab, special = tokenizer_vocab(tokenizer)
+    suppress: set[int] = set()
+    if fingerprint(vocab, special).sha256 != info.tokenizer.sha256:
+        teacher = get_vocab()
+        report = compare(vocab, teacher.vocab, special, teacher.special_tokens)
+        if report.status == "mismatch":
+            raise AttachError(f"the teacher {info.model} cannot score this student's answers:\n{report.message()}")
+        if not allow_superset:
+            raise AttachError(
+                f"{report.message()}\nthe tokenizers differ, but compatibly: pass --allow-tokenizer-superset "
+                "to train with answers restricted to the tokens both sides share"
+            )
+        # Every student token is in the teacher at the same id: keep answers to those tokens, so
+        # the student cannot sample an unused embedding row the teacher reads as something else.
+        shared = set(vocab.values())
+        suppress = {i for i in range(student_rows) if i not in shared}
+    if full_logprobs and info.vocab_size != student_rows:
+        raise AttachError(f"--full-logprobs needs equal vocabularies: teacher {info.vocab_size} rows, student {student_rows}; use --top-k")
+    if info.vocab_size > student_rows:
+        raise AttachError(f"the teacher's vocabulary ({info.vocab_size} rows) is larger than the student's ({student_rows}): "
+                          "its top-k could name tokens the student cannot produce")
+    suppress |= set(range(info.vocab_size, student_rows))  # ids the teacher would reject
+    if needs_images and not info.is_vision:
+        raise AttachError(f"the data has images but the teacher {info.model} ({info.model_type}) is text-only")
+    return tuple(sorted(suppress))
+
+
+# ---------------------------------------------------------------------------------------------
+# Schedule
+# ---------------------------------------------------------------------------------------------
+
+
+def lr_factor(step: int, total: int, warmup: float, schedule: str, min_ratio: float) -> float:
+    """Multiplier of the peak lr for optimizer step `step` (0-based): linear warm-up over
+    ceil(warmup * total) steps (the first step already gets lr / warm-up steps), then decay."""
+    n_warm = math.ceil(warmup * total)
+    if step < n_warm:
+        return (step + 1) / n_warm
+    if schedule == "constant":
+        return 1.0
+    progress = (step - n_warm) / max(1, total - n_warm)
+    shape = 0.5 * (1 + math.cos(math.pi * progress)) if schedule == "cosine" else 1 - progress
+    return min_ratio + (1 - min_ratio) * shape
+
+
+# ---------------------------------------------------------------------------------------------
+# The recipe
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class StepTotals:
+    """Sums over this rank's micro-batches; all-reduced once per step."""
+
+    loss_sum: float = 0.0
+    n_selected: float = 0.0
+    n_tokens: float = 0.0
+    entropy_sum: float = 0.0
+    n_answers: float = 0.0
+    teacher_ms: float = 0.0  # request latency, summed over requests
+    n_requests: float = 0.0
+    wait_ms: float = 0.0  # time the student sat idle waiting for the teacher
+    rollout_ms: float = 0.0
+
+    def as_list(self) -> list[float]:
+        return list(vars(self).values())
+
+
+@dataclass
+class _Micro:
+    """What one micro-batch hands from rollout to loss."""
+
+    prompts: list[StudentPrompt]
+    answers: list[list[list[int]]]
+    futures: list = field(default_factory=list)
+
+
+class Recipe:
+    def __init__(self, cfg: TrainConfig, command: list[str] | None = None):
+        self.cfg = cfg
+        self.command = command
+        self.out = Path(cfg.out)
+        self.dist = dist_utils.info()
+        self.stop_requested = False
+        self.client: TeacherClient | None = None
+        self.pool: ThreadPoolExecutor | None = None
+        self.log = NullLogger()
+        self._old_handlers: dict = {}
+
+    # =========================================================================================
+    # setup
+    # =========================================================================================
+
+    def setup(self) -> None:
+        cfg = self.cfg
+        # 1. ranks, devices, seeds (the same seed everywhere, so LoRA init agrees across ranks)
+        self.dist = dist_utils.init(cfg.device, timeout_s=max(1800.0, 2 * cfg.teacher_deadline))
+        self.device = self.dist.device
+        torch.manual_seed(cfg.seed)
+        np.random.seed(cfg.seed)
+        self.ckpt = checkpoint.resolve(cfg.resume) if cfg.resume else None
+        self.fsdp = cfg.parallel == "fsdp" and self.dist.is_distributed
+
+        # 2. data (fail fast on a bad file, before any model loads)
+        self.records = load_records(cfg.data)
+        self.batches = ShardedBatches(len(self.records), cfg.batch_size, self.dist.world_size, self.dist.rank, cfg.seed)
+        self.eval_records = load_records(cfg.eval_data, limit=cfg.eval_max_records) if cfg.eval_data else []
+        steps_per_epoch = self.batches.batches_per_epoch // cfg.grad_accum
+        if cfg.max_steps is None and steps_per_epoch == 0:
+            raise DataError(f"one epoch has {self.batches.batches_per_epoch} global batches, fewer than grad_accum={cfg.grad_accum}")
+        self.total_steps = cfg.max_steps or cfg.epochs * steps_per_epoch
+
+        # 3. the teacher, before the student's weights load: attach check, and the pool that
+        #    keeps one request per prompt in flight
+        from sopd.models.loading import load_processor, model_info
+
+        self.processor = load_processor(cfg.model)
+        self.tokenizer = tokenizer_of(self.processor)
+        needs_images = any(r.images for r in self.records + self.eval_records)
+        if needs_images and not is_vision_processor(self.processor):
+            raise DataError(f"the data has images but the student {cfg.model} is text-only")
+        self.student_rows = model_info(cfg.model)["vocab_size"]
+        suppress = ()
+        if cfg.method != "sft":
+            self.client = TeacherClient(cfg.teacher_urls, timeout=cfg.teacher_timeout,
+                                        retry=RetryPolicy(deadline_s=cfg.teacher_deadline))
+            info = self.client.info()  # waits (retrying) while the teacher starts up
+            suppress = attach_check(info, self.client.vocab, self.tokenizer, student_rows=self.student_rows,
+                                    allow_superset=cfg.allow_tokenizer_superset, full_logprobs=cfg.full_logprobs,
+                                    needs_images=needs_images)
+            if cfg.top_k > info.limits.max_top_k:
+                raise AttachError(f"top_k {cfg.top_k} is above the teacher's limit {info.limits.max_top_k}")
+            if cfg.samples_per_prompt > info.limits.max_answers:
+                raise AttachError(f"samples_per_prompt {cfg.samples_per_prompt} is above the teacher's limit of {info.limits.max_answers} answers per request")
+            self.pool = ThreadPoolExecutor(max_workers=cfg.teacher_workers, thread_name_prefix="teacher")
+            dist_utils.print0(f"teacher {info.model} ({info.model_type}, {info.device}) at {', '.join(self.client.endpoints)}")
+
+        # 4. the student and the wrapper that syncs its gradients
+        self.hf = self._load_student()
+        self.model = self._wrap(self.hf)
+        self.params = [p for p in self.hf.parameters() if p.requires_grad]
+        n_train = sum(p.numel() for p in self.params)
+        dist_utils.print0(f"student {cfg.model}: {n_train:,} trainable parameters; {self.dist.world_size} rank(s) on {self.device}"
+                          + (" (FSDP)" if self.fsdp else ""))
+        self.suppress = set(suppress)
+        self.eos_ids = _eos_ids(self.hf, self.tokenizer)
+        self.pad_id = self.tokenizer.pad_token_id if self.tokenizer.pad_token_id is not None else self.eos_ids[0]
+        self.sampling = SamplingConfig(
+            n=cfg.samples_per_prompt, temperature=cfg.sample_temperature, top_p=cfg.top_p,
+            max_new_tokens=cfg.max_new_tokens, eos_ids=self.eos_ids, pad_id=self.pad_id,
+            suppress_ids=suppress, synced_gpus=self.fsdp,
+        )
+        if cfg.method != "sft":
+            select = DIVERGENCE_METHODS[cfg.method]["select"] if cfg.selection == "auto" else cfg.selection
+            self.quantile = select == "quantile"
+            self.div = DivergenceConfig.for_method(
+                cfg.method, lam=cfg.temperature, tau=cfg.tau, beta=cfg.beta, normalize="sum",
+                select="entropy" if self.quantile else select,
+            )
+
+        # 5. optimizer, schedule, and the resumed state
+        self.optimizer = torch.optim.AdamW(self.params, lr=cfg.lr, betas=tuple(cfg.adam_betas), eps=cfg.adam_eps,
+                                           weight_decay=cfg.weight_decay)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
+            self.optimizer, lambda s: lr_factor(s, self.total_steps, cfg.warmup, cfg.schedule, cfg.min_lr_ratio))
+        # Per-rank streams from here on (dropout, if any; rollouts are seeded per prompt); a
+        # resumed run gets its streams back from the checkpoint instead.
+        torch.manual_seed(cfg.seed + 1000 * self.dist.rank)
+        self.step = 0
+        if self.ckpt is not None:
+            state = checkpoint.load_training_state(self.ckpt, model=self.hf, optimizer=self.optimizer,
+                                                   scheduler=self.scheduler, fsdp=self.fsdp)
+            self.step = int(state["step"])
+            self.batches.load_state_dict(state["data"])
+            # The lr of the next step, from this run's schedule (a resume may change max_steps;
+            # unchanged, this is the very value the scheduler stored).
+            for group, base in zip(self.optimizer.param_groups, self.scheduler.base_lrs):
+                group["lr"] = base * lr_factor(self.step, self.total_steps, cfg.warmup, cfg.schedule, cfg.min_lr_ratio)
+            dist_utils.print0(f"resumed from {self.ckpt} at step {self.step}")
+
+        # 6. visibility and signals
+        if self.dist.is_main:
+            self.out.mkdir(parents=True, exist_ok=True)
+            self.log = MetricsLogger(self.out / "metrics.jsonl", total_steps=self.total_steps, start_step=self.step,
+                                     progress=cfg.progress)
+        self._eval_targets: list | None = None
+        self._install_signal_handlers()
+
+    def _load_student(self):
+        from sopd.models.loading import load_model
+
+        cfg = self.cfg
+        weights = self.ckpt / "model" if (self.ckpt is not None and not cfg.lora) else cfg.model
+        model = load_model(str(weights), dtype="float32", device=str(self.device))  # fp32 master weights
+        if cfg.freeze_vision:
+            for name, p in model.named_parameters():
+                if ".visual." in f".{name}":
+                    p.requires_grad_(False)
+        if cfg.gradient_checkpointing:
+            # Non-reentrant: works with DDP, frozen inputs and LoRA without enable_input_require_grads.
+            kwargs = {"use_reentrant": False}
+            if hasattr(model, "activation_checkpointing_enable"):  # transformers >= 5.2x
+                model.activation_checkpointing_enable(activation_checkpointing_kwargs=kwargs)
+            else:
+                model.gradient_checkpointing_enable(gradient_checkpointing_kwargs=kwargs)
+        if cfg.lora:
+            from peft import LoraConfig, PeftModel, get_peft_model
+
+            if self.ckpt is not None:
+                model = PeftModel.from_pretrained(model, str(self.ckpt / "model"), is_trainable=True)
+            else:
+                model = get_peft_model(model, LoraConfig(r=cfg.lora_r, lora_alpha=cfg.lora_alpha, lora_dropout=cfg.lora_dropout,
+                                                         target_modules=list(cfg.lora_targets)))
+        return model.train()
+
+    def _wrap(self, model):
+        """DDP (or FSDP2) around the student; the plain model in one process."""
+        if not self.dist.is_distributed:
+            return model
+        if self.fsdp:
+            from torch.distributed.fsdp import MixedPrecisionPolicy, fully_shard
+
+            mp = MixedPrecisionPolicy(param_dtype=torch.bfloat16, reduce_dtype=torch.float32) \
+                if self.device.type == "cuda" and self.cfg.autocast_bf16 else MixedPrecisionPolicy()
+            # One FSDP unit per transformer block (text and vision), then the root for the rest
+            # (embeddings, tied head, norms): a block's weights are gathered only while it runs.
+            for name, module in model.named_modules():
+                if name.endswith(("layers", "blocks")) and isinstance(module, torch.nn.ModuleList):
+                    for block in module:
+                        fully_shard(block, mp_policy=mp)
+            fully_shard(model, mp_policy=mp)
+            # FSDP picks its root at the first forward; generation calls the vision blocks before
+            # any forward of the root (get_image_features), so fix the root now.
+            model._get_fsdp_state()._lazy_init()
+            return model
+        from torch.nn.parallel import DistributedDataParallel as DDP
+
+        # A batch without images leaves the vision tower without gradients: DDP must look for that.
+        has_vision = any(p.requires_grad for n, p in model.named_parameters() if "visual" in n)
+        unused = has_vision and any(not r.images for r in self.records)
+        ids = [self.device.index] if self.device.type == "cuda" else None
+        return DDP(model, device_ids=ids, find_unused_parameters=unused)
+
+    def _install_signal_handlers(self) -> None:
+        def handler(signum, frame):
+            if self.stop_requested:  # a second signal: stop now
+                raise KeyboardInterrupt
+            self.stop_requested = True
+            self.log.write(f"signal {signum}: finishing step {self.step + 1}, then writing a checkpoint")
+
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            try:
+                self._old_handlers[sig] = signal.signal(sig, handler)
+            except ValueError:  # not the main thread (e.g. an embedding application): no handler
+                pass
+
+    # =========================================================================================
+    # train
+    # =========================================================================================
+
+    def train(self) -> int:
+        cfg = self.cfg
+        try:
+            if self.eval_records and self.step == 0:
+                self._evaluate()
+            while self.step < self.total_steps:
+                position, rng = self.batches.state_dict(), checkpoint.rng_state()
+                try:
+                    stats = self._train_step()
+                except StepAborted:
+                    # Nothing of the failed step is kept: rewind the data position and RNG, so
+                    # the checkpoint is exactly the state after the last completed step.
+                    self.batches.load_state_dict(position)
+                    checkpoint.set_rng_state(rng)
+                    self.optimizer.zero_grad(set_to_none=True)
+                    raise
+                self.step += 1
+                if self.step % cfg.log_every == 0 or self.step == self.total_steps:
+                    self.log.log({"kind": "train", "step": self.step, **stats})
+                if stats["stop"]:
+                    path = self._save()
+                    self.log.write(f"stopped by signal after step {self.step}; checkpoint {path}; resume with --resume {self.out}")
+                    return EXIT_SIGNAL
+                if cfg.save_every and self.step % cfg.save_every == 0 and self.step < self.total_steps:
+                    self._save()
+                if self.eval_records and cfg.eval_every and self.step % cfg.eval_every == 0 and self.step < self.total_steps:
+                    self._evaluate()
+            if self.eval_records:
+                self._evaluate()
+        except StepAborted as e:
+            path = self._save()
+            if e.teacher_error is None:
+                self.log.write(f"stopped by signal before step {self.step + 1}; checkpoint {path}; resume with --resume {self.out}")
+                return EXIT_SIGNAL
+            self._error(f"stopping: {e.teacher_error}\ncheckpoint of step {self.step} written to {path}; "
+                        f"resume with --resume {self.out} once the teacher is back")
+            return EXIT_TEACHER
+        path = self._save()
+        self.log.write(f"done: {self.step} steps; checkpoint {path}")
+        return EXIT_OK
+
+    def _train_step(self) -> dict:
+        """One optimizer step over grad_accum micro-batches; returns the step's global metrics."""
+        cfg, world = self.cfg, self.dist.world_size
+        t0 = time.perf_counter()
+        totals = StepTotals()
+        for micro in range(cfg.grad_accum):
+            last = micro == cfg.grad_accum - 1
+            # 1. rollouts (or the reference answers)
+            epoch, indices = self.batches.next()
+            mb = self._rollout(epoch, indices, totals)
+            # 2. teacher requests in flight ...
+            self._submit(mb)
+            # Gradients are reduced across ranks only on the last micro-batch.
+            sync = contextlib.nullcontext() if last or not self.dist.is_distributed else _no_sync(self.model)
+            with sync:
+                # 3. ... while the student computes its own logits
+                batch = build_answer_batch(mb.prompts, mb.answers, self.pad_id, self.device)
+                with self._autocast():
+                    logits = answer_logits(self.model, batch)
+                # 4. join the teacher, then the summed per-token divergence
+                try:
+                    targets = self._join(mb, totals)
+                except StepAborted:
+                    # Every rank aborts together: close the forward with a zero backward, so
+                    # DDP/FSDP are not left waiting for gradients when the checkpoint is written.
+                    (logits.sum() * 0.0).backward()
+                    raise
+                if targets is None:
+                    result = sft_loss(logits, batch.targets)
+                else:
+                    result = self._distill(logits, targets)
+                # 5. backward of the sum; world_size undoes DDP/FSDP's average over ranks
+                (result.loss_sum * world).backward()
+            totals.loss_sum += float(result.loss_sum.detach())
+            totals.n_selected += result.n_selected
+            totals.n_tokens += result.n_tokens
+            totals.entropy_sum += (result.mean_teacher_entropy or 0.0) * result.n_tokens
+            totals.n_answers += len(batch.lengths)
+            del logits, result
+
+        # 5b. one all-reduce of every count and sum (and the stop flag), then divide once
+        *summed, stop = dist_utils.all_reduce(totals.as_list() + [float(self.stop_requested)])
+        g = StepTotals(*summed)
+        count = self._count(g.n_selected, g.n_tokens)
+        for p in self.params:
+            if p.grad is not None:
+                p.grad.div_(count)
+
+        # 6. clip, step, schedule
+        grad_norm = _clip(self.params, cfg.max_grad_norm)
+        lr = self.optimizer.param_groups[0]["lr"]
+        self.optimizer.step()
+        self.scheduler.step()
+        self.optimizer.zero_grad(set_to_none=True)
+
+        elapsed = time.perf_counter() - t0
+        return {
+            "epoch": epoch,
+            "loss": g.loss_sum / count,
+            "n_selected": int(g.n_selected),
+            "n_tokens": int(g.n_tokens),
+            "selected_frac": g.n_selected / max(g.n_tokens, 1.0),
+            "teacher_entropy": g.entropy_sum / g.n_tokens if self.client is not None and g.n_tokens else None,
+            "answer_len": g.n_tokens / max(g.n_answers, 1.0),
+            "teacher_ms": g.teacher_ms / g.n_requests if g.n_requests else None,
+            "teacher_wait_ms": g.wait_ms / world if g.n_requests else None,
+            "rollout_ms": g.rollout_ms / world,
+            "step_ms": elapsed * 1e3,
+            "tokens_per_s": g.n_tokens / elapsed,
+            "lr": lr,
+            "grad_norm": grad_norm,
+            "stop": stop > 0,
+        }
+
+    def _count(self, n_selected: float, n_tokens: float) -> float:
+        """The loss normaliser: selected tokens, all answer tokens, or 1 (sft: answer tokens)."""
+        mode = "tokens" if self.cfg.method == "sft" else self.cfg.normalize
+        return max(1.0, {"selected": n_selected, "tokens": n_tokens, "sum": 1.0}[mode])
+
+    # ---- the pieces of a step ----------------------------------------------------------------
+
+    def _prompt(self, index: int, records=None) -> StudentPrompt:
+        """The student's rendering of a record (not cached: pixel values of a large dataset would
+        not fit in memory, and decoding a few images per step costs little next to sampling)."""
+        records = records if records is not None else self.records
+        return render_prompt(records[index], self.processor)
+
+    def _rollout(self, epoch: int, indices: list[int], totals: StepTotals) -> _Micro:
+        t0 = time.perf_counter()
+        prompts = [self._prompt(i) for i in indices]
+        if self.cfg.on_policy:
+            with _unsharded(self.hf) if self.fsdp else contextlib.nullcontext():
+                answers = [sample_answers(self.hf, p, self.sampling, rollout_seed(self.cfg.seed, epoch, p.index)) for p in prompts]
+            if self.suppress:
+                _check_shared(answers, self.suppress)
+        else:
+            answers = [[reference_answer(self.records[i], self.tokenizer, self.eos_ids[0])] for i in indices]
+        totals.rollout_ms += (time.perf_counter() - t0) * 1e3
+        return _Micro(prompts, answers)
+
+    def _submit(self, mb: _Micro, records=None) -> None:
+        if self.client is None:
+            return
+        records = records if records is not None else self.records
+        for prompt, answers in zip(mb.prompts, mb.answers):
+            messages, images = teacher_messages(records[prompt.index])
+            mb.futures.append(self.pool.submit(_timed_score, self.client, messages, answers, images, self.cfg))
+
+    def _join(self, mb: _Micro, totals: StepTotals | None) -> TeacherTargets | None:
+        """Wait for every reply of the micro-batch; all ranks agree before anyone goes on.
+
+        While waiting, a stop signal is honoured (the step is abandoned). The client retries a
+        missing teacher by itself until `teacher_deadline`; past that its error ends the run.
+        """
+        if self.client is None:
+            return None
+        t0 = time.perf_counter()
+        pending, error = set(mb.futures), None
+        while pending and error is None and not self.stop_requested:
+            done, pending = wait(pending, timeout=0.2, return_when=FIRST_EXCEPTION)
+            error = next((f.exception() for f in done if f.exception() is not None), None)
+        failed = [float(error is not None), float(bool(pending) and error is None)]
+        failed = dist_utils.all_reduce(failed, op="max")
+        if failed[0] or failed[1]:
+            for f in mb.futures:
+                f.cancel()
+            if error is not None and not isinstance(error, SopdError):
+                raise error  # a bug, not a teacher fault: show the traceback
+            message = None
+            if failed[0]:
+                message = f"teacher error: {error}" if error is not None else "the teacher failed on another rank"
+            raise StepAborted("teacher" if failed[0] else "signal", teacher_error=message)
+        if totals is not None:
+            totals.wait_ms += (time.perf_counter() - t0) * 1e3
+            for f in mb.futures:
+                totals.teacher_ms += f.result()[1]
+                totals.n_requests += 1
+        replies = [f.result()[0] for f in mb.futures]
+        for reply, answers in zip(replies, mb.answers):
+            if reply.lengths != [len(a) for a in answers]:
+                raise SopdError(ErrorCode.INTERNAL, f"teacher reply lengths {reply.lengths} do not match the answers {[len(a) for a in answers]}")
+        return _targets(replies, self.cfg)
+
+    def _distill(self, logits: torch.Tensor, targets: TeacherTargets):
+        div = self.div
+        if self.quantile:
+            div = _global_quantile(div, targets.entropy, self.cfg.rho)
+        return distillation_loss(logits, targets, div)
+
+    def _autocast(self):
+        enabled = self.device.type == "cuda" and self.cfg.autocast_bf16
+        return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=enabled)
+
+    # ---- held-out evaluation -----------------------------------------------------------------
+
+    @torch.no_grad()
+    def _evaluate(self) -> float:
+        """The training divergence on fixed held-out sequences (see `_eval_answers`), so values
+        are comparable across steps. Sharded over ranks; the teacher's replies are cached."""
+        cfg, world, rank = self.cfg, self.dist.world_size, self.dist.rank
+        per_rank = len(self.eval_records) // world  # equal shares: FSDP needs every rank in every forward
+        mine = list(range(rank * per_rank, (rank + 1) * per_rank))
+        if self._eval_targets is None:
+            answers = self._eval_answers(mine)
+            self._eval_targets = []
+            for start in range(0, len(mine), cfg.batch_size):
+                chunk = mine[start : start + cfg.batch_size]
+                mb = _Micro([self._prompt(i, self.eval_records) for i in chunk], [answers[i] for i in chunk])
+                self._submit(mb, self.eval_records)
+                self._eval_targets.append((mb, self._join(mb, None)))
+        loss_sum = n_selected = n_tokens = 0.0
+        self.hf.eval()
+        for mb, targets in self._eval_targets:
+            batch = build_answer_batch(mb.prompts, mb.answers, self.pad_id, self.device)
+            with self._autocast():
+                logits = answer_logits(self.model, batch)
+            result = sft_loss(logits, batch.targets) if targets is None else self._distill(logits, targets)
+            loss_sum += float(result.loss_sum)
+            n_selected += result.n_selected
+            n_tokens += result.n_tokens
+        self.hf.train()
+        loss_sum, n_selected, n_tokens = dist_utils.all_reduce([loss_sum, n_selected, n_tokens])
+        value = loss_sum / self._count(n_selected, n_tokens)
+        self.log.log({"kind": "eval", "step": self.step, "eval_loss": value})
+        return value
+
+    def _eval_answers(self, indices: list[int]) -> dict[int, list[list[int]]]:
+        """The held-out answers: the references (sft, kd), or for on-policy methods n samples
+        drawn once from the student as it is at the first evaluation. Samples are kept in
+        OUT/eval_answers.json, so a resumed run scores the very same sequences."""
+        cfg = self.cfg
+        mode = cfg.eval_answers if cfg.eval_answers != "auto" else ("sampled" if cfg.on_policy else "reference")
+        if mode == "reference":
+            return {i: [reference_answer(self.eval_records[i], self.tokenizer, self.eos_ids[0])] for i in indices}
+        path = self.out / "eval_answers.json"
+        if self.ckpt is not None and path.is_file():
+            stored = json.loads(path.read_text())
+            if all(str(i) in stored for i in indices):
+                return {i: stored[str(i)] for i in indices}
+        with _unsharded(self.hf) if self.fsdp else contextlib.nullcontext():
+            mine = {i: sample_answers(self.hf, self._prompt(i, self.eval_records), self.sampling,
+                                      rollout_seed(cfg.seed, EVAL_EPOCH, i)) for i in indices}
+        everything = {str(i): a for part in dist_utils.all_gather_object(mine) for i, a in part.items()}
+        if self.dist.is_main:
+            tmp = path.with_suffix(".tmp")
+            tmp.write_text(json.dumps(everything))
+            tmp.replace(path)
+        return mine
+
+    # ---- checkpoints and errors --------------------------------------------------------------
+
+    def _save(self) -> Path:
+        state = {"data": self.batches.state_dict(), "total_steps": self.total_steps, "lora": self.cfg.lora,
+                 "method": self.cfg.method}
+        return checkpoint.save_checkpoint(
+            self.out, self.step, model=self.hf, optimizer=self.optimizer, scheduler=self.scheduler,
+            trainer_state=state, config=self.cfg, processor=self.processor, fsdp=self.fsdp,
+            keep_last=self.cfg.keep_last, command=self.command,
+        )
+
+    def _error(self, text: str) -> None:
+        dist_utils.print0(text, file=sys.stderr)
+
+    # =========================================================================================
+    # cleanup
+    # =========================================================================================
+
+    def cleanup(self) -> None:
+        for sig, old in self._old_handlers.items():
+            signal.signal(sig, old)
+        if self.pool is not None:
+            self.pool.shutdown(wait=False, cancel_futures=True)
+        if self.client is not None:
+            self.client.close()  # also ends retry loops still running on the pool's threads
+        self.log.close()
+        if self.dist.is_main and (self.out / "metrics.jsonl").exists():
+            plot_curves(self.out / "metrics.jsonl", self.out / "curves.png")
+        dist_utils.cleanup()
+
+
+# ---------------------------------------------------------------------------------------------
+# Helpers
+# ---------------------------------------------------------------------------------------------
+
+
+def _eos_ids(model, tokenizer) -> tuple[int, ...]:
+    """The generation config's EOS ids (Qwen: <|im_end|>, <|endoftext|>), the tokenizer's first."""
+    ids = getattr(model.generation_config, "eos_token_id", None)
+    ids = [ids] if isinstance(ids, int) else list(ids or [])
+    first = tokenizer.eos_token_id
+    if first is not None:
+        ids = [first] + [i for i in ids if i != first]
+    if not ids:
+        raise ConfigError("model: neither the generation config nor the tokenizer names an EOS token")
+    return tuple(ids)
+
+
+def _timed_score(client: TeacherClient, messages, answers, images, cfg: TrainConfig):
+    t0 = time.perf_counter()
+    reply = client.score(messages, answers, images=images, temperature=cfg.temperature, top_k=cfg.top_k,
+                         return_full_logprobs=cfg.full_logprobs,
+                         # fp32 when the exact loss is asked for; fp16 (6 bytes an entry) otherwise
+                         logprobs_dtype="float32" if cfg.full_logprobs else "float16")
+    return reply, (time.perf_counter() - t0) * 1e3
+
+
+def _targets(replies, cfg: TrainConfig) -> TeacherTargets:
+    """Replies of one micro-batch, concatenated in answer order, as divergence targets."""
+    def cat(name: str) -> torch.Tensor:
+        return torch.from_numpy(np.concatenate([getattr(r, name) for r in replies]))
+
+    common = dict(entropy=cat("entropy"), sampled_logprob=cat("sampled_logprob"), temperature=replies[0].temperature)
+    if cfg.full_logprobs:
+        return TeacherTargets(logprobs=cat("full_logprobs"), **common)
+    return TeacherTargets(topk_ids=cat("topk_ids"), topk_logprobs=cat("topk_logprobs"), tail_logprob=cat("tail_logprob"), **common)
+
+
+def _global_quantile(div: DivergenceConfig, entropy: torch.Tensor, rho: float) -> DivergenceConfig:
+    """selection=quantile over the whole global micro-batch (every rank's positions together):
+    the entropy threshold of the top rho fraction, as an entropy mask (ties at it are kept)."""
+    everything = np.concatenate(dist_utils.all_gather_object(entropy.float().numpy()))
+    count = max(1, math.ceil(rho * len(everything) - 1e-9))
+    threshold = np.float32(np.sort(everything)[::-1][count - 1])
+    return dataclasses.replace(div, tau=float(np.nextafter(threshold, np.float32(-np.inf))))
+
+
+def _check_shared(answers, suppress: set[int]) -> None:
+    for prompt_answers in answers:
+        for ans in prompt_answers:
+            bad = [t for t in ans if t in suppress]
+            if bad:
+                raise AttachError(f"a sampled answer holds token {bad[0]}, which the teacher does not share")
+
+
+def _no_sync(model):
+    if hasattr(model, "no_sync"):  # DDP
+        return model.no_sync()
+    if hasattr(model, "set_requires_gradient_sync"):  # FSDP2
+
+        @contextlib.contextmanager
+        def ctx():
+            model.set_requires_gradient_sync(False)
+            try:
+                yield
+            finally:
+                model.set_requires_gradient_sync(True)
+
+        return ctx()
+    return contextlib.nullcontext()
+
+
+@contextlib.contextmanager
+def _unsharded(model):
+    """FSDP2: gather the root's own weights (embeddings, head, vision patch embedding) for
+    generation, which calls some of them outside `model.forward` (e.g. `get_image_features`),
+    where FSDP's hooks do not reach. The blocks still gather themselves as they run."""
+    model.unshard()
+    try:
+        yield
+    finally:
+        model.reshard()
+
+
+def _clip(params, max_norm: float) -> float:
+    """Clip (when max_norm > 0) and return the global gradient norm before clipping."""
+    grads = [p for p in params if p.grad is not None]
+    if not grads:
+        return 0.0
+    norm = torch.nn.utils.clip_grad_norm_(grads, max_norm if max_norm > 0 else float("inf"))
+    if hasattr(norm, "full_tensor"):  # FSDP2: a DTensor
+        norm = norm.full_tensor()
+    return float(norm)
+
+
+# ---------------------------------------------------------------------------------------------
+# Entry points
+# ---------------------------------------------------------------------------------------------
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    """Flags over --config over (on --resume) the checkpoint's own config."""
+    base = None
+    if getattr(args, "resume", None):
+        ckpt = checkpoint.resolve(args.resume)
+        base = TrainConfig.load(ckpt / "config.yaml")
+        args.resume = str(ckpt)
+    return from_args(args, base).validate()
+
+
+def train(cfg: TrainConfig, command: list[str] | None = None) -> int:
+    """Run one training job; returns the exit code (0 done, 3 teacher gone, 143 stopped by signal)."""
+    recipe = Recipe(cfg.validate(), command)
+    try:
+        recipe.setup()
+        return recipe.train()
+    finally:
+        recipe.cleanup()
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    try:
+        cfg = config_from_args(args)
+        return train(cfg, launch_command())
+    except (ConfigError, DataError, AttachError, checkpoint.CheckpointError) as e:
+        dist_utils.print0(f"error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except SopdError as e:  # the teacher never answered at start-up
+        dist_utils.print0(f"error: {e}", file=sys.stderr)
+        return EXIT_TEACHER
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    from student_worker import config as config_module
+
+    config_module.add_arguments(parser)
+    return parser
+
+
+def add_cli(subparsers) -> argparse.ArgumentParser:
+    """Register `train` on the `sopd student` subparsers; the handler is `args.func(args)`."""
+    parser = subparsers.add_parser("train", help="distil the teacher into a student (SOPD and baselines)",
+                                   description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(parser)
+    parser.set_defaults(func=run_cli)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m student_worker.train", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(parser)
+    return run_cli(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

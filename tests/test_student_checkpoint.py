@@ -1,0 +1,120 @@
+"""Checkpoints: everything round-trips, a save killed half-way leaves the previous one intact."""
+
+from __future__ import annotations
+
+import random
+
+import numpy as np
+import pytest
+import torch
+
+from sopd.models.loading import load_model, load_processor
+from student_worker import checkpoint
+from student_worker.config import TrainConfig
+from student_worker.metrics import MetricsLogger, read_jsonl
+
+
+@pytest.fixture()
+def state(tiny_student, tmp_path):
+    """A student after one AdamW step, its optimizer, scheduler and config."""
+    torch.manual_seed(0)
+    model = load_model(tiny_student).train()
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1.0 / (s + 1))
+    model(input_ids=torch.tensor([[1, 2, 3, 4]])).logits.square().mean().backward()
+    opt.step()
+    sched.step()
+    cfg = TrainConfig(model=str(tiny_student), teacher="http://t:1", data="d", out=str(tmp_path / "out"))
+    return model, opt, sched, cfg
+
+
+def _save(state, out, step, **kw):
+    model, opt, sched, cfg = state
+    return checkpoint.save_checkpoint(out, step, model=model, optimizer=opt, scheduler=sched,
+                                      trainer_state={"data": {"epoch": 0, "batch": step}}, config=cfg, **kw)
+
+
+def test_round_trip(state, tiny_student, tmp_path):
+    model, opt, sched, cfg = state
+    out = tmp_path / "out"
+    random.seed(5)
+    np.random.seed(5)
+    path = _save(state, out, 3, processor=load_processor(tiny_student), command=["sopd", "student", "train"])
+    after = (random.random(), np.random.rand(), torch.rand(3))  # what the saved RNG streams give next
+
+    assert path == out / "step_000003" and (out / "latest").read_text().strip() == "step_000003"
+    assert sorted(p.name for p in path.iterdir()) == [
+        "config.yaml", "model", "optimizer.pt", "rng_rank0.pt", "scheduler.pt", "trainer_state.json"]
+    assert "# launched with: sopd student train" in (path / "config.yaml").read_text()
+    assert TrainConfig.load(path / "config.yaml") == cfg
+
+    # the weights, loadable on their own (with the processor)
+    loaded = load_model(path / "model")
+    for (name, a), b in zip(model.state_dict().items(), loaded.state_dict().values()):
+        assert torch.equal(a, b), name
+    assert load_processor(path / "model").image_processor.patch_size == 14
+
+    # optimizer, scheduler and RNG into fresh objects
+    opt2 = torch.optim.AdamW(loaded.parameters(), lr=1e-3)
+    sched2 = torch.optim.lr_scheduler.LambdaLR(opt2, lambda s: 1.0 / (s + 1))
+    random.seed(0), np.random.seed(0), torch.manual_seed(0)
+    trainer_state = checkpoint.load_training_state(checkpoint.resolve(out), model=loaded, optimizer=opt2, scheduler=sched2)
+    assert trainer_state["step"] == 3 and trainer_state["data"] == {"epoch": 0, "batch": 3}
+    assert (random.random(), np.random.rand()) == after[:2] and torch.equal(torch.rand(3), after[2])
+    assert sched2.state_dict()["last_epoch"] == sched.state_dict()["last_epoch"]
+    s1, s2 = opt.state_dict()["state"], opt2.state_dict()["state"]
+    assert s1.keys() == s2.keys() and all(torch.equal(s1[k]["exp_avg_sq"], s2[k]["exp_avg_sq"]) for k in s1)
+
+
+def test_a_save_killed_half_way_leaves_the_last_checkpoint(state, tmp_path, monkeypatch):
+    out = tmp_path / "out"
+    _save(state, out, 1)
+    real_save = torch.save
+
+    def dies_on_the_optimizer(obj, path, *a, **kw):
+        if str(path).endswith("optimizer.pt"):
+            raise KeyboardInterrupt("killed")  # as if the process died mid-write
+        return real_save(obj, path, *a, **kw)
+
+    monkeypatch.setattr(torch, "save", dies_on_the_optimizer)
+    with pytest.raises(KeyboardInterrupt):
+        _save(state, out, 2)
+    monkeypatch.setattr(torch, "save", real_save)
+
+    assert (out / ".tmp-step_000002").is_dir()  # the partial write ...
+    assert not (out / "step_000002").exists()  # ... never appears under a checkpoint's name
+    assert [p.name for p in checkpoint.list_checkpoints(out)] == ["step_000001"]
+    assert checkpoint.resolve(out).name == "step_000001"
+    assert (out / "latest").read_text().strip() == "step_000001"
+
+    _save(state, out, 2)  # the next save cleans the leftover and commits
+    assert not (out / ".tmp-step_000002").exists()
+    assert checkpoint.resolve(out).name == "step_000002"
+
+
+def test_keep_last_and_saving_a_step_twice(state, tmp_path):
+    out = tmp_path / "out"
+    for step in (1, 2, 3):
+        _save(state, out, step, keep_last=2)
+    assert [p.name for p in checkpoint.list_checkpoints(out)] == ["step_000002", "step_000003"]
+    _save(state, out, 3, keep_last=2)  # e.g. SIGTERM right after a periodic save
+    assert [p.name for p in checkpoint.list_checkpoints(out)] == ["step_000002", "step_000003"]
+
+
+def test_resolve_errors(tmp_path):
+    with pytest.raises(checkpoint.CheckpointError, match="no checkpoint there"):
+        checkpoint.resolve(tmp_path)
+
+
+def test_metrics_log_is_cut_back_on_resume(tmp_path):
+    path = tmp_path / "metrics.jsonl"
+    log = MetricsLogger(path, total_steps=5, progress=False)
+    for step in range(1, 5):
+        log.log({"kind": "train", "step": step, "loss": float(step)})
+    log.close()
+    with path.open("a") as fh:
+        fh.write('{"kind": "train", "st')  # a line cut by a kill
+    log = MetricsLogger(path, total_steps=5, start_step=2, progress=False)  # resumed from step 2
+    log.log({"kind": "train", "step": 3, "loss": 30.0})
+    log.close()
+    assert [(r["step"], r["loss"]) for r in read_jsonl(path)] == [(1, 1.0), (2, 2.0), (3, 30.0)]

@@ -1,0 +1,110 @@
+"""TrainConfig: the paper's defaults, YAML round trip, flag precedence, validation, LR schedule."""
+
+from __future__ import annotations
+
+import argparse
+
+import pytest
+
+from student_worker.config import ConfigError, TrainConfig, add_arguments, from_args
+from student_worker.train import lr_factor
+
+REQUIRED = dict(model="m", teacher="http://t:8000", data="d.jsonl", out="o")
+
+
+def _parse(argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    return parser.parse_args(argv)
+
+
+def test_defaults_are_the_papers():
+    c = TrainConfig(**REQUIRED).validate()
+    assert (c.lr, c.schedule, c.warmup, c.temperature, c.tau, c.epochs, c.method) == (1e-5, "cosine", 0.1, 2.0, 1.5, 5, "sopd")
+    assert c.normalize == "selected" and c.on_policy
+
+
+def test_yaml_round_trip_with_launch_command(tmp_path):
+    c = TrainConfig(**REQUIRED, method="gkd", beta=0.9, lora=True, lora_targets=["q_proj"], max_steps=7, adam_betas=[0.8, 0.95])
+    path = tmp_path / "c.yaml"
+    c.save(path, command=["sopd", "student", "train", "--method", "gkd"])
+    text = path.read_text()
+    assert text.startswith("# sopd student train config\n# launched with: sopd student train --method gkd\n")
+    assert TrainConfig.load(path) == c
+
+
+def test_flags_override_yaml_override_defaults(tmp_path):
+    (tmp_path / "c.yaml").write_text("model: from-yaml\nlr: 1e-4\nbatch_size: 3\nlora: true\nteacher: http://a:1,http://b:2\n")
+    args = _parse(["--config", str(tmp_path / "c.yaml"), "--lr", "3e-4", "--no-lora", "--data", "x.jsonl", "--out", "o",
+                   "--lora-targets", "q_proj,v_proj"])
+    c = from_args(args).validate()
+    assert c.model == "from-yaml" and c.batch_size == 3  # YAML over defaults
+    assert c.lr == 3e-4 and c.lora is False  # flags over YAML
+    assert c.lora_targets == ["q_proj", "v_proj"]
+    assert c.teacher_urls == ["http://a:1", "http://b:2"]
+    assert c.epochs == 5  # untouched default
+
+
+def test_flags_override_a_base_config():
+    base = TrainConfig(**REQUIRED, max_steps=10, seed=3)
+    c = from_args(_parse(["--max-steps", "20"]), base)
+    assert (c.max_steps, c.seed, c.model) == (20, 3, "m")
+
+
+@pytest.mark.parametrize(
+    "yaml_text, message",
+    [
+        ("lerning_rate: 1\n", "unknown key 'lerning_rate'"),
+        ("tua: 2.0\n", "did you mean 'tau'"),
+        ("batch_size: two\n", "batch_size: expected int, got 'two'"),
+        ("batch_size: 2.5\n", "batch_size: expected int"),
+        ("lora: maybe\n", "lora: expected bool"),
+        ("- a\n- b\n", "expected a mapping"),
+        ("a: [\n", "not valid YAML"),
+    ],
+)
+def test_bad_yaml(tmp_path, yaml_text, message):
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml_text)
+    with pytest.raises(ConfigError, match=message):
+        TrainConfig.load(path)
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (dict(model=None), "model: required"),
+        (dict(teacher=None), "teacher: required for method 'sopd'"),
+        (dict(method="ppo"), "method: 'ppo' is not one of"),
+        (dict(rho=0.0), r"rho: must be in \(0, 1\]"),
+        (dict(top_p=1.5), "top_p"),
+        (dict(beta=1.5), r"beta: must be in \[0, 1\]"),
+        (dict(lr=0.0), "lr: must be > 0"),
+        (dict(batch_size=0), "batch_size: must be > 0"),
+        (dict(max_steps=0), "max_steps: must be > 0"),
+        (dict(tau=-1.0), "tau: must be >= 0"),
+        (dict(top_k=0), "top_k: 0 gives no distribution"),
+        (dict(adam_betas=[0.9]), "adam_betas"),
+        (dict(method="sft", teacher=None, selection="entropy"), "sft has no teacher"),
+    ],
+)
+def test_validation_names_the_field(overrides, message):
+    with pytest.raises(ConfigError, match=message):
+        TrainConfig(**{**REQUIRED, **overrides}).validate()
+
+
+def test_sft_needs_no_teacher():
+    TrainConfig(**{**REQUIRED, "teacher": None, "method": "sft"}).validate()
+
+
+def test_lr_schedule_warmup_then_cosine():
+    total = 100
+    f = [lr_factor(s, total, 0.1, "cosine", 0.0) for s in range(total)]
+    assert f[0] == pytest.approx(0.1) and f[9] == pytest.approx(1.0)  # 10 warm-up steps, none at lr 0
+    assert f[10] == pytest.approx(1.0)
+    assert f[55] == pytest.approx(0.5)  # half-way through the decay
+    assert all(a >= b for a, b in zip(f[10:], f[11:])) and f[-1] < 0.001
+    assert lr_factor(99, total, 0.1, "cosine", 0.1) == pytest.approx(0.1, abs=1e-3)  # floor
+    assert lr_factor(55, total, 0.1, "linear", 0.0) == pytest.approx(0.5)
+    assert lr_factor(90, total, 0.1, "constant", 0.0) == 1.0
+    assert lr_factor(0, 10, 0.0, "cosine", 0.0) == 1.0  # no warm-up

@@ -1,0 +1,395 @@
+"""The student trainer end to end against a real teacher over HTTP on loopback, plus its pieces:
+rollouts, the student's answer logits, the attach check, the CLI.
+
+The end-to-end runs use the xs presets (~0.3M parameters), answers of at most 10 tokens and
+batches of 2 prompts x 2 answers, so a step takes ~0.2 s on 2 CPU cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import signal
+import threading
+import time
+
+import pytest
+import torch
+from student_fixtures import (  # noqa: F401 (fixtures)
+    data_dir,
+    eval_records,
+    make_config,
+    run_trainer,
+    start_teacher,
+    teacher,
+    train_records,
+)
+
+from protocol.fingerprint import fingerprint, tokenizer_vocab
+from protocol.schema import Limits, TeacherInfo, VocabReply
+from sopd.models.loading import load_model, load_processor
+from student_worker import checkpoint
+from student_worker.data import ShardedBatches, load_records
+from student_worker.rollout import (
+    SamplingConfig,
+    answer_logits,
+    build_answer_batch,
+    cut_at_eos,
+    render_prompt,
+    rollout_seed,
+    sample_answers,
+    teacher_messages,
+)
+from student_worker.train import (
+    EXIT_SIGNAL,
+    EXIT_TEACHER,
+    AttachError,
+    add_cli,
+    attach_check,
+    config_from_args,
+    run_cli,
+    train,
+)
+
+# ---------------------------------------------------------------------------------------------
+# Rollouts and the student's logits
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def student(tiny_student):
+    return load_model(tiny_student).train(), load_processor(tiny_student)
+
+
+def test_cut_at_eos_keeps_the_eos():
+    assert cut_at_eos([5, 6, 2, 9, 2], eos_ids=(2, 3)) == [5, 6, 2]
+    assert cut_at_eos([5, 3, 2], eos_ids=(2, 3)) == [5, 3]
+    assert cut_at_eos([5, 6], eos_ids=(2,)) == [5, 6]  # hit max_new_tokens: no EOS
+
+
+def test_sampling_is_seeded_per_prompt_and_leaves_global_rng_alone(student, data_dir):
+    model, processor = student
+    prompt = render_prompt(load_records(data_dir / "train.jsonl")[1], processor)
+    eos = (processor.tokenizer.eos_token_id,)
+    sampling = SamplingConfig(n=3, temperature=3.0, max_new_tokens=6, eos_ids=eos, pad_id=eos[0])
+    torch.manual_seed(123)
+    expected_next = torch.rand(2)
+    torch.manual_seed(123)
+    first = sample_answers(model, prompt, sampling, rollout_seed(0, 0, prompt.index))
+    assert torch.equal(torch.rand(2), expected_next)  # the global stream did not move
+    assert sample_answers(model, prompt, sampling, rollout_seed(0, 0, prompt.index)) == first
+    assert len(first) == 3 and all(1 <= len(a) <= 6 for a in first)
+    assert model.training  # restored after sampling in eval mode
+    suppressed = SamplingConfig(**{**sampling.__dict__, "suppress_ids": tuple(range(0, 1100))})
+    for ans in sample_answers(model, prompt, suppressed, rollout_seed(0, 0, prompt.index)):
+        assert all(t >= 1100 for t in ans)
+
+
+def test_answer_logits_match_one_row_at_a_time(student, data_dir):
+    """Padding several prompts (different image sizes and lengths) into one batch gives the same
+    logits at every answer position as each row alone: position i from sequence prompt_len + i - 1."""
+    model, processor = student
+    records = load_records(data_dir / "train.jsonl")[:2]
+    prompts = [render_prompt(r, processor) for r in records]
+    assert prompts[0].length != prompts[1].length
+    answers = [[[5, 6, 7], [8]], [[9, 10, 11, 12, 13]]]
+    batch = build_answer_batch(prompts, answers, pad_id=0, device="cpu")
+    with torch.no_grad():
+        logits = answer_logits(model, batch)
+        assert logits.shape == (9, model.config.text_config.vocab_size)
+        assert batch.targets.tolist() == [5, 6, 7, 8, 9, 10, 11, 12, 13]
+        rows = []
+        for prompt, prompt_answers in zip(prompts, answers):
+            for ans in prompt_answers:
+                one = build_answer_batch([prompt], [[ans]], pad_id=0, device="cpu")
+                full = model(**one.inputs).logits[0]
+                rows.append(full[prompt.length - 1 : prompt.length - 1 + len(ans)])
+    torch.testing.assert_close(logits, torch.cat(rows), atol=1e-4, rtol=1e-4)
+
+
+def test_teacher_messages_refer_to_images_by_hash(data_dir):
+    record = load_records(data_dir / "train.jsonl")[0]
+    messages, images = teacher_messages(record)
+    (digest,) = messages[0].image_hashes()
+    assert images[digest] == record.images[0].read_bytes()
+    assert messages[-1].role == "user"  # the reference answer is not sent
+
+
+# ---------------------------------------------------------------------------------------------
+# Attach check
+# ---------------------------------------------------------------------------------------------
+
+
+def _info(vocab: dict, special: dict, vocab_size: int, is_vision: bool = True) -> TeacherInfo:
+    return TeacherInfo(
+        model="t", model_type="qwen3_vl", dtype="float32", device="cpu", vocab_size=vocab_size, is_vision=is_vision,
+        tokenizer=fingerprint(vocab, special),
+        limits=Limits(max_top_k=256, max_answers=64, max_images=16, max_image_pixels=1 << 24, max_body_bytes=0, max_seq_len=4096, max_batch_tokens=16384),
+    )
+
+
+def test_attach_check(student):
+    tokenizer = student[1].tokenizer
+    vocab, special = tokenizer_vocab(tokenizer)
+    rows = 1216
+    kw = dict(student_rows=rows, full_logprobs=False, needs_images=True)
+    fetched = []
+
+    def getter(v, s):
+        return lambda: fetched.append(1) or VocabReply(vocab=v, special_tokens=s)
+
+    # identical: no vocabulary fetch, nothing suppressed
+    assert attach_check(_info(vocab, special, rows), getter(vocab, special), tokenizer, allow_superset=False, **kw) == ()
+    assert not fetched
+
+    # a mismatch says what differs
+    by_id = {i: t for t, i in vocab.items()}
+    a, b = by_id[300], by_id[301]
+    swapped = {**vocab, a: vocab[b], b: vocab[a]}
+    with pytest.raises(AttachError, match="mismatch") as err:
+        attach_check(_info(swapped, special, rows), getter(swapped, special), tokenizer, allow_superset=True, **kw)
+    assert "2 tokens with different ids" in str(err.value) and repr(a) in str(err.value)
+    renamed = {**special, "eos_token": 7}
+    with pytest.raises(AttachError, match="special token eos_token"):
+        attach_check(_info(vocab, renamed, rows), getter(vocab, renamed), tokenizer, allow_superset=True, **kw)
+
+    # a superset needs the flag, then suppresses every id the student's tokenizer lacks
+    bigger = {**vocab, "<|teacher_only|>": len(vocab)}
+    with pytest.raises(AttachError, match="--allow-tokenizer-superset"):
+        attach_check(_info(bigger, special, rows), getter(bigger, special), tokenizer, allow_superset=False, **kw)
+    suppress = attach_check(_info(bigger, special, rows), getter(bigger, special), tokenizer, allow_superset=True, **kw)
+    assert suppress == tuple(range(len(vocab), rows))  # the teacher-only id and the padded rows
+
+    with pytest.raises(AttachError, match="text-only"):
+        attach_check(_info(vocab, special, rows, is_vision=False), getter(vocab, special), tokenizer, allow_superset=False, **kw)
+    with pytest.raises(AttachError, match="larger than the student"):
+        attach_check(_info(vocab, special, rows + 64), getter(vocab, special), tokenizer, allow_superset=False, **kw)
+    # a smaller teacher vocabulary: the ids it would reject are never sampled
+    assert attach_check(_info(vocab, special, rows - 16), getter(vocab, special), tokenizer, allow_superset=False,
+                        **kw) == tuple(range(rows - 16, rows))
+
+
+def test_attach_mismatch_stops_the_cli(tiny_student, teacher, data_dir, tmp_path, monkeypatch, capsys):
+    """Over HTTP: a teacher whose tokenizer differs stops the run before any step, saying why."""
+    from protocol import client as client_module
+
+    real_info = client_module.TeacherClient.info
+
+    def other_fingerprint(self):
+        info = real_info(self)
+        return info.model_copy(update={"tokenizer": info.tokenizer.model_copy(update={"sha256": "0" * 64})})
+
+    def other_vocab(self):
+        vocab, special = tokenizer_vocab(load_processor(tiny_student).tokenizer)
+        return VocabReply(vocab={**{k: v for k, v in vocab.items() if k != "Ġrobot"}, "Ġrobot": 5000}, special_tokens=special)
+
+    monkeypatch.setattr(client_module.TeacherClient, "info", other_fingerprint)
+    monkeypatch.setattr(client_module.TeacherClient, "vocab", other_vocab)
+    parser = argparse.ArgumentParser()
+    add_cli(parser.add_subparsers())
+    args = parser.parse_args(["train", "--teacher", teacher.url, "--model", str(tiny_student), "--data",
+                              str(data_dir / "train.jsonl"), "--out", str(tmp_path / "o"), "--max-steps", "1", "--no-progress"])
+    assert args.func is run_cli
+    assert args.func(args) == 2
+    out = capsys.readouterr().err
+    assert "cannot score this student's answers" in out and "'Ġrobot': student" in out
+    assert not (tmp_path / "o" / "metrics.jsonl").exists()
+
+
+# ---------------------------------------------------------------------------------------------
+# End to end over HTTP
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_sopd_reduces_the_heldout_divergence(tiny_student, teacher, data_dir, tmp_path):
+    out = tmp_path / "run"
+    cfg = make_config(tiny_student, teacher.url, data_dir, out, max_steps=30, eval_data=str(data_dir / "heldout.jsonl"),
+                      eval_every=10, top_k=16, full_logprobs=False, save_every=15)
+    assert train(cfg) == 0
+    steps = train_records(out)
+    assert [r["step"] for r in steps] == list(range(1, 31))
+    for r in steps:
+        assert 0 < r["selected_frac"] <= 1 and r["teacher_entropy"] > 0 and r["teacher_ms"] > 0 and r["tokens_per_s"] > 0
+        assert math.isfinite(r["loss"]) and r["lr"] > 0
+    evals = eval_records(out)
+    assert [r["step"] for r in evals] == [0, 10, 20, 30]
+    first, last = evals[0]["eval_loss"], evals[-1]["eval_loss"]
+    assert last < 0.7 * first, evals
+    assert (out / "curves.png").stat().st_size > 10_000
+    assert [p.name for p in checkpoint.list_checkpoints(out)] == ["step_000015", "step_000030"]
+
+
+@pytest.mark.slow
+def test_gradient_accumulation_equals_one_big_batch(tiny_student, teacher, data_dir, tmp_path):
+    """2 micro-batches of 2 prompts give the step of one batch of 4: the loss is normalised by the
+    selected tokens of the whole step, once."""
+    big = make_config(tiny_student, teacher.url, data_dir, tmp_path / "big", batch_size=4, max_steps=2)
+    acc = make_config(tiny_student, teacher.url, data_dir, tmp_path / "acc", batch_size=2, grad_accum=2, max_steps=2)
+    assert train(big) == 0 and train(acc) == 0
+    for a, b in zip(train_records(tmp_path / "big"), train_records(tmp_path / "acc")):
+        assert a["n_selected"] == b["n_selected"] and a["n_tokens"] == b["n_tokens"]
+        assert a["loss"] == pytest.approx(b["loss"], rel=1e-5)
+        assert a["grad_norm"] == pytest.approx(b["grad_norm"], rel=1e-4)
+
+
+@pytest.mark.slow
+def test_two_rank_ddp_matches_one_process(tiny_student, teacher, data_dir, tmp_path):
+    """torchrun, 2 ranks on gloo, 2 prompts each, against one process with the 4 prompts: the same
+    first-step loss, and the same gradient (norm, then step-2 loss), so the global normalisation
+    and the world_size compensation of DDP's averaging are right."""
+    one = make_config(tiny_student, teacher.url, data_dir, tmp_path / "one", batch_size=4, max_steps=2)
+    one.save(tmp_path / "one.yaml")
+    proc = run_trainer(["--config", str(tmp_path / "one.yaml"), "--batch-size", "2", "--out", str(tmp_path / "two")], torchrun=2)
+    assert train(one) == 0  # meanwhile, in this process
+    log = proc.communicate(timeout=180)[0]
+    assert proc.returncode == 0, log[-3000:]
+    assert "2 rank(s)" in log
+    a, b = train_records(tmp_path / "one"), train_records(tmp_path / "two")
+    assert [r["n_tokens"] for r in a] == [r["n_tokens"] for r in b]
+    assert a[0]["n_selected"] == b[0]["n_selected"]
+    assert a[0]["loss"] == pytest.approx(b[0]["loss"], rel=1e-5)
+    assert a[0]["grad_norm"] == pytest.approx(b[0]["grad_norm"], rel=1e-4)
+    assert a[1]["loss"] == pytest.approx(b[1]["loss"], rel=1e-4)
+
+
+@pytest.mark.slow
+def test_fsdp_two_ranks_match_one_process_and_resume(tiny_student, teacher, data_dir, tmp_path):
+    """FSDP2 (fully_shard per block, gloo on CPU): the same steps as one process, a full HF
+    checkpoint gathered from the shards, and a resume (constant lr, so max_steps may grow)."""
+    one = make_config(tiny_student, teacher.url, data_dir, tmp_path / "one", batch_size=4, max_steps=3,
+                      schedule="constant", warmup=0.0)
+    one.save(tmp_path / "one.yaml")
+    two = tmp_path / "two"
+    proc = run_trainer(["--config", str(tmp_path / "one.yaml"), "--batch-size", "2", "--parallel", "fsdp",
+                        "--max-steps", "2", "--out", str(two)], torchrun=2)
+    assert train(one) == 0
+    log = proc.communicate(timeout=180)[0]
+    assert proc.returncode == 0 and "(FSDP)" in log, log[-3000:]
+    gathered = load_model(checkpoint.resolve(two) / "model")
+    assert sorted(p.name for p in checkpoint.resolve(two).glob("rng_rank*.pt")) == ["rng_rank0.pt", "rng_rank1.pt"]
+    proc = run_trainer(["--resume", str(two), "--max-steps", "3"], torchrun=2)
+    log = proc.communicate(timeout=180)[0]
+    assert proc.returncode == 0 and "resumed from" in log, log[-3000:]
+    a, b = train_records(tmp_path / "one"), train_records(two)
+    assert [r["step"] for r in b] == [1, 2, 3]
+    for x, y in zip(a, b):
+        assert x["n_selected"] == y["n_selected"]
+        assert x["loss"] == pytest.approx(y["loss"], rel=1e-4)
+        assert x["grad_norm"] == pytest.approx(y["grad_norm"], rel=1e-3)
+    assert sum(p.numel() for p in gathered.parameters()) == sum(p.numel() for p in load_model(tiny_student).parameters())
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("how", ["sigterm", "sigkill"])
+def test_resume_after_a_kill_matches_the_uninterrupted_run(tiny_student, teacher, data_dir, tmp_path, how):
+    """SIGTERM: the trainer finishes its step and checkpoints. SIGKILL: it dies right after a
+    periodic checkpoint (and may have logged steps past it). Either way, the resumed run's next
+    steps have the losses of the run that was never interrupted."""
+    save_every = 0 if how == "sigterm" else 2
+    base = make_config(tiny_student, teacher.url, data_dir, tmp_path / "whole", max_steps=8, save_every=save_every)
+    base.save(tmp_path / "run.yaml")
+    cut = tmp_path / "cut"
+    proc = run_trainer(["--config", str(tmp_path / "run.yaml"), "--out", str(cut)])
+    assert train(base) == 0  # the uninterrupted run, meanwhile
+    deadline = time.monotonic() + 120
+    ready = (lambda: any(r["step"] >= 2 for r in train_records(cut))) if how == "sigterm" else (lambda: checkpoint.list_checkpoints(cut))
+    while not ready():
+        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()[0][-3000:]
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGTERM if how == "sigterm" else signal.SIGKILL)
+    log = proc.communicate(timeout=60)[0]
+    assert proc.returncode == (EXIT_SIGNAL if how == "sigterm" else -signal.SIGKILL), log[-3000:]
+    k = checkpoint.read_trainer_state(checkpoint.resolve(cut))["step"]
+    assert 2 <= k <= 5, log[-2000:]
+    if how == "sigterm":
+        assert [r["step"] for r in train_records(cut)] == list(range(1, k + 1))
+
+    parser = argparse.ArgumentParser()
+    add_cli(parser.add_subparsers())
+    args = parser.parse_args(["train", "--resume", str(cut)])  # everything else from the checkpoint
+    assert run_cli(args) == 0
+    whole, resumed = train_records(tmp_path / "whole"), train_records(cut)
+    assert [r["step"] for r in resumed] == list(range(1, 9))  # each step once, also after a kill
+    for a, b in zip(whole[k : k + 3], resumed[k : k + 3]):
+        assert a["step"] == b["step"] and a["n_tokens"] == b["n_tokens"] and a["n_selected"] == b["n_selected"]
+        assert a["loss"] == pytest.approx(b["loss"], rel=1e-5, abs=1e-7), (a, b)
+        assert a["lr"] == pytest.approx(b["lr"], rel=1e-9)
+
+
+@pytest.mark.slow
+def test_teacher_restart_mid_run_loses_no_step(tiny_student, tiny_teacher, data_dir, tmp_path):
+    server = start_teacher(tiny_teacher)
+    port, out, restarted = server.port, tmp_path / "run", []
+
+    def outage():
+        while not any(r["step"] >= 3 for r in train_records(out)):
+            time.sleep(0.02)
+        server.stop()
+        time.sleep(3.0)
+        restarted.append(start_teacher(tiny_teacher, port=port))  # same address, empty image cache
+
+    chaos = threading.Thread(target=outage, daemon=True)
+    chaos.start()
+    cfg = make_config(tiny_student, server.url, data_dir, out, max_steps=10, teacher_deadline=60)
+    try:
+        assert train(cfg) == 0
+    finally:
+        chaos.join(timeout=60)
+        for s in restarted:
+            s.stop()
+    steps = train_records(out)
+    assert [r["step"] for r in steps] == list(range(1, 11))  # every step once, none skipped
+    assert max(r["teacher_wait_ms"] for r in steps) > 1500  # one step did wait out the outage
+    assert checkpoint.read_trainer_state(checkpoint.resolve(out))["step"] == 10
+
+
+@pytest.mark.slow
+def test_teacher_gone_past_the_deadline_stops_with_a_checkpoint(tiny_student, tiny_teacher, data_dir, tmp_path, capsys):
+    server = start_teacher(tiny_teacher)
+    out = tmp_path / "run"
+
+    def outage():
+        while not any(r["step"] >= 2 for r in train_records(out)):
+            time.sleep(0.02)
+        server.stop()
+
+    threading.Thread(target=outage, daemon=True).start()
+    cfg = make_config(tiny_student, server.url, data_dir, out, max_steps=20, teacher_deadline=2.0)
+    assert train(cfg) == EXIT_TEACHER
+    assert "no teacher answered" in capsys.readouterr().err
+    k = train_records(out)[-1]["step"]
+    state = checkpoint.read_trainer_state(checkpoint.resolve(out))
+    assert state["step"] == k and k < 20
+    # the checkpoint holds the data position after exactly k steps (the failed step is rewound)
+    batches = ShardedBatches(8, 2, seed=cfg.seed)
+    for _ in range(k):
+        batches.next()
+    assert state["data"] == batches.state_dict()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        dict(method="sft", teacher=None),
+        dict(method="kd"),
+        dict(method="gkd", beta=0.3, selection="quantile", rho=0.25, top_k=8, full_logprobs=False),
+        dict(method="opd", lora=True, lora_r=4, grad_accum=2, gradient_checkpointing=True),
+    ],
+    ids=["sft", "kd", "gkd-quantile", "opd-lora"],
+)
+def test_methods_run_and_resume(tiny_student, teacher, data_dir, tmp_path, overrides):
+    out = tmp_path / "run"
+    cfg = make_config(tiny_student, teacher.url, data_dir, out, max_steps=2, **overrides)
+    assert train(cfg) == 0
+    cfg2 = config_from_args(argparse.Namespace(resume=str(out), max_steps=3, config=None))
+    assert train(cfg2) == 0
+    steps = train_records(out)
+    assert [r["step"] for r in steps] == [1, 2, 3]
+    if cfg.method in ("sft", "kd"):  # the reference answers: "Move left." + EOS etc.
+        assert all(r["selected_frac"] == 1.0 for r in steps)
+    if cfg.selection == "quantile":
+        assert all(0.25 <= r["selected_frac"] < 0.5 for r in steps)
+    if cfg.lora:
+        assert (checkpoint.resolve(out) / "model" / "adapter_config.json").is_file()

@@ -49,7 +49,7 @@ class Batcher(Generic[T, R]):
         cost: Callable[[T], int],
         *,
         max_batch_tokens: int,
-        max_wait_ms: float = 5.0,
+        max_wait_ms: float = 2.0,
         max_queue: int = 1024,
     ):
         self.run, self.cost = run, cost

@@ -111,8 +111,8 @@ class TeacherEngine:
         self.device = _resolve_device(config.device)
         self.dtype = _resolve_dtype(config.dtype, self.device)
         t0 = time.perf_counter()
-        self.model = load_model(config.model, dtype=str(self.dtype).removeprefix("torch."), device=str(self.device))
-        self.processor = load_processor(config.model)
+        self.model = load_model(config.model, dtype=str(self.dtype).removeprefix("torch."), device=str(self.device), revision=config.revision)
+        self.processor = load_processor(config.model, revision=config.revision)
         self.tokenizer = getattr(self.processor, "tokenizer", self.processor)
         log.info("loaded %s (%s, %s) in %.1fs", config.model, self.dtype, self.device, time.perf_counter() - t0)
         for p in self.model.parameters():

@@ -61,7 +61,7 @@ class ServeConfig:
     host: str = "127.0.0.1"
     port: int = 8000
     max_body_bytes: int = 256 << 20
-    max_wait_ms: float = 5.0
+    max_wait_ms: float = 2.0
     max_queue: int = 1024
 
 

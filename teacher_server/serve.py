@@ -104,7 +104,7 @@ def add_cli(subparsers) -> None:
     p.add_argument("--max-images", type=int, default=16, help="images per request")
     p.add_argument("--max-image-pixels", type=int, default=16_777_216, help="decoded pixels per image (bomb guard)")
     p.add_argument("--max-batch-tokens", type=int, default=16_384, help="token budget of one device batch")
-    p.add_argument("--max-wait-ms", type=float, default=5.0, help="longest a request waits for batch-mates")
+    p.add_argument("--max-wait-ms", type=float, default=2.0, help="longest a request waits for batch-mates")
     p.add_argument("--max-body-mb", type=float, default=256.0)
     p.add_argument("--chunk-positions", type=int, default=256, help="positions per [chunk, V] head+reduction")
     p.add_argument("--image-cache-mb", type=float, default=2048.0)

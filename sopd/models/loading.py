@@ -75,11 +75,11 @@ def read_chat_template(path: str | Path) -> str | None:
     return None
 
 
-def load_processor(path: str | Path):
+def load_processor(path: str | Path, revision: str | None = None):
     """The processor of a Qwen-VL folder (tokenizer + PIL image processor + chat template), or,
     for a text-only model, its tokenizer (carrying the chat template)."""
-    model_type = AutoConfig.from_pretrained(str(path)).model_type
-    tokenizer = AutoTokenizer.from_pretrained(str(path))
+    model_type = AutoConfig.from_pretrained(str(path), revision=revision).model_type
+    tokenizer = AutoTokenizer.from_pretrained(str(path), revision=revision)
     # Also on the tokenizer, so `processor.tokenizer.apply_chat_template` renders the same prompt.
     tokenizer.chat_template = read_chat_template(path) or tokenizer.chat_template
     if model_type not in VL_FAMILIES:
@@ -87,7 +87,7 @@ def load_processor(path: str | Path):
     processor_cls, _ = VL_FAMILIES[model_type]
     # Reads patch/merge/pixel bounds/mean/std from preprocessor_config.json, whichever image
     # processor class the folder names (the hub names the torchvision one).
-    image_processor = Qwen2VLImageProcessorPil.from_pretrained(str(path))
+    image_processor = Qwen2VLImageProcessorPil.from_pretrained(str(path), revision=revision)
     return processor_cls(image_processor=image_processor, tokenizer=tokenizer,
                          chat_template=tokenizer.chat_template)
 
@@ -100,14 +100,14 @@ def _torch_dtype(dtype: str):
     return "auto" if dtype == "auto" else getattr(torch, dtype)
 
 
-def load_model(path: str | Path, dtype: str = "auto", device: str = "cpu"):
+def load_model(path: str | Path, dtype: str = "auto", device: str = "cpu", revision: str | None = None):
     """The model of a Qwen-VL or causal-LM folder, in eval mode, on `device`.
 
     dtype "auto" keeps the stored dtype (float32 for tiny presets, bfloat16 for the real models).
     """
-    model_type = AutoConfig.from_pretrained(str(path)).model_type
+    model_type = AutoConfig.from_pretrained(str(path), revision=revision).model_type
     model_cls = VL_FAMILIES[model_type][1] if model_type in VL_FAMILIES else AutoModelForCausalLM
-    model = model_cls.from_pretrained(str(path), dtype=_torch_dtype(dtype))
+    model = model_cls.from_pretrained(str(path), dtype=_torch_dtype(dtype), revision=revision)
     return model.to(device).eval()
 
 

@@ -5,10 +5,11 @@ Knows nothing of HTTP or zenoh. Two steps, so a batcher can sit between them:
 1. `prepare(request)` (any thread, CPU): check the request against the model, render the chat with
    the teacher's own processor and chat template, resolve images by hash (raising IMAGE_NOT_FOUND
    for a hash it no longer holds), and count the tokens the request will cost.
-2. `score(batch)` (one thread, the device): one forward over every answer of every request,
-   hidden states kept only at answer positions, the output head applied in chunks of positions, and
-   each chunk reduced to top-k, tail mass, exact entropy and the sampled token's log-prob, so memory
-   stays bounded with a 151,936-token vocabulary.
+2. `score(batch)` (one thread, the device): a forward over every answer of every request (either
+   one row per prompt+answer, or, when it saves enough tokens, each prompt once with its KV cache
+   repeated for its n answers), hidden states kept only at answer positions, the output head
+   applied in chunks of positions, and each chunk reduced to top-k, tail mass, exact entropy and
+   the sampled token's log-prob, so memory stays bounded with a 151,936-token vocabulary.
 
 Position i of an answer is the distribution that predicts answer token i, i.e. the logits at
 sequence position prompt_len + i - 1. Everything returned is of log_softmax(z / temperature).
@@ -24,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from transformers import DynamicCache
 
 from protocol.errors import ErrorCode, SopdError
 from protocol.fingerprint import fingerprint, tokenizer_vocab
@@ -51,6 +53,7 @@ class EngineConfig:
     chunk_positions: int = 256  # positions per head+reduction chunk: [chunk, V] fp32 at a time
     image_cache_bytes: int = 2 << 30
     feature_cache_entries: int = 256  # vision-tower outputs kept on device, by sha256
+    share_prompt: str = "auto"  # auto | always | never: one prompt pass + KV cache for n answers
 
 
 @dataclass
@@ -254,31 +257,9 @@ class TeacherEngine:
     @torch.inference_mode()
     def score(self, batch: list[Prepared]) -> list[ScoreReply]:
         t0 = time.perf_counter()
-        # (a) one row per answer, right-padded: causal attention makes the padding invisible to
-        # every real position, and right padding keeps position ids 0..len-1 for text models.
-        rows, prompt_lens, answers, row_images = [], [], [], []
-        for p in batch:
-            for ans in p.request.answers:
-                rows.append(p.prompt_ids + ans)
-                prompt_lens.append(len(p.prompt_ids))
-                answers.append(ans)
-                row_images.extend(p.images)
-        width = max(len(r) for r in rows)
-        input_ids = torch.full((len(rows), width), self.pad_id, dtype=torch.long)
-        attention_mask = torch.zeros((len(rows), width), dtype=torch.long)
-        for b, r in enumerate(rows):
-            input_ids[b, : len(r)] = torch.tensor(r)
-            attention_mask[b, : len(r)] = 1
-        inputs = {"input_ids": input_ids.to(self.device), "attention_mask": attention_mask.to(self.device)}
-        if row_images:
-            inputs.update(self._vision_inputs(row_images, input_ids))
-
-        # (b) one forward of the body; the head runs only where answers are predicted.
-        hidden = self.model.model(**inputs).last_hidden_state
-        b_idx = torch.cat([torch.full((len(a),), b) for b, a in enumerate(answers)])
-        t_idx = torch.cat([torch.arange(len(a)) + pl - 1 for pl, a in zip(prompt_lens, answers)])
-        h = hidden[b_idx.to(self.device), t_idx.to(self.device)]  # [N, H]
-        del hidden
+        answers = [a for p in batch for a in p.request.answers]
+        # (a)+(b) hidden states at the answer positions only, [N, H] in request/answer/token order.
+        h = self._hidden_shared(batch) if self._share_prompts(batch) else self._hidden_flat(batch)
         targets = torch.tensor([t for a in answers for t in a], device=self.device)
 
         # (c) chunked head + reduction, one pass per request group (each may ask a different T, k).
@@ -296,6 +277,91 @@ class TeacherEngine:
             start += n
             replies.append(self._reply(p, {k: torch.cat(v) for k, v in parts.items()}, t0))
         return replies
+
+    def _pad(self, seqs: list[list[int]]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Right padding: causal attention hides it from every real position, and position ids of
+        real tokens stay 0..len-1."""
+        ids = torch.full((len(seqs), max(len(x) for x in seqs)), self.pad_id, dtype=torch.long)
+        mask = torch.zeros_like(ids)
+        for b, x in enumerate(seqs):
+            ids[b, : len(x)] = torch.tensor(x)
+            mask[b, : len(x)] = 1
+        return ids, mask
+
+    def _share_prompts(self, batch: list[Prepared]) -> bool:
+        """Compute each prompt once for its n answers when that costs fewer padded tokens (two
+        forwards instead of one, so only where it clearly pays: long prompts, several answers)."""
+        mode = self.config.share_prompt
+        if mode != "auto":
+            return mode == "always"
+        rows = [(len(p.prompt_ids), len(a)) for p in batch for a in p.request.answers]
+        flat = len(rows) * max(pl + al for pl, al in rows)
+        shared = len(batch) * max(len(p.prompt_ids) for p in batch) + len(rows) * max(al for _, al in rows)
+        return shared < 0.8 * flat
+
+    def _hidden_flat(self, batch: list[Prepared]) -> torch.Tensor:
+        """One row per answer (prompt + answer), one forward."""
+        rows, prompt_lens, answers, row_images = [], [], [], []
+        for p in batch:
+            for ans in p.request.answers:
+                rows.append(p.prompt_ids + ans)
+                prompt_lens.append(len(p.prompt_ids))
+                answers.append(ans)
+                row_images.extend(p.images)
+        input_ids, attention_mask = self._pad(rows)
+        inputs = {"input_ids": input_ids.to(self.device), "attention_mask": attention_mask.to(self.device)}
+        if row_images:
+            inputs.update(self._vision_inputs(row_images, input_ids))
+        hidden = self.model.model(**inputs).last_hidden_state
+        b_idx = torch.cat([torch.full((len(a),), b) for b, a in enumerate(answers)])
+        t_idx = torch.cat([torch.arange(len(a)) + pl - 1 for pl, a in zip(prompt_lens, answers)])
+        return hidden[b_idx.to(self.device), t_idx.to(self.device)]
+
+    def _hidden_shared(self, batch: list[Prepared]) -> torch.Tensor:
+        """Each prompt once (with its images), its KV cache repeated for its n answers.
+
+        The prompt's last hidden state predicts answer token 0; the answer pass gives the rest.
+        Answer tokens get explicit position ids: prompt_len + j, plus the multimodal-RoPE offset
+        the prompt pass computed (`rope_deltas`), which is what the one-pass forward assigns them.
+        """
+        body = self.model.model
+        prompt_lens = torch.tensor([len(p.prompt_ids) for p in batch])
+        ids, mask = self._pad([p.prompt_ids for p in batch])
+        inputs = {"input_ids": ids.to(self.device), "attention_mask": mask.to(self.device)}
+        images = [im for p in batch for im in p.images]
+        if images:
+            inputs.update(self._vision_inputs(images, ids))
+        cache = DynamicCache(config=self.model.config)
+        if hasattr(body, "rope_deltas"):
+            body.rope_deltas = None  # model state left by an earlier call; never read a stale one
+        out = body(**inputs, cache=cache, use_cache=True)
+        last = out.last_hidden_state[torch.arange(len(batch)), prompt_lens - 1]  # [R, H]
+        # Without images the model keeps no offsets: text positions are plain 0..len-1.
+        deltas = body.rope_deltas if images and getattr(body, "rope_deltas", None) is not None else None
+        del out
+
+        row_req = torch.tensor([i for i, p in enumerate(batch) for _ in p.request.answers])
+        answers = [a for p in batch for a in p.request.answers]
+        a_ids, a_mask = self._pad(answers)
+        width = a_ids.shape[1]
+        cache.batch_select_indices(row_req.to(self.device))
+        pos = prompt_lens[row_req][:, None] + torch.arange(width)[None]
+        if deltas is not None:
+            pos = (pos + deltas.view(-1).cpu()[row_req][:, None]).unsqueeze(0).expand(3, -1, -1)
+        h2 = body(
+            input_ids=a_ids.to(self.device),
+            attention_mask=torch.cat([mask[row_req], a_mask], 1).to(self.device),
+            position_ids=pos.to(self.device),
+            cache=cache,
+            use_cache=True,
+        ).last_hidden_state
+        # Row b's token 0 comes from `last`, token j >= 1 from h2[b, j - 1].
+        idx = []
+        for b, (r, a) in enumerate(zip(row_req.tolist(), answers)):
+            idx.append(r)
+            idx.extend(len(batch) + b * width + j for j in range(len(a) - 1))
+        flat = torch.cat([last, h2.reshape(-1, h2.shape[-1])])
+        return flat[torch.tensor(idx, device=self.device)]
 
     def _vision_inputs(self, row_images: list[ProcessedImage], input_ids: torch.Tensor) -> dict:
         """Vision-tower outputs per distinct image, computed once per image and cached by sha256,

@@ -108,6 +108,8 @@ def add_cli(subparsers) -> None:
     p.add_argument("--max-body-mb", type=float, default=256.0)
     p.add_argument("--chunk-positions", type=int, default=256, help="positions per [chunk, V] head+reduction")
     p.add_argument("--image-cache-mb", type=float, default=2048.0)
+    p.add_argument("--share-prompt", default="auto", choices=["auto", "always", "never"],
+                   help="compute a prompt once for its n answers (KV cache); auto = when it saves >20%% of tokens")
     p.add_argument("--log-level", default="info")
     p.set_defaults(func=serve_main)
 
@@ -127,6 +129,7 @@ def serve_main(args: argparse.Namespace) -> int:
         max_batch_tokens=args.max_batch_tokens,
         chunk_positions=args.chunk_positions,
         image_cache_bytes=int(args.image_cache_mb * 2**20),
+        share_prompt=args.share_prompt,
     )
     config = ServeConfig(engine, host=args.host, port=args.port, max_body_bytes=int(args.max_body_mb * 2**20), max_wait_ms=args.max_wait_ms)
     sock = bind(config.host, config.port)

@@ -5,6 +5,7 @@ One recipe, setup -> train -> cleanup, the same under `python` and `torchrun`:
     sopd student train --teacher http://t1:8000,http://t2:8000 --model Qwen2.5-VL-3B \\
         --data train.jsonl --out runs/sopd [--config run.yaml] [--method sopd] [--max-steps N]
     torchrun --nproc-per-node 8 -m student_worker.train --teacher ... --model ... --data ... --out ...
+    sopd student train --teacher local:TEACHER_DIR ...   # the teacher engine in this process (no HTTP)
 
 One optimizer step = `grad_accum` micro-batches; a micro-batch is `batch_size` prompts per rank:
 
@@ -123,6 +124,41 @@ def attach_check(info: TeacherInfo, get_vocab, tokenizer, *, student_rows: int, 
 
 
 # ---------------------------------------------------------------------------------------------
+# The teacher
+# ---------------------------------------------------------------------------------------------
+
+LOCAL_TEACHER = "local:"
+
+
+def parse_teacher_address(address: str) -> tuple[str, str | list[str]]:
+    """`--teacher` -> ("http", [URL, ...]) or, for `local:DIR`, ("local", DIR)."""
+    address = address.strip()
+    if address.startswith(LOCAL_TEACHER):
+        folder = address[len(LOCAL_TEACHER):]
+        if not Path(folder).is_dir():
+            raise ConfigError(f"teacher: {address!r}: local:DIR needs the teacher's model folder; {folder!r} is not a folder")
+        return "local", folder
+    urls = [u.strip() for u in address.split(",") if u.strip()]
+    if any(u.startswith(LOCAL_TEACHER) for u in urls):
+        raise ConfigError(f"teacher: {address!r}: local:DIR is one teacher in this process; it cannot be mixed with URLs")
+    return "http", urls
+
+
+def connect_teacher(cfg: TrainConfig, device: torch.device):
+    """The teacher the trainer talks to: a `TeacherClient` over HTTP, or for `local:DIR` a
+    `teacher_server.local.LocalTeacher` (the engine in this process, on this rank's device;
+    every rank loads its own copy) with the same interface. On the CPU the local teacher scores
+    on one thread with one intra-op thread: a second OpenMP team next to the student's made a
+    step 2.2x as long on 2 cores (see teacher_server/local.py)."""
+    kind, where = parse_teacher_address(cfg.teacher)
+    if kind == "local":
+        from teacher_server.local import LocalTeacher
+
+        return LocalTeacher(where, device=str(device), threads=1 if device.type == "cpu" else None)
+    return TeacherClient(where, timeout=cfg.teacher_timeout, retry=RetryPolicy(deadline_s=cfg.teacher_deadline))
+
+
+# ---------------------------------------------------------------------------------------------
 # Schedule
 # ---------------------------------------------------------------------------------------------
 
@@ -179,7 +215,7 @@ class Recipe:
         self.out = Path(cfg.out)
         self.dist = dist_utils.info()
         self.stop_requested = False
-        self.client: TeacherClient | None = None
+        self.client: TeacherClient | None = None  # or a LocalTeacher (same interface); see connect_teacher
         self.pool: ThreadPoolExecutor | None = None
         self.log = NullLogger()
         self._old_handlers: dict = {}
@@ -219,8 +255,7 @@ class Recipe:
         self.student_rows = model_info(cfg.model)["vocab_size"]
         suppress = ()
         if cfg.method != "sft":
-            self.client = TeacherClient(cfg.teacher_urls, timeout=cfg.teacher_timeout,
-                                        retry=RetryPolicy(deadline_s=cfg.teacher_deadline))
+            self.client = connect_teacher(cfg, self.device)
             info = self.client.info()  # waits (retrying) while the teacher starts up
             suppress = attach_check(info, self.client.vocab, self.tokenizer, student_rows=self.student_rows,
                                     allow_superset=cfg.allow_tokenizer_superset, full_logprobs=cfg.full_logprobs,

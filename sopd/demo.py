@@ -1,7 +1,7 @@
 """`make demo`: the main job on the embedded default, end to end on this machine.
 
 1. build a tiny random Qwen3-VL teacher and Qwen2.5-VL student (offline, cached under runs/demo);
-2. start the teacher service on a free loopback port (a real uvicorn server);
+2. launch the teacher service, `sopd teacher serve`, as its own process on a free loopback port;
 3. query it ad hoc for one answer about a synthetic picture: the per-token table;
 4. train the student against it for a few steps of selective on-policy distillation, if the
    trainer is installed (it is part of the student-worker package).
@@ -10,8 +10,14 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import signal
+import subprocess
 import sys
+import time
 from pathlib import Path
+
+import httpx
 
 import numpy as np
 from PIL import Image, ImageDraw
@@ -33,15 +39,14 @@ def scene(path: Path, seed: int = 0) -> Path:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dir", type=Path, default=Path("runs/demo"))
-    ap.add_argument("--size", default="s", choices=["xs", "s", "m"])
+    # xs: the size-s tiny student is so peaked in chat contexts that its gradients vanish (see
+    # the issue notes); xs learns visibly in a few steps.
+    ap.add_argument("--size", default="xs", choices=["xs", "s", "m"])
     ap.add_argument("--train-steps", type=int, default=20)
     args = ap.parse_args(argv)
 
     from sopd.models.tiny import build_tiny
     from sopd.query import _table, query
-    from teacher_server.engine import EngineConfig
-    from teacher_server.http import ServeConfig
-    from teacher_server.serve import BackgroundServer
 
     models = args.dir / "models"
     teacher_dir, student_dir = models / f"teacher-{args.size}", models / f"student-{args.size}"
@@ -51,18 +56,46 @@ def main(argv: list[str] | None = None) -> int:
             build_tiny(role, out, size=args.size)
     image = scene(args.dir / "data" / "scene0.png")
 
-    print("[demo] starting the teacher service on 127.0.0.1 (free port)")
-    with BackgroundServer(ServeConfig(EngineConfig(model=str(teacher_dir)), port=0)) as server:
-        print(f"[demo] teacher ready at {server.url}; equivalent command:")
-        print(f"       sopd teacher query --teacher {server.url} --image {image} --prompt 'Where should the robot go?' --answer 'Move left, keep distance.'")
-        result = query(server.url, "Where should the robot go?", "Move left, keep distance.", image=image, top_k=3, temperature=2.0)
+    with teacher_process(teacher_dir, args.dir) as url:
+        print(f"[demo] teacher ready at {url}; the query below is:")
+        print(f"       sopd teacher query --teacher {url} --image {image} --prompt 'Where should the robot go?' --answer 'Move left, keep distance.' --top-k 3")
+        result = query(url, "Where should the robot go?", "Move left, keep distance.", image=image, top_k=3, temperature=2.0)
         print(_table(result))
+        from student_worker import demo as student_demo
+
+        return student_demo.run(url, student_dir, args.dir, steps=args.train_steps)
+
+
+@contextlib.contextmanager
+def teacher_process(model: Path, work: Path, timeout: float = 120.0):
+    """`sopd teacher serve` in its own process (port 0, read back from --port-file); SIGTERM at the end."""
+    port_file = work / "teacher.port"
+    port_file.unlink(missing_ok=True)
+    cmd = [sys.executable, "-m", "sopd.cli", "teacher", "serve", "--model", str(model), "--port", "0", "--port-file", str(port_file), "--log-level", "warning"]
+    print("[demo] launching the teacher:", " ".join(cmd[2:]).replace("sopd.cli", "sopd", 1))
+    proc = subprocess.Popen(cmd)
+    try:
+        deadline = time.monotonic() + timeout
+        while True:
+            if proc.poll() is not None:
+                raise RuntimeError(f"the teacher exited with code {proc.returncode} during start-up")
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"the teacher was not ready after {timeout:.0f}s")
+            if port_file.exists():
+                url = f"http://127.0.0.1:{port_file.read_text().strip()}"
+                try:
+                    if httpx.get(url + "/readyz", timeout=2.0).status_code == 200:
+                        break
+                except httpx.TransportError:
+                    pass
+            time.sleep(0.1)
+        yield url
+    finally:
+        proc.send_signal(signal.SIGTERM)  # drains, then exits
         try:
-            from student_worker import demo as student_demo
-        except ImportError:
-            print("[demo] student trainer not installed; done")
-            return 0
-        return student_demo.run(server.url, student_dir, args.dir, steps=args.train_steps)
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
 
 
 if __name__ == "__main__":

@@ -24,6 +24,8 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(PY) benchmarks/serving_overhead.py
 	$(PY) benchmarks/wire_size.py
+	$(PY) benchmarks/step_time.py
+	$(PY) benchmarks/divergence_memory.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache build *.egg-info

@@ -7,7 +7,8 @@ What is measured
   wait for batch-mates), the forward, reply encoding and the client's decode.
 - In-process: `engine.score([engine.prepare(req)])` on the very same `TeacherEngine` object the
   server holds (one copy of the weights, no second model competing for the cores), called on a
-  dedicated thread as the server's device thread is (`--local-thread main`: on the main thread).
+  server's own device thread (the batcher's executor), so both forwards run on one thread with one
+  OpenMP pool (`--local-thread worker|main`: another thread).
   The server is idle while this runs: calls are strictly sequential.
 - Same batch for both: one chat (a 224x224 image + a line of text), 8 answers x 256 tokens,
   temperature 1, the ~5M-parameter tiny Qwen3-VL teacher (`size="s"`, tiny vocabulary), float32
@@ -57,8 +58,9 @@ def _parse() -> argparse.Namespace:
     p.add_argument("--image-size", type=int, default=224, help="side of the square test image; 0 = text-only prompt")
     p.add_argument("--size", default="s", choices=["xs", "s", "m"], help="tiny teacher size (s = ~5M parameters)")
     p.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="torch intra-op threads for the whole process")
-    p.add_argument("--local-thread", choices=["worker", "main"], default="worker",
-                   help="thread of the in-process calls: a dedicated worker like the server's device thread (default) or the main thread")
+    p.add_argument("--local-thread", choices=["device", "worker", "main"], default="device",
+                   help="thread of the in-process calls: the server's own device thread (default: same thread, same OpenMP pool), "
+                        "another dedicated worker, or the main thread")
     p.add_argument("--max-wait-ms", type=float, default=None, help="server batcher wait for batch-mates (default: ServeConfig's)")
     p.add_argument("--cache-dir", type=Path, default=None, help="where the teacher is built and reused (default ~/.cache/sopd/bench-models; 'tmp' = a fresh temp dir)")
     p.add_argument("--seed", type=int, default=0)
@@ -146,7 +148,9 @@ def main(args: argparse.Namespace) -> int:
         # dedicated thread too by default, so both forwards see the same conditions (on the main
         # thread glibc's main malloc arena returns big buffers to the OS between calls: 9k-24k
         # minor page faults per call there vs 7k-9k on a worker, measured). `--local-thread main`.
-        local_pool = ThreadPoolExecutor(1, thread_name_prefix="in-process") if args.local_thread == "worker" else None
+        # `device` (default): the very thread the server scores on. Each thread that runs torch ops
+        # gets its own OpenMP pool; two pools on 2 cores made whichever forward ran second slower.
+        local_pool = {"device": state.batcher._executor, "worker": ThreadPoolExecutor(1, thread_name_prefix="in-process"), "main": None}[args.local_thread]
         rows = []
         for k in args.top_k:
             req = make_request(messages, answers, temperature=1.0, top_k=k)

@@ -57,8 +57,9 @@ class MetricsLogger:
     def log(self, record: dict) -> None:
         self._fh.write(json.dumps({k: _clean(v) for k, v in record.items()}) + "\n")
         if self._bar is not None and record.get("kind") == "train":
-            self._bar.update(record["step"] - self._bar.n)
+            # postfix first: update() redraws, so the bar shows this step's numbers, not the last
             self._bar.set_postfix(loss=f"{record['loss']:.4f}", sel=f"{record.get('selected_frac', 1.0):.2f}", refresh=False)
+            self._bar.update(record["step"] - self._bar.n)
         elif self._bar is not None and record.get("kind") == "eval":
             self._bar.write(f"step {record['step']}: eval_loss {record['eval_loss']:.4f}")
 

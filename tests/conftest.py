@@ -45,3 +45,8 @@ def tiny_student_s(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def qwen_vocab_teacher(tmp_path_factory) -> Path:
     return _build(tmp_path_factory, "teacher", "xs", vocab="qwen")
+
+
+@pytest.fixture(scope="session")
+def qwen_vocab_student(tmp_path_factory) -> Path:
+    return _build(tmp_path_factory, "student", "xs", vocab="qwen")

@@ -56,7 +56,6 @@ import json
 import os
 import shutil
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -65,7 +64,6 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import httpx  # noqa: E402
 
 from sopd.demo import scene  # noqa: E402
 from sopd.models import tiny  # noqa: E402
@@ -148,38 +146,11 @@ def http_teacher(teacher: Path, how: str, threads: int, log: Path):
         with BackgroundServer(ServeConfig(EngineConfig(model=str(teacher)), port=0)) as server:
             yield server.url
         return
-    port_file = log.with_suffix(".port")
-    env = dict(os.environ, TOKENIZERS_PARALLELISM="false")
-    if threads:
-        env["OMP_NUM_THREADS"] = str(threads)
-    cmd = [sys.executable, "-m", "sopd.cli", "teacher", "serve", "--model", str(teacher), "--port", "0",
-           "--port-file", str(port_file), "--log-level", "warning"]
-    with open(log, "w") as out:
-        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT)
-    try:
-        deadline = time.monotonic() + 120
-        url = None
-        while time.monotonic() < deadline:
-            if proc.poll() is not None:
-                raise RuntimeError(f"teacher server exited with {proc.returncode}:\n{log.read_text()[-2000:]}")
-            if url is None and port_file.exists():
-                url = f"http://127.0.0.1:{port_file.read_text().strip()}"
-            if url is not None:
-                try:
-                    if httpx.get(url + "/readyz", timeout=2).status_code == 200:
-                        break
-                except httpx.TransportError:
-                    pass
-            time.sleep(0.1)
-        else:
-            raise TimeoutError("teacher server not ready after 120 s")
+    from teacher_server.serve import teacher_process
+
+    env = {"TOKENIZERS_PARALLELISM": "false", **({"OMP_NUM_THREADS": str(threads)} if threads else {})}
+    with teacher_process(teacher, env=env, log=log) as url:
         yield url
-    finally:
-        proc.terminate()  # drains and exits 0 on SIGTERM
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
 
 
 def run_job(args, student: Path, teacher_addr: str, data: Path, out: Path) -> list[dict]:

@@ -10,14 +10,8 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
-import signal
-import subprocess
 import sys
-import time
 from pathlib import Path
-
-import httpx
 
 import numpy as np
 from PIL import Image, ImageDraw
@@ -47,6 +41,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from sopd.models.tiny import build_tiny
     from sopd.query import _table, query
+    from teacher_server.serve import teacher_process
 
     models = args.dir / "models"
     teacher_dir, student_dir = models / f"teacher-{args.size}", models / f"student-{args.size}"
@@ -56,7 +51,8 @@ def main(argv: list[str] | None = None) -> int:
             build_tiny(role, out, size=args.size)
     image = scene(args.dir / "data" / "scene0.png")
 
-    with teacher_process(teacher_dir, args.dir) as url:
+    print(f"[demo] launching the teacher: sopd teacher serve --model {teacher_dir} --port 0")
+    with teacher_process(teacher_dir) as url:
         print(f"[demo] teacher ready at {url}; the query below is:")
         print(f"       sopd teacher query --teacher {url} --image {image} --prompt 'Where should the robot go?' --answer 'Move left, keep distance.' --top-k 3")
         result = query(url, "Where should the robot go?", "Move left, keep distance.", image=image, top_k=3, temperature=2.0)
@@ -64,38 +60,6 @@ def main(argv: list[str] | None = None) -> int:
         from student_worker import demo as student_demo
 
         return student_demo.run(url, student_dir, args.dir, steps=args.train_steps)
-
-
-@contextlib.contextmanager
-def teacher_process(model: Path, work: Path, timeout: float = 120.0):
-    """`sopd teacher serve` in its own process (port 0, read back from --port-file); SIGTERM at the end."""
-    port_file = work / "teacher.port"
-    port_file.unlink(missing_ok=True)
-    cmd = [sys.executable, "-m", "sopd.cli", "teacher", "serve", "--model", str(model), "--port", "0", "--port-file", str(port_file), "--log-level", "warning"]
-    print("[demo] launching the teacher:", " ".join(cmd[2:]).replace("sopd.cli", "sopd", 1))
-    proc = subprocess.Popen(cmd)
-    try:
-        deadline = time.monotonic() + timeout
-        while True:
-            if proc.poll() is not None:
-                raise RuntimeError(f"the teacher exited with code {proc.returncode} during start-up")
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"the teacher was not ready after {timeout:.0f}s")
-            if port_file.exists():
-                url = f"http://127.0.0.1:{port_file.read_text().strip()}"
-                try:
-                    if httpx.get(url + "/readyz", timeout=2.0).status_code == 200:
-                        break
-                except httpx.TransportError:
-                    pass
-            time.sleep(0.1)
-        yield url
-    finally:
-        proc.send_signal(signal.SIGTERM)  # drains, then exits
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
 
 
 if __name__ == "__main__":

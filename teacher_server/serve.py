@@ -1,18 +1,26 @@
 """`sopd teacher serve`: bind the socket, answer health, load the model, serve, drain on SIGTERM.
 
-Also `BackgroundServer`, the same server on a thread of the calling process (tests, benchmarks,
-the demo): a real uvicorn on a real socket, not an in-process ASGI shortcut.
+Also two ways to run one from Python (tests, benchmarks, the demo): `BackgroundServer`, the same
+server on a thread of the calling process (a real uvicorn on a real socket, not an in-process ASGI
+shortcut), and `teacher_process`, the `sopd teacher serve` command as its own process (no shared
+GIL or OpenMP pool with the caller, which matters when a student trains beside it).
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import logging
+import os
 import signal
 import socket
+import subprocess
+import sys
+import tempfile
 import threading
 import time
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import httpx
@@ -84,6 +92,46 @@ class BackgroundServer:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+@contextlib.contextmanager
+def teacher_process(
+    model: str | Path, *, args: Sequence[str] = (), env: dict[str, str] | None = None, log: Path | None = None, timeout: float = 120.0
+) -> Iterator[str]:
+    """`sopd teacher serve --model MODEL --port 0 ARGS...` as a child process; yields its URL once
+    /readyz answers 200, and stops it with SIGTERM (it drains, then exits 0) when the block ends."""
+    with tempfile.TemporaryDirectory(prefix="sopd-teacher-") as tmp:
+        port_file = Path(tmp) / "port"
+        cmd = [sys.executable, "-m", "sopd.cli", "teacher", "serve", "--model", str(model), "--port", "0",
+               "--port-file", str(port_file), "--log-level", "warning", *args]
+        out = open(log, "w") if log else subprocess.DEVNULL
+        proc = subprocess.Popen(cmd, env={**os.environ, **(env or {})}, stdout=out, stderr=subprocess.STDOUT if log else None)
+        try:
+            deadline = time.monotonic() + timeout
+            while True:
+                if proc.poll() is not None:
+                    tail = log.read_text()[-2000:] if log else ""
+                    raise RuntimeError(f"sopd teacher serve exited with {proc.returncode} during start-up\n{tail}")
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f"sopd teacher serve not ready after {timeout:.0f}s")
+                if port_file.exists():
+                    url = f"http://127.0.0.1:{port_file.read_text().strip()}"
+                    try:
+                        if httpx.get(url + "/readyz", timeout=2.0).status_code == 200:
+                            break
+                    except httpx.TransportError:
+                        pass
+                time.sleep(0.1)
+            yield url
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+            if log:
+                out.close()
 
 
 # ---- CLI --------------------------------------------------------------------------------------

@@ -113,6 +113,8 @@ class TeacherEngine:
         self.config = config
         self.device = _resolve_device(config.device)
         self.dtype = _resolve_dtype(config.dtype, self.device)
+        if config.model.startswith(("/", ".", "~")) and not Path(config.model).expanduser().exists():
+            raise FileNotFoundError(f"model folder {config.model} does not exist (build one with `sopd models tiny` or give a hub id)")
         t0 = time.perf_counter()
         self.model = load_model(config.model, dtype=str(self.dtype).removeprefix("torch."), device=str(self.device), revision=config.revision)
         self.processor = load_processor(config.model, revision=config.revision)

@@ -138,7 +138,11 @@ def _openapi(app: FastAPI) -> dict:
     return app.openapi_schema
 
 
-def create_app(config: ServeConfig, engine_factory: Callable[[EngineConfig], TeacherEngine] = TeacherEngine) -> FastAPI:
+def create_app(
+    config: ServeConfig,
+    engine_factory: Callable[[EngineConfig], TeacherEngine] = TeacherEngine,
+    on_load_error: Callable[[str], None] | None = None,
+) -> FastAPI:
     state = _State(config)
     m = state.metrics
 
@@ -148,6 +152,8 @@ def create_app(config: ServeConfig, engine_factory: Callable[[EngineConfig], Tea
         except Exception as e:  # noqa: BLE001 - reported by /readyz and every request
             log.exception("model failed to load")
             state.load_error = f"{type(e).__name__}: {e}"
+            if on_load_error is not None:
+                on_load_error(state.load_error)
             return
         batcher: Batcher[Prepared, object] = Batcher(
             engine.score, lambda p: p.n_tokens, max_batch_tokens=config.engine.max_batch_tokens, max_wait_ms=config.max_wait_ms, max_queue=config.max_queue

@@ -42,8 +42,8 @@ def bind(host: str, port: int) -> socket.socket:
     return sock
 
 
-def _uvicorn(config: ServeConfig, log_level: str = "info") -> uvicorn.Server:
-    app = create_app(config)
+def _uvicorn(config: ServeConfig, log_level: str = "info", on_load_error=None) -> uvicorn.Server:
+    app = create_app(config, on_load_error=on_load_error)
     return uvicorn.Server(
         uvicorn.Config(app, log_level=log_level, timeout_graceful_shutdown=30, access_log=False, lifespan="on")
     )
@@ -190,5 +190,17 @@ def serve_main(args: argparse.Namespace) -> int:
     # uvicorn drains on SIGTERM, restores the previous handler and re-raises the signal; with the
     # default handler that is exit -15. A drained shutdown is a clean one: make the re-raise a no-op.
     signal.signal(signal.SIGTERM, lambda signum, frame: None)
-    _uvicorn(config, args.log_level).run(sockets=[sock])
+    failed: list[str] = []
+
+    def load_failed(error: str) -> None:
+        # Fail fast: a replica that cannot load its model should exit so its supervisor sees it,
+        # not sit there answering 503 forever.
+        failed.append(error)
+        server.should_exit = True
+
+    server = _uvicorn(config, args.log_level, on_load_error=load_failed)
+    server.run(sockets=[sock])
+    if failed:
+        log.error("model %s failed to load: %s", args.model, failed[0])
+        return 1
     return 0

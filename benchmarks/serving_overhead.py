@@ -35,14 +35,12 @@ from __future__ import annotations
 
 import argparse
 import gc
-import hashlib
 import io
 import json
 import os
 import platform
 import statistics
 import sys
-import tempfile
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -85,21 +83,6 @@ from teacher_server.http import ServeConfig  # noqa: E402
 from teacher_server.serve import BackgroundServer  # noqa: E402
 
 
-def teacher_dir(size: str, vocab: str, seed: int, cache_dir: Path | None) -> Path:
-    """Build the tiny teacher once and reuse it; the folder name carries a hash of tiny.py, so a
-    change to the presets rebuilds instead of benchmarking a stale model."""
-    if cache_dir is not None and str(cache_dir) == "tmp":
-        return tiny.build_tiny("teacher", Path(tempfile.mkdtemp(prefix="sopd-bench-")) / "teacher", size=size, vocab=vocab, seed=seed)
-    root = cache_dir or Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "sopd" / "bench-models"
-    src = hashlib.sha256(Path(tiny.__file__).read_bytes()).hexdigest()[:10]
-    out = root / f"teacher-{size}-{vocab}-seed{seed}-{src}"
-    if not (out / "sopd_preset.json").exists():
-        tmp = out.with_name(out.name + f".tmp{os.getpid()}")
-        tiny.build_tiny("teacher", tmp, size=size, vocab=vocab, seed=seed)
-        tmp.rename(out)
-    return out
-
-
 def test_image(side: int, seed: int) -> bytes:
     """A deterministic photo-like PNG: smooth gradients plus noise."""
     rng = np.random.default_rng(seed)
@@ -118,7 +101,7 @@ def main(args: argparse.Namespace) -> int:
     t_start = time.perf_counter()
     load0 = os.getloadavg()[0]
     torch.set_num_threads(args.threads)
-    model_dir = teacher_dir(args.size, "tiny", args.seed, args.cache_dir)
+    model_dir = tiny.cached_tiny("teacher", args.size, "tiny", args.seed, args.cache_dir)
     preset = json.loads((model_dir / "sopd_preset.json").read_text())
 
     serve_kw = {} if args.max_wait_ms is None else {"max_wait_ms": args.max_wait_ms}

@@ -50,7 +50,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import hashlib
 import io
 import json
 import os
@@ -101,21 +100,6 @@ def _parse(argv=None) -> argparse.Namespace:
                    help="where the models are built and reused (default ~/.cache/sopd/bench-models; 'tmp' = a fresh temp dir)")
     p.add_argument("--verbose", action="store_true", help="show the trainer's own output")
     return p.parse_args(argv)
-
-
-def model_dir(role: str, size: str, seed: int, cache_dir: Path | None, tmp: Path) -> Path:
-    """Build a tiny model once and reuse it; the folder name carries a hash of tiny.py, so a change
-    to the presets rebuilds instead of benchmarking a stale model."""
-    if cache_dir is not None and str(cache_dir) == "tmp":
-        return tiny.build_tiny(role, tmp / "models" / role, size=size, seed=seed)
-    root = cache_dir or Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "sopd" / "bench-models"
-    src = hashlib.sha256(Path(tiny.__file__).read_bytes()).hexdigest()[:10]
-    out = root / f"{role}-{size}-tiny-seed{seed}-{src}"
-    if not (out / "sopd_preset.json").exists():
-        part = out.with_name(out.name + f".tmp{os.getpid()}")
-        tiny.build_tiny(role, part, size=size, seed=seed)
-        part.rename(out)
-    return out
 
 
 def write_data(folder: Path, n: int) -> Path:
@@ -186,8 +170,8 @@ def main(argv=None) -> int:
     load0 = os.getloadavg()
     tmp = Path(tempfile.mkdtemp(prefix="sopd-step-time-"))
     try:
-        teacher = model_dir("teacher", args.size, args.seed, args.cache_dir, tmp)
-        student = model_dir("student", args.size, args.seed, args.cache_dir, tmp)
+        teacher = tiny.cached_tiny("teacher", args.size, "tiny", args.seed, args.cache_dir)
+        student = tiny.cached_tiny("student", args.size, "tiny", args.seed, args.cache_dir)
         data = write_data(tmp / "data", args.records)
         rows: dict[str, list[dict]] = {"http": [], "local": []}
         t_start = time.perf_counter()

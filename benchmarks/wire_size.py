@@ -22,10 +22,7 @@ Run: `.venv/bin/python benchmarks/wire_size.py [--answers 8 --answer-len 256] [-
 from __future__ import annotations
 
 import argparse
-import hashlib
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -48,20 +45,6 @@ TEXT = (
 )
 
 
-def teacher_dir(size: str, vocab: str, seed: int, cache_dir: Path | None) -> Path:
-    """Build the tiny teacher once and reuse it (folder name carries a hash of tiny.py)."""
-    if cache_dir is not None and str(cache_dir) == "tmp":
-        return tiny.build_tiny("teacher", Path(tempfile.mkdtemp(prefix="sopd-bench-")) / "teacher", size=size, vocab=vocab, seed=seed)
-    root = cache_dir or Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "sopd" / "bench-models"
-    src = hashlib.sha256(Path(tiny.__file__).read_bytes()).hexdigest()[:10]
-    out = root / f"teacher-{size}-{vocab}-seed{seed}-{src}"
-    if not (out / "sopd_preset.json").exists():
-        tmp = out.with_name(out.name + f".tmp{os.getpid()}")
-        tiny.build_tiny("teacher", tmp, size=size, vocab=vocab, seed=seed)
-        tmp.rename(out)
-    return out
-
-
 def _parse() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--top-k", type=int, nargs="+", default=[1, 20, 64, 256], help="k values (k=0 is always measured as the baseline)")
@@ -79,7 +62,7 @@ def main(args: argparse.Namespace) -> int:
     from teacher_server.engine import EngineConfig, TeacherEngine  # torch: only after argparse
 
     t = time.perf_counter()
-    model_dir = teacher_dir("xs", "qwen", args.seed, args.cache_dir)
+    model_dir = tiny.cached_tiny("teacher", "xs", "qwen", args.seed, args.cache_dir)
     t_build = time.perf_counter() - t
     t = time.perf_counter()
     engine = TeacherEngine(EngineConfig(model=str(model_dir), device="cpu", dtype="float32", max_top_k=max([256, *args.top_k])))

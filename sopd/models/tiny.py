@@ -558,6 +558,28 @@ def build_tiny(role: str, out: str | Path, size: str = "s", vocab: str = "tiny",
     return out
 
 
+def cached_tiny(role: str, size: str = "s", vocab: str = "tiny", seed: int = 0, cache_dir: str | Path | None = None) -> Path:
+    """`build_tiny` once per (role, size, vocab, seed, version of this file), then reuse it.
+
+    The folder name carries a hash of this module, so a change to the presets rebuilds instead of
+    reusing a stale model. cache_dir None = ~/.cache/sopd/bench-models; "tmp" = a fresh temp dir.
+    """
+    import hashlib
+    import os
+    import tempfile
+
+    if cache_dir is not None and str(cache_dir) == "tmp":
+        return build_tiny(role, Path(tempfile.mkdtemp(prefix="sopd-tiny-")) / role, size=size, vocab=vocab, seed=seed)
+    root = Path(cache_dir) if cache_dir else Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "sopd" / "bench-models"
+    src = hashlib.sha256(Path(__file__).read_bytes()).hexdigest()[:10]
+    out = root / f"{role}-{size}-{vocab}-seed{seed}-{src}"
+    if not (out / "sopd_preset.json").exists():
+        part = out.with_name(out.name + f".tmp{os.getpid()}")  # built aside, then one rename
+        build_tiny(role, part, size=size, vocab=vocab, seed=seed)
+        part.rename(out)
+    return out
+
+
 def _add_json_keys(path: Path, keys: dict) -> None:
     data = json.loads(path.read_text())
     data.update(keys)

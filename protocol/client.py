@@ -17,7 +17,7 @@ import itertools
 import random
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import httpx
@@ -116,16 +116,21 @@ class _Balancer:
                 ep.benched_until = time.monotonic() + 1.0
 
     def build(self, ep: _Endpoint, req: ScoreRequest, images: Mapping[str, bytes], force_images: bool) -> bytes:
-        wanted = list(dict.fromkeys(req.image_hashes()))
-        missing = [h for h in wanted if h not in images and h not in ep.images]
-        if missing:
-            raise SopdError(ErrorCode.INVALID_REQUEST, f"images: no bytes given for image {missing[0]}", "images")
-        send = [h for h in wanted if h in images and (force_images or h not in ep.images)]
-        req = req.model_copy(update={"images": [ImageBlob(sha256=h, data=images[h]) for h in send]})
-        return codec.encode_request(req, self.content_type)
+        return codec.encode_request(with_images(req, images, held=ep.images, force=force_images), self.content_type)
 
     def headers(self) -> dict[str, str]:
         return {"content-type": self.content_type, "accept": self.content_type}
+
+
+def with_images(req: ScoreRequest, images: Mapping[str, bytes], held: Collection[str], force: bool = False) -> ScoreRequest:
+    """`req` carrying the bytes of each image it refers to that the teacher does not hold yet
+    (`held`), or of every image when `force` (after an image_not_found). images: sha256 -> bytes."""
+    wanted = list(dict.fromkeys(req.image_hashes()))
+    missing = [h for h in wanted if h not in images and h not in held]
+    if missing:
+        raise SopdError(ErrorCode.INVALID_REQUEST, f"images: no bytes given for image {missing[0]}", "images")
+    send = [h for h in wanted if h in images and (force or h not in held)]
+    return req.model_copy(update={"images": [ImageBlob(sha256=h, data=images[h]) for h in send]})
 
 
 def make_request(

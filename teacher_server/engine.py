@@ -174,6 +174,12 @@ class TeacherEngine:
         ids = self.tokenizer(text, add_special_tokens=add_special_tokens)["input_ids"]
         return ids, self.token_texts(ids)
 
+    def detokenize(self, ids: list[int]) -> tuple[str, list[str]]:
+        bad = [i for i in ids if not 0 <= i < self.vocab_size]
+        if bad:
+            raise SopdError(ErrorCode.INVALID_REQUEST, f"ids: {bad[0]} is outside the vocabulary (size {self.vocab_size})", "ids")
+        return self.tokenizer.decode(ids), self.token_texts(ids)
+
     def token_texts(self, ids: list[int]) -> list[str]:
         return [self.tokenizer.decode([i]) for i in ids]
 

@@ -250,11 +250,8 @@ def create_app(
 
     @app.post("/v1/detokenize", response_model=DetokenizeReply)
     async def detokenize(body: DetokenizeRequest) -> DetokenizeReply:
-        engine = state.ready_engine()
-        bad = [i for i in body.ids if not 0 <= i < engine.vocab_size]
-        if bad:
-            raise SopdError(ErrorCode.INVALID_REQUEST, f"ids: {bad[0]} is outside the vocabulary (size {engine.vocab_size})", "ids")
-        return DetokenizeReply(text=engine.tokenizer.decode(body.ids), tokens=engine.token_texts(body.ids))
+        text, tokens = state.ready_engine().detokenize(body.ids)
+        return DetokenizeReply(text=text, tokens=tokens)
 
     @app.get("/healthz")
     async def healthz() -> dict:

@@ -43,9 +43,9 @@ from pathlib import Path
 
 import torch
 
-from protocol.client import make_request
+from protocol.client import make_request, with_images
 from protocol.errors import ErrorCode, SopdError
-from protocol.schema import DetokenizeReply, ImageBlob, ScoreReply, ScoreRequest, TeacherInfo, TokenizeReply, VocabReply
+from protocol.schema import DetokenizeReply, ScoreReply, ScoreRequest, TeacherInfo, TokenizeReply, VocabReply
 from teacher_server.engine import EngineConfig, TeacherEngine
 
 LOCAL_PREFIX = "local:"
@@ -127,15 +127,9 @@ class LocalTeacher:
 
     @staticmethod
     def _score(engine: TeacherEngine, req: ScoreRequest, images: Mapping[str, bytes], force_images: bool) -> ScoreReply:
-        # The client's `_Balancer.build`, with "what this endpoint holds" read off the engine itself.
-        wanted = list(dict.fromkeys(req.image_hashes()))
-        held = {h for h in wanted if h in engine.images}
-        missing = [h for h in wanted if h not in images and h not in held]
-        if missing:
-            raise SopdError(ErrorCode.INVALID_REQUEST, f"images: no bytes given for image {missing[0]}", "images")
-        send = [h for h in wanted if h in images and (force_images or h not in held)]
-        req = req.model_copy(update={"images": [ImageBlob(sha256=h, data=images[h]) for h in send]})
-        prepared = engine.prepare(req)
+        # As the HTTP client, with "what the teacher holds" read off the engine itself.
+        held = {h for h in req.image_hashes() if h in engine.images}
+        prepared = engine.prepare(with_images(req, images, held=held, force=force_images))
         return engine.score([prepared])[0]
 
     # ---- the other endpoints -----------------------------------------------------------------
@@ -152,11 +146,8 @@ class LocalTeacher:
         return TokenizeReply(ids=ids, tokens=tokens)
 
     def detokenize(self, ids: Sequence[int]) -> DetokenizeReply:
-        engine = self.engine
-        bad = [i for i in ids if not 0 <= i < engine.vocab_size]
-        if bad:
-            raise SopdError(ErrorCode.INVALID_REQUEST, f"ids: {bad[0]} is outside the vocabulary (size {engine.vocab_size})", "ids")
-        return DetokenizeReply(text=engine.tokenizer.decode(list(ids)), tokens=engine.token_texts(list(ids)))
+        text, tokens = self.engine.detokenize(list(ids))
+        return DetokenizeReply(text=text, tokens=tokens)
 
     # ---- lifetime ----------------------------------------------------------------------------
 

@@ -20,8 +20,9 @@ Contracts:
 from __future__ import annotations
 
 import hashlib
+import io
+from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -40,6 +41,7 @@ class StudentPrompt:
     mm_token_type_ids: torch.Tensor | None  # [P] 1 at image tokens (Qwen-VL mrope needs it)
     pixel_values: torch.Tensor | None  # [patches, D] the student's image processor output
     image_grid_thw: torch.Tensor | None  # [n_images, 3]
+    image_bytes: tuple[bytes, ...] = ()  # the files as read for this rendering, reused for the teacher
 
     @property
     def length(self) -> int:
@@ -54,8 +56,8 @@ def tokenizer_of(processor):
     return getattr(processor, "tokenizer", processor)
 
 
-def load_image(path: Path) -> Image.Image:
-    with Image.open(path) as img:
+def load_image(data: bytes) -> Image.Image:
+    with Image.open(io.BytesIO(data)) as img:
         return img.convert("RGB")
 
 
@@ -63,14 +65,15 @@ def render_prompt(record: Record, processor) -> StudentPrompt:
     """Apply the student's chat template (with the generation prompt) and its image processor."""
     if is_vision_processor(processor):
         text = processor.apply_chat_template(record.prompt, add_generation_prompt=True, tokenize=False)
-        images = [load_image(p) for p in record.images] or None
-        enc = processor(text=[text], images=images, return_tensors="pt")
+        data = tuple(p.read_bytes() for p in record.images)  # read once: the teacher gets these bytes too
+        enc = processor(text=[text], images=[load_image(d) for d in data] or None, return_tensors="pt")
         return StudentPrompt(
             index=record.index,
             input_ids=enc["input_ids"][0],
             mm_token_type_ids=enc["mm_token_type_ids"][0] if "mm_token_type_ids" in enc else None,
             pixel_values=enc.get("pixel_values"),
             image_grid_thw=enc.get("image_grid_thw"),
+            image_bytes=data,
         )
     if record.images:
         raise DataError(f"{record.source}: the record has images but the student is a text-only model")
@@ -233,16 +236,19 @@ def answer_logits(model, batch: AnswerBatch) -> torch.Tensor:
 # ---------------------------------------------------------------------------------------------
 
 
-def teacher_messages(record: Record) -> tuple[list[Message], dict[str, bytes]]:
-    """The prompt as protocol messages, images by sha256, plus the bytes of those images."""
+def teacher_messages(record: Record, image_bytes: Sequence[bytes] = ()) -> tuple[list[Message], dict[str, bytes]]:
+    """The prompt as protocol messages, images by sha256, plus the bytes of those images.
+
+    image_bytes: the record's image files already read (`StudentPrompt.image_bytes`); else read here.
+    """
     blobs: dict[str, bytes] = {}
-    images = iter(record.images)
+    images = iter(image_bytes or [p.read_bytes() for p in record.images])
     messages = []
     for m in record.prompt:
         parts = []
         for p in m["content"]:
             if p["type"] == "image":
-                data = next(images).read_bytes()
+                data = next(images)
                 digest = hashlib.sha256(data).hexdigest()
                 blobs[digest] = data
                 parts.append(ImagePart(sha256=digest))

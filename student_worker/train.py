@@ -536,7 +536,7 @@ class Recipe:
             return
         records = records if records is not None else self.records
         for prompt, answers in zip(mb.prompts, mb.answers):
-            messages, images = teacher_messages(records[prompt.index])
+            messages, images = teacher_messages(records[prompt.index], prompt.image_bytes)
             mb.futures.append(self.pool.submit(_timed_score, self.client, messages, answers, images, self.cfg))
 
     def _join(self, mb: _Micro, totals: StepTotals | None) -> TeacherTargets | None:

@@ -77,7 +77,7 @@ from PIL import Image  # noqa: E402
 from protocol import codec  # noqa: E402
 from protocol.client import TeacherClient, make_request  # noqa: E402
 from protocol.schema import sha256_hex  # noqa: E402
-from sopd.models import tiny  # noqa: E402
+from models import tiny  # noqa: E402
 from teacher_server.engine import EngineConfig  # noqa: E402
 from teacher_server.http import ServeConfig  # noqa: E402
 from teacher_server.serve import BackgroundServer  # noqa: E402

@@ -65,7 +65,7 @@ sys.path.insert(0, str(ROOT))
 
 
 from sopd.demo import scene  # noqa: E402
-from sopd.models import tiny  # noqa: E402
+from models import tiny  # noqa: E402
 from student_worker.config import TrainConfig  # noqa: E402
 from student_worker.metrics import read_jsonl  # noqa: E402
 from student_worker.train import train  # noqa: E402

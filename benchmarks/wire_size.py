@@ -30,7 +30,7 @@ import numpy as np
 
 from protocol import codec
 from protocol.client import make_request
-from sopd.models import tiny
+from models import tiny
 
 QWEN_VOCAB = tiny.QWEN_MODEL_VOCAB  # 151,936
 FULL_FP16 = QWEN_VOCAB * 2

@@ -19,7 +19,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     query.add_cli(teacher)
     if _wants(("models",)):
-        from sopd.models import tiny
+        from models import tiny
 
         tiny.add_cli(models)
     if _wants(("teacher", "serve")):

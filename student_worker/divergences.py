@@ -42,6 +42,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from models import distributions
+from models.distributions import compute_dtype, tempered_logprobs
+
 __all__ = [
     "LOG_FLOOR",
     "METHODS",
@@ -74,11 +77,6 @@ LOG_FLOOR = -1.0e4
 DivergenceName = Literal["jsd", "generalized_jsd", "forward_kl", "reverse_kl"]
 SelectName = Literal["all", "entropy", "top_fraction"]
 NormalizeName = Literal["selected", "tokens", "sum"]
-
-
-def _compute_dtype(dtype: torch.dtype) -> torch.dtype:
-    """fp32 for bf16/fp16/fp32 inputs; fp64 stays fp64."""
-    return torch.promote_types(dtype, torch.float32)
 
 
 def _floor(logp: Tensor) -> Tensor:
@@ -178,19 +176,13 @@ class TeacherTargets:
 
 def tail_logprob_from_topk(topk_logprobs: Tensor) -> Tensor:
     """[N, k] -> [N] fp32: log(1 - sum_j exp(topk_logprobs_j)), -inf when the top-k hold all mass."""
-    lse = topk_logprobs.to(_compute_dtype(topk_logprobs.dtype)).logsumexp(-1)
+    lse = topk_logprobs.to(compute_dtype(topk_logprobs.dtype)).logsumexp(-1)
     return _log1mexp(lse)
 
 
 # --------------------------------------------------------------------------------------------------
 # Log-prob preparation
 # --------------------------------------------------------------------------------------------------
-
-
-def tempered_logprobs(student_logits: Tensor, lam: float) -> Tensor:
-    """[N, V] raw logits (any float dtype) -> [N, V] log_softmax(z / lam) in fp32 (fp64 kept)."""
-    z = student_logits.to(_compute_dtype(student_logits.dtype))
-    return torch.log_softmax(z / lam, dim=-1)
 
 
 def renormalize_logprobs(logprobs: Tensor, dtype: torch.dtype = torch.float32) -> Tensor:
@@ -226,12 +218,12 @@ def teacher_bins(topk_logprobs: Tensor, tail_logprob: Tensor, dtype: torch.dtype
 
 def teacher_entropy(logprobs: Tensor, *, chunk_size: int | None = None) -> Tensor:
     """[N, B] teacher log-probs -> [N] entropy -sum p log p in fp32 (no grad; chunked over rows)."""
-    dtype = _compute_dtype(logprobs.dtype)
+    dtype = compute_dtype(logprobs.dtype)
     with torch.no_grad():
         parts = []
         for block in logprobs.split(chunk_size or max(1, logprobs.shape[0]), dim=0):
             lp = renormalize_logprobs(block, dtype)
-            parts.append(-(lp.exp() * lp).sum(-1))
+            parts.append(distributions.entropy(lp))
         return torch.cat(parts) if parts else logprobs.new_zeros(0, dtype=dtype)
 
 
@@ -515,7 +507,7 @@ def _chunk_loop(
 
     With ``grad`` [N, V] given, each chunk's gradient of sum(values) is written into it as well.
     """
-    values = torch.zeros(logits.shape[0], dtype=_compute_dtype(logits.dtype), device=logits.device)
+    values = torch.zeros(logits.shape[0], dtype=compute_dtype(logits.dtype), device=logits.device)
     # a contiguous selection (e.g. select="all") is read through views, not [chunk, V] copies
     first = int(rows[0]) if rows.numel() else 0
     contiguous = int(rows[-1]) - first + 1 == rows.numel() if rows.numel() else True
@@ -644,7 +636,7 @@ def distillation_loss(
     n_selected, n_tokens = int(rows.numel()), int(valid.sum())
     mean_entropy = None
     if entropy is not None and n_tokens:
-        mean_entropy = float(entropy[valid].to(_compute_dtype(entropy.dtype)).mean())
+        mean_entropy = float(entropy[valid].to(compute_dtype(entropy.dtype)).mean())
     return DistillationResult(
         loss=normalize_loss(loss_sum, n_selected, n_tokens, config.normalize),
         loss_sum=loss_sum,
@@ -657,7 +649,7 @@ def distillation_loss(
 
 
 def _cross_entropy_rows(z: Tensor, target_ids: Tensor) -> Tensor:
-    return F.cross_entropy(z.to(_compute_dtype(z.dtype)), target_ids.long(), reduction="none")
+    return F.cross_entropy(z.to(compute_dtype(z.dtype)), target_ids.long(), reduction="none")
 
 
 def sft_loss(

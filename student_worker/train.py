@@ -245,7 +245,7 @@ class Recipe:
 
         # 3. the teacher, before the student's weights load: attach check, and the pool that
         #    keeps one request per prompt in flight
-        from sopd.models.loading import load_processor, model_info
+        from models.loading import load_processor, model_info
 
         self.processor = load_processor(cfg.model)
         self.tokenizer = tokenizer_of(self.processor)
@@ -319,7 +319,7 @@ class Recipe:
         self._install_signal_handlers()
 
     def _load_student(self):
-        from sopd.models.loading import load_model
+        from models.loading import load_model
 
         cfg = self.cfg
         weights = self.ckpt / "model" if (self.ckpt is not None and not cfg.lora) else cfg.model

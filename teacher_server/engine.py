@@ -30,7 +30,9 @@ from transformers import DynamicCache
 from protocol.errors import ErrorCode, SopdError
 from protocol.fingerprint import fingerprint, tokenizer_vocab
 from protocol.schema import Limits, Message, ScoreReply, ScoreRequest, TeacherInfo, TokenizerFingerprint
-from sopd.models.loading import load_model, load_processor
+from models import distributions
+from models.distributions import tempered_logprobs
+from models.loading import load_model, load_processor
 from teacher_server.images import ImageCache, ProcessedImage, decode_image
 
 log = logging.getLogger(__name__)
@@ -93,8 +95,8 @@ def reduce_logits(
     The tail is the exact log-mass outside the top-k (logsumexp over the rest), not log1p(-sum),
     which loses all precision when the top-k hold nearly everything.
     """
-    logp = torch.log_softmax(logits.float() / temperature, dim=-1)
-    entropy = -(logp.exp() * logp).sum(-1)
+    logp = tempered_logprobs(logits, temperature)
+    entropy = distributions.entropy(logp)
     sampled = logp.gather(-1, targets[:, None]).squeeze(-1)
     out = {"entropy": entropy, "sampled_logprob": sampled}
     if top_k > 0:

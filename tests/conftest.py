@@ -1,8 +1,8 @@
 """Shared fixtures: tiny model folders built once per test session (pytest builds a fixture only
 when a test asks for it, so the size-s and real-vocabulary folders cost nothing otherwise).
 
-Each fixture returns the `Path` of a folder made by `sopd.models.tiny.build_tiny` (seed 0), to be
-loaded with `sopd.models.loading.load_model` / `load_processor`:
+Each fixture returns the `Path` of a folder made by `models.tiny.build_tiny` (seed 0), to be
+loaded with `models.loading.load_model` / `load_processor`:
 
 - `tiny_teacher`, `tiny_student`: size xs (~0.35M / ~0.24M parameters), tiny vocabulary (~0.3 s each)
 - `tiny_teacher_s`, `tiny_student_s`: size s (~4.6M / ~4.0M parameters), tiny vocabulary (~1 s each)
@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from sopd.models.tiny import build_tiny
+from models.tiny import build_tiny
 
 
 def _build(factory, role: str, size: str, vocab: str = "tiny") -> Path:

@@ -25,7 +25,7 @@ import torch
 from PIL import Image
 from safetensors.numpy import save as st_save
 
-from sopd.models.loading import load_model, load_processor
+from models.loading import load_model, load_processor
 
 # ---------------------------------------------------------------------------------------------
 # Images
@@ -220,7 +220,7 @@ def build_text_lm(out: Path, seed: int = 0) -> Path:
     """A tiny random Qwen2ForCausalLM with the tiny teacher tokenizer and its chat template."""
     from transformers import Qwen2Config, Qwen2ForCausalLM
 
-    from sopd.models.tiny import build_tokenizer
+    from models.tiny import build_tokenizer
 
     tok = build_tokenizer("teacher")
     ids = tok.convert_tokens_to_ids

@@ -17,7 +17,8 @@ import torch
 from PIL import Image
 from safetensors.torch import load_file
 
-from sopd.models import loading, tiny
+from models import loading, tiny
+from models.distributions import entropy, tempered_entropy, tempered_logprobs
 
 CHAT = [{"role": "user", "content": [{"type": "image"},
                                      {"type": "text", "text": "Where should the robot go?"}]}]
@@ -39,7 +40,7 @@ def _random_text_entropy(model, n_text_tokens: int, seed: int = 7) -> torch.Tens
     # Many short sequences: positions within one random sequence are strongly correlated.
     ids = torch.randint(0, n_text_tokens, (16, 32), generator=torch.Generator().manual_seed(seed))
     with torch.no_grad():
-        return tiny.tempered_entropy(model(input_ids=ids).logits).flatten()
+        return tempered_entropy(model(input_ids=ids).logits, tiny.MASK_TEMPERATURE).flatten()
 
 
 @pytest.mark.parametrize(
@@ -144,7 +145,7 @@ def test_tiny_vocabularies_identical(tiny_teacher, tiny_student):
 
 
 def _vocab_digest_code() -> str:
-    return ("import hashlib, json; from sopd.models.tiny import build_tokenizer; "
+    return ("import hashlib, json; from models.tiny import build_tokenizer; "
             "t = build_tokenizer('student'); "
             "print(hashlib.sha256(json.dumps(sorted(t.get_vocab().items())).encode()).hexdigest())")
 
@@ -257,3 +258,16 @@ def test_cli_builds_a_preset(tmp_path, capsys):
     assert "qwen2_5_vl student" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         parser.parse_args(["tiny", "--role", "critic", "--out", str(tmp_path)])
+
+
+def test_tempered_entropy_is_finite_with_masked_logits():
+    """A -inf logit (a suppressed row) has p = 0 and adds nothing: not 0 * -inf = NaN."""
+    z = torch.tensor([[0.0, 0.0, float("-inf")], [1.0, 2.0, 3.0]])
+    h = tempered_entropy(z, 2.0)
+    assert torch.isfinite(h).all()
+    assert h[0].item() == pytest.approx(np.log(2.0), abs=1e-6)  # two equal bins left
+    lp = torch.log_softmax(z[1] / 2.0, -1)
+    assert h[1].item() == pytest.approx(float(-(lp.exp() * lp).sum()), abs=1e-6)
+    assert tempered_logprobs(z.bfloat16(), 2.0).dtype == torch.float32
+    assert entropy(torch.log(torch.tensor([1.0, 0.0]))).item() == 0.0
+

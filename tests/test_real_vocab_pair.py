@@ -6,7 +6,7 @@ import pytest
 
 from protocol.fingerprint import compare, tokenizer_vocab
 from protocol.schema import Message
-from sopd.models.loading import load_model, load_processor
+from models.loading import load_model, load_processor
 from student_worker.train import AttachError, attach_check
 from teacher_server.local import LocalTeacher
 

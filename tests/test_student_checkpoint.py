@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from sopd.models.loading import load_model, load_processor
+from models.loading import load_model, load_processor
 from student_worker import checkpoint
 from student_worker.config import TrainConfig
 from student_worker.metrics import MetricsLogger, read_jsonl

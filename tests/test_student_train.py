@@ -27,7 +27,7 @@ from student_fixtures import (  # noqa: F401 (fixtures)
 
 from protocol.fingerprint import fingerprint, tokenizer_vocab
 from protocol.schema import Limits, TeacherInfo, VocabReply
-from sopd.models.loading import load_model, load_processor
+from models.loading import load_model, load_processor
 from student_worker import checkpoint
 from student_worker.data import ShardedBatches, load_records
 from student_worker.rollout import (

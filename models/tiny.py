@@ -1,7 +1,7 @@
 """`sopd models tiny`: build random Qwen3-VL teacher / Qwen2.5-VL student presets, fully offline.
 
 A preset is a Hugging Face folder (safetensors weights, config, tokenizer, image-processor config,
-chat template) that `sopd.models.loading` loads back exactly like a real hub checkout of
+chat template) that `models.loading` loads back exactly like a real hub checkout of
 Qwen3-VL-8B (teacher) or Qwen2.5-VL-3B (student). Only the sizes are tiny: the image processors,
 chat templates, special-token layout and tying are the real ones, so prompt lengths, image-token
 counts and tokenizer compatibility behave as in production.
@@ -451,14 +451,6 @@ def _final_norm(model):
     return model.model.language_model.norm
 
 
-def tempered_entropy(logits, temperature: float = MASK_TEMPERATURE):
-    """Entropy (nats) of softmax(logits / T) over the last dimension, in float32."""
-    import torch
-
-    logp = torch.log_softmax(logits.float() / temperature, dim=-1)
-    return -(logp.exp() * logp).sum(-1)
-
-
 def calibrate_head_gain(model, n_text_tokens: int, above: float = CALIBRATION_ABOVE) -> float:
     """Set the final-norm gain so that a fraction `above` of positions on random text has
     tempered entropy > MASK_TAU; returns the gain.
@@ -467,6 +459,8 @@ def calibrate_head_gain(model, n_text_tokens: int, above: float = CALIBRATION_AB
     gain (each position's entropy falls monotonically as the gain grows).
     """
     import torch
+
+    from models.distributions import tempered_entropy
 
     norm = _final_norm(model)
     generator = torch.Generator().manual_seed(0)  # own generator: the weights' RNG stays untouched
@@ -482,7 +476,7 @@ def calibrate_head_gain(model, n_text_tokens: int, above: float = CALIBRATION_AB
         def fraction_above(log_gain: float) -> float:
             # In chunks of positions: with the real vocabulary one chunk is already ~40 MB.
             gain = math.exp(log_gain)
-            entropy = torch.cat([tempered_entropy(chunk * gain) for chunk in base.split(64)])
+            entropy = torch.cat([tempered_entropy(chunk * gain, MASK_TEMPERATURE) for chunk in base.split(64)])
             return float((entropy > MASK_TAU).float().mean())
 
         low, high = 0.0, 12.0  # log-gain bracket: gain 1 .. 1.6e5

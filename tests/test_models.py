@@ -271,3 +271,15 @@ def test_tempered_entropy_is_finite_with_masked_logits():
     assert tempered_logprobs(z.bfloat16(), 2.0).dtype == torch.float32
     assert entropy(torch.log(torch.tensor([1.0, 0.0]))).item() == 0.0
 
+
+
+@pytest.mark.parametrize("role", ["teacher", "student"])
+def test_forbidden_answer_ids_name_the_vision_and_turn_tokens(role):
+    from models.special_tokens import forbidden_answer_ids
+
+    tok = tiny.build_tokenizer(role)
+    forbidden = forbidden_answer_ids(tok)
+    assert sorted(forbidden.values()) == sorted(["<|vision_start|>", "<|vision_end|>", "<|vision_pad|>", "<|image_pad|>", "<|video_pad|>", "<|im_start|>"])
+    for tid, token in forbidden.items():
+        assert tok.convert_ids_to_tokens(tid) == token
+    assert tok.eos_token_id not in forbidden and tok.convert_tokens_to_ids("<|im_end|>") not in forbidden

@@ -251,7 +251,7 @@ def generalized_jsd(student_logprobs: Tensor, teacher_logprobs: Tensor, beta: fl
     """Generalised JSD of Agarwal et al. (GKD, arXiv 2306.13649 eq. 1). [N, B], [N, B] -> [N].
 
     JSD(beta) = beta * KL(P || M) + (1 - beta) * KL(Q || M),  M = beta * P + (1 - beta) * Q,
-    with P the teacher and Q the student: DESIGN.md's formula, and the convention of TRL's
+    with P the teacher and Q the student: docs/METHOD.md's formula, and the convention of TRL's
     ``GKDTrainer.generalized_jsd_loss`` (beta weights the teacher, both in the mixture and on
     KL(teacher || M); the mixture is formed in log space).
 

@@ -4,7 +4,7 @@ answers out for the student's own forward pass, and build the teacher's request.
 Contracts:
 
 - Prompts are rendered with the student's **own** processor and chat template (the teacher renders
-  the same chat with its own; only answer token ids are shared, see DESIGN.md).
+  the same chat with its own; only answer token ids are shared, see docs/WIRE.md).
 - An answer is the sampled tokens up to and including the first EOS: the EOS stays as the last
   answer token, so the student is taught where to stop (and the teacher scores that decision). An
   answer that hits `max_new_tokens` has no EOS.

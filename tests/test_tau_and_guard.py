@@ -36,10 +36,24 @@ def test_auto_tau_follows_the_regime_not_a_fixed_number():
     assert split_threshold(large) > 3 * split_threshold(small)
 
 
-def test_auto_tau_selects_everything_when_there_is_one_mode():
+def test_auto_tau_on_a_confident_teacher_with_entropies_spread_over_decades():
+    """The measured shape of a confident tiny teacher: a third of the positions at fp32's floor,
+    the template spread from 1e-12 to 0.07 nats, 3.5% informative positions at 0.2-0.8."""
+    rng = np.random.default_rng(4)
+    floor = np.full(300, 1e-22)
+    template = 10 ** rng.uniform(-12, np.log10(0.07), 560)
+    informative = rng.uniform(0.2, 0.8, 32)
+    h = np.concatenate([floor, template, informative])
+    selected = h > split_threshold(h)
+    assert selected[-32:].all()
+    assert selected[:-32].sum() <= 5
+
+
+def test_auto_tau_on_one_mode_splits_inside_it():
     rng = np.random.default_rng(1)
-    assert split_threshold(np.exp(rng.normal(np.log(2.0), 0.3, 1000))) == 0.0
-    assert split_threshold(np.full(50, 0.7)) == 0.0
+    h = np.exp(rng.normal(np.log(2.0), 0.3, 1000))
+    assert 0.05 < (h > split_threshold(h)).mean() < 0.95
+    assert (np.full(50, 0.7) > split_threshold(np.full(50, 0.7))).sum() == 0  # nothing to split
     assert split_threshold(np.array([])) == 0.0
 
 

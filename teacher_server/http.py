@@ -13,9 +13,9 @@ import logging
 import time
 from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Annotated, Callable
 
-from fastapi import FastAPI, Request
+from fastapi import APIRouter, Depends, FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
@@ -81,6 +81,8 @@ class Metrics:
 
 @dataclass
 class _State:
+    """What the routes share, kept on `app.state.sopd`: the engine and batcher appear once loaded."""
+
     config: ServeConfig
     engine: TeacherEngine | None = None
     batcher: Batcher | None = None
@@ -92,6 +94,22 @@ class _State:
             msg = f"model failed to load: {self.load_error}" if self.load_error else "model is still loading"
             raise SopdError(ErrorCode.NOT_READY, msg)
         return self.engine
+
+
+# async, so FastAPI calls them on the event loop rather than in its thread pool
+async def server_state(request: Request) -> _State:
+    return request.app.state.sopd
+
+
+State = Annotated[_State, Depends(server_state)]
+
+
+async def ready_engine(state: State) -> TeacherEngine:
+    """The loaded engine, or NOT_READY (503 + Retry-After) while it loads or after it failed."""
+    return state.ready_engine()
+
+
+ReadyEngine = Annotated[TeacherEngine, Depends(ready_engine)]
 
 
 def _error(e: SopdError) -> JSONResponse:
@@ -138,34 +156,152 @@ def _openapi(app: FastAPI) -> dict:
     return app.openapi_schema
 
 
+# ---------------------------------------------------------------------------------------------
+# Routes: decode, call the engine (through the batcher for /v1/score), encode
+# ---------------------------------------------------------------------------------------------
+
+router = APIRouter()
+
+_SCORE_DOC = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            codec.JSON: {"schema": {"$ref": "#/components/schemas/ScoreRequest"}},
+            codec.BINARY: {"schema": {"type": "string", "format": "binary"}, "description": "the sopd frame (see protocol/codec.py)"},
+        },
+    },
+    "responses": {"200": {"content": {codec.JSON: {"schema": {"$ref": "#/components/schemas/ScoreReply"}}, codec.BINARY: {}}}},
+}
+
+
+@router.post("/v1/score", summary="Score answers with the teacher", openapi_extra=_SCORE_DOC)
+async def score(request: Request, state: State) -> Response:
+    m, t0 = state.metrics, time.perf_counter()
+    try:
+        content_type = request.headers.get("content-type", codec.JSON).split(";")[0].strip()
+        if content_type not in (codec.BINARY, codec.JSON):
+            raise SopdError(ErrorCode.UNSUPPORTED_MEDIA_TYPE, f"content-type {content_type!r}; send {codec.BINARY} or {codec.JSON}")
+        body = await _read_body(request, state.config.max_body_bytes)
+        engine = state.ready_engine()  # after the body checks, so every outcome is counted below
+        req = codec.decode_request(body, content_type)
+        prepared = await run_in_threadpool(engine.prepare, req)  # image decode/render off the event loop
+        m.queue_depth.set(state.batcher.depth + 1)
+        reply = await state.batcher.submit(prepared)
+        m.queue_depth.set(state.batcher.depth)
+        out_type = _reply_type(request, content_type)
+        payload = await run_in_threadpool(codec.encode_reply, reply, out_type)
+    except SopdError as e:
+        m.requests.labels(code=e.code.value).inc()
+        return _error(e)
+    m.requests.labels(code="ok").inc()
+    m.tokens.inc(req.n_answer_tokens)
+    m.latency.observe(time.perf_counter() - t0)
+    return Response(payload, media_type=out_type, headers={"x-request-id": reply.request_id})
+
+
+@router.get("/v1/info", response_model=TeacherInfo)
+async def info(engine: ReadyEngine, state: State) -> TeacherInfo:
+    out = engine.info()
+    out.limits.max_body_bytes = state.config.max_body_bytes  # the transport's own limit
+    return out
+
+
+@router.get("/v1/vocab", response_model=VocabReply)
+async def vocab(engine: ReadyEngine) -> VocabReply:
+    v, special = engine.vocab()
+    return VocabReply(vocab=v, special_tokens=special)
+
+
+@router.post("/v1/tokenize", response_model=TokenizeReply)
+async def tokenize(body: TokenizeRequest, engine: ReadyEngine) -> TokenizeReply:
+    ids, tokens = engine.tokenize(body.text, body.add_special_tokens)
+    return TokenizeReply(ids=ids, tokens=tokens)
+
+
+@router.post("/v1/detokenize", response_model=DetokenizeReply)
+async def detokenize(body: DetokenizeRequest, engine: ReadyEngine) -> DetokenizeReply:
+    text, tokens = engine.detokenize(body.ids)
+    return DetokenizeReply(text=text, tokens=tokens)
+
+
+@router.get("/healthz")
+async def healthz() -> dict:
+    return {"status": "ok"}
+
+
+@router.get("/readyz")
+async def readyz(state: State) -> Response:
+    if state.engine is None:
+        detail = {"status": "failed" if state.load_error else "loading", "error": state.load_error}
+        return JSONResponse(detail, status_code=503)
+    return JSONResponse({"status": "ready", "model": state.engine.name})
+
+
+@router.get("/metrics")
+async def metrics(state: State) -> Response:
+    m = state.metrics
+    if state.batcher is not None:
+        m.queue_depth.set(state.batcher.depth)
+    if state.engine is not None:
+        m.image_cache.set(state.engine.images.nbytes)
+    return Response(generate_latest(m.registry), media_type=CONTENT_TYPE_LATEST)
+
+
+# ---------------------------------------------------------------------------------------------
+# Errors: every exception becomes the typed error reply, with the status from STATUS
+# ---------------------------------------------------------------------------------------------
+
+
+async def _sopd_error(request: Request, e: SopdError) -> JSONResponse:
+    return _error(e)
+
+
+async def _validation_error(request: Request, e: RequestValidationError) -> JSONResponse:
+    err = e.errors()[0]
+    param = field_path(tuple(x for x in err["loc"] if x != "body"))
+    return _error(SopdError(ErrorCode.INVALID_REQUEST, f"{param}: {err['msg']}", param or None))
+
+
+async def _internal(request: Request, e: Exception) -> JSONResponse:
+    log.exception("internal error")
+    return _error(SopdError(ErrorCode.INTERNAL, f"{type(e).__name__}: {e}"))
+
+
+# ---------------------------------------------------------------------------------------------
+# The app: state, the model loaded in the background, the router and the error handlers
+# ---------------------------------------------------------------------------------------------
+
+
+async def _load(state: _State, engine_factory: Callable[[EngineConfig], TeacherEngine], on_load_error: Callable[[str], None] | None) -> None:
+    """Load the engine off the event loop (health answers meanwhile), then start the batcher."""
+    config, m = state.config, state.metrics
+    try:
+        engine = await asyncio.to_thread(engine_factory, config.engine)
+    except Exception as e:  # noqa: BLE001 - reported by /readyz and every request
+        log.exception("model failed to load")
+        state.load_error = f"{type(e).__name__}: {e}"
+        if on_load_error is not None:
+            on_load_error(state.load_error)
+        return
+    batcher: Batcher[Prepared, object] = Batcher(
+        engine.score, lambda p: p.n_tokens, max_batch_tokens=config.engine.max_batch_tokens, max_wait_ms=config.max_wait_ms, max_queue=config.max_queue
+    )
+    batcher.stats.on_batch = lambda n, tok, dt: (m.batch_size.observe(n), m.batch_tokens.observe(tok), m.batch_seconds.observe(dt))
+    batcher.start()
+    state.batcher, state.engine = batcher, engine
+    log.info("ready: %s", engine.name)
+
+
 def create_app(
     config: ServeConfig,
     engine_factory: Callable[[EngineConfig], TeacherEngine] = TeacherEngine,
     on_load_error: Callable[[str], None] | None = None,
 ) -> FastAPI:
     state = _State(config)
-    m = state.metrics
-
-    async def load() -> None:
-        try:
-            engine = await asyncio.to_thread(engine_factory, config.engine)
-        except Exception as e:  # noqa: BLE001 - reported by /readyz and every request
-            log.exception("model failed to load")
-            state.load_error = f"{type(e).__name__}: {e}"
-            if on_load_error is not None:
-                on_load_error(state.load_error)
-            return
-        batcher: Batcher[Prepared, object] = Batcher(
-            engine.score, lambda p: p.n_tokens, max_batch_tokens=config.engine.max_batch_tokens, max_wait_ms=config.max_wait_ms, max_queue=config.max_queue
-        )
-        batcher.stats.on_batch = lambda n, tok, dt: (m.batch_size.observe(n), m.batch_tokens.observe(tok), m.batch_seconds.observe(dt))
-        batcher.start()
-        state.batcher, state.engine = batcher, engine
-        log.info("ready: %s", engine.name)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        loader = asyncio.create_task(load())
+        loader = asyncio.create_task(_load(state, engine_factory, on_load_error))
         yield
         loader.cancel()
         if state.batcher is not None:
@@ -179,97 +315,8 @@ def create_app(
     )
     app.state.sopd = state
     app.openapi = lambda: _openapi(app)
-
-    @app.exception_handler(SopdError)
-    async def _sopd_error(request: Request, e: SopdError):
-        return _error(e)
-
-    @app.exception_handler(RequestValidationError)
-    async def _validation_error(request: Request, e: RequestValidationError):
-        err = e.errors()[0]
-        param = field_path(tuple(x for x in err["loc"] if x != "body"))
-        return _error(SopdError(ErrorCode.INVALID_REQUEST, f"{param}: {err['msg']}", param or None))
-
-    @app.exception_handler(Exception)
-    async def _internal(request: Request, e: Exception):
-        log.exception("internal error")
-        return _error(SopdError(ErrorCode.INTERNAL, f"{type(e).__name__}: {e}"))
-
-    @app.post(
-        "/v1/score",
-        summary="Score answers with the teacher",
-        openapi_extra={
-            "requestBody": {
-                "required": True,
-                "content": {
-                    codec.JSON: {"schema": {"$ref": "#/components/schemas/ScoreRequest"}},
-                    codec.BINARY: {"schema": {"type": "string", "format": "binary"}, "description": "the sopd frame (see protocol/codec.py)"},
-                },
-            },
-            "responses": {"200": {"content": {codec.JSON: {"schema": {"$ref": "#/components/schemas/ScoreReply"}}, codec.BINARY: {}}}},
-        },
-    )
-    async def score(request: Request) -> Response:
-        t0 = time.perf_counter()
-        try:
-            content_type = request.headers.get("content-type", codec.JSON).split(";")[0].strip()
-            if content_type not in (codec.BINARY, codec.JSON):
-                raise SopdError(ErrorCode.UNSUPPORTED_MEDIA_TYPE, f"content-type {content_type!r}; send {codec.BINARY} or {codec.JSON}")
-            body = await _read_body(request, config.max_body_bytes)
-            engine = state.ready_engine()
-            req = codec.decode_request(body, content_type)
-            prepared = await run_in_threadpool(engine.prepare, req)  # image decode/render off the event loop
-            m.queue_depth.set(state.batcher.depth + 1)
-            reply = await state.batcher.submit(prepared)
-            m.queue_depth.set(state.batcher.depth)
-            out_type = _reply_type(request, content_type)
-            payload = await run_in_threadpool(codec.encode_reply, reply, out_type)
-        except SopdError as e:
-            m.requests.labels(code=e.code.value).inc()
-            return _error(e)
-        m.requests.labels(code="ok").inc()
-        m.tokens.inc(req.n_answer_tokens)
-        m.latency.observe(time.perf_counter() - t0)
-        return Response(payload, media_type=out_type, headers={"x-request-id": reply.request_id})
-
-    @app.get("/v1/info", response_model=TeacherInfo)
-    async def info() -> TeacherInfo:
-        out = state.ready_engine().info()
-        out.limits.max_body_bytes = config.max_body_bytes
-        return out
-
-    @app.get("/v1/vocab", response_model=VocabReply)
-    async def vocab() -> VocabReply:
-        v, special = state.ready_engine().vocab()
-        return VocabReply(vocab=v, special_tokens=special)
-
-    @app.post("/v1/tokenize", response_model=TokenizeReply)
-    async def tokenize(body: TokenizeRequest) -> TokenizeReply:
-        ids, tokens = state.ready_engine().tokenize(body.text, body.add_special_tokens)
-        return TokenizeReply(ids=ids, tokens=tokens)
-
-    @app.post("/v1/detokenize", response_model=DetokenizeReply)
-    async def detokenize(body: DetokenizeRequest) -> DetokenizeReply:
-        text, tokens = state.ready_engine().detokenize(body.ids)
-        return DetokenizeReply(text=text, tokens=tokens)
-
-    @app.get("/healthz")
-    async def healthz() -> dict:
-        return {"status": "ok"}
-
-    @app.get("/readyz")
-    async def readyz() -> Response:
-        if state.engine is None:
-            detail = {"status": "failed" if state.load_error else "loading", "error": state.load_error}
-            return JSONResponse(detail, status_code=503)
-        return JSONResponse({"status": "ready", "model": state.engine.name})
-
-    @app.get("/metrics")
-    async def metrics() -> Response:
-        if state.batcher is not None:
-            m.queue_depth.set(state.batcher.depth)
-        if state.engine is not None:
-            m.image_cache.set(state.engine.images.nbytes)
-        return Response(generate_latest(m.registry), media_type=CONTENT_TYPE_LATEST)
-
+    app.include_router(router)
+    app.add_exception_handler(SopdError, _sopd_error)
+    app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(Exception, _internal)
     return app

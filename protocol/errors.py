@@ -16,6 +16,7 @@ class ErrorCode(str, Enum):
     UNSUPPORTED_MEDIA_TYPE = "unsupported_media_type"
     IMAGE_NOT_FOUND = "image_not_found"  # referenced by hash, not held: re-send the bytes
     INVALID_IMAGE = "invalid_image"  # corrupt, too large, decompression bomb
+    INVALID_ANSWER_TOKEN = "invalid_answer_token"  # a token no answer may hold (vision placeholder, <|im_start|>)
     TOO_LONG = "too_long"  # prompt + answer over the maximum sequence length
     PAYLOAD_TOO_LARGE = "payload_too_large"  # body over the server's size limit
     NOT_READY = "not_ready"  # model still loading

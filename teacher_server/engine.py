@@ -33,6 +33,7 @@ from protocol.schema import Limits, Message, ScoreReply, ScoreRequest, TeacherIn
 from models import distributions
 from models.distributions import tempered_logprobs
 from models.loading import load_model, load_processor
+from models.special_tokens import forbidden_answer_ids
 from teacher_server.images import ImageCache, ProcessedImage, decode_image
 
 log = logging.getLogger(__name__)
@@ -142,6 +143,8 @@ class TeacherEngine:
         vocab, special = tokenizer_vocab(self.tokenizer)
         self._vocab, self._special = vocab, special
         self.fingerprint: TokenizerFingerprint = fingerprint(vocab, special)
+        self.forbidden_answer_ids = forbidden_answer_ids(self.tokenizer)  # {id: token}, refused in answers
+        self._forbidden_ids = np.fromiter(self.forbidden_answer_ids, dtype=np.int64)
         self.name = Path(config.model).name if Path(config.model).exists() else config.model
 
     # ---- info ------------------------------------------------------------------------------
@@ -195,10 +198,7 @@ class TeacherEngine:
             raise SopdError(ErrorCode.INVALID_REQUEST, f"return_full_logprobs: {req.n_answer_tokens} positions x {self.vocab_size} vocabulary is over 64M values; use top_k", "return_full_logprobs")
         if len(req.answers) > c.max_answers:
             raise SopdError(ErrorCode.INVALID_REQUEST, f"answers: {len(req.answers)} answers, over this server's limit of {c.max_answers}", "answers")
-        for i, ans in enumerate(req.answers):
-            j = int(np.argmax(np.asarray(ans) >= self.vocab_size))
-            if ans[j] >= self.vocab_size:
-                raise SopdError(ErrorCode.INVALID_REQUEST, f"answers[{i}][{j}]: token id {ans[j]} is outside the teacher's vocabulary (size {self.vocab_size})", f"answers[{i}][{j}]")
+        self._check_answer_ids(req.answers)
         images = self._resolve_images(req)
         prompt_ids = self._render(req.messages, images)
         for i, ans in enumerate(req.answers):
@@ -208,6 +208,20 @@ class TeacherEngine:
         if prepared.n_tokens > c.max_batch_tokens:
             raise SopdError(ErrorCode.TOO_LONG, f"answers: the request needs {prepared.n_tokens} tokens (prompt x answers), over the batch budget {c.max_batch_tokens}; send fewer answers per request", "answers")
         return prepared
+
+    def _check_answer_ids(self, answers: list[list[int]]) -> None:
+        """Every id inside the vocabulary and none that no answer may hold (models/special_tokens.py):
+        a vision placeholder next to an image would fail the whole device batch's forward."""
+        for i, ans in enumerate(answers):
+            ids = np.asarray(ans)
+            j = int(np.argmax(ids >= self.vocab_size))
+            if ans[j] >= self.vocab_size:
+                raise SopdError(ErrorCode.INVALID_REQUEST, f"answers[{i}][{j}]: token id {ans[j]} is outside the teacher's vocabulary (size {self.vocab_size})", f"answers[{i}][{j}]")
+            bad = np.isin(ids, self._forbidden_ids)
+            if bad.any():
+                j = int(np.argmax(bad))
+                token = self.forbidden_answer_ids[ans[j]]
+                raise SopdError(ErrorCode.INVALID_ANSWER_TOKEN, f"answers[{i}][{j}]: token id {ans[j]} is {token}, which no answer may hold (vision placeholders and turn markers are prompt structure); never sample it", f"answers[{i}][{j}]")
 
     def _resolve_images(self, req: ScoreRequest) -> list[ProcessedImage]:
         hashes = req.image_hashes()

@@ -43,6 +43,7 @@ STATUS = {
     ErrorCode.UNSUPPORTED_VERSION: 400,
     ErrorCode.INVALID_FRAME: 400,
     ErrorCode.INVALID_IMAGE: 400,
+    ErrorCode.INVALID_ANSWER_TOKEN: 422,  # well-formed, but holds a token no answer may hold
     ErrorCode.TOO_LONG: 400,
     ErrorCode.IMAGE_NOT_FOUND: 409,  # the server's state lacks it: re-send the bytes
     ErrorCode.PAYLOAD_TOO_LARGE: 413,

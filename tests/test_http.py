@@ -514,6 +514,29 @@ def test_extreme_aspect_ratio_image_is_a_4xx(server):
     assert_error(r, 400, "invalid_image", "images[0]")
 
 
+def test_answer_with_a_forbidden_token_is_422_naming_it(server, tok):
+    """Vision placeholders and <|im_start|> may not stand in an answer. Next to an image, an
+    <|image_pad|> in a lone answer used to fail the forward (500; beside a second answer the
+    shared-prompt pass scored it as text); now it is refused before it reaches the batch."""
+    messages = [user("what is in the picture?", sha(IMG_A))]
+    good = ids(tok, "a red car")
+    for encoding in ("binary", "json"):
+        for token in ("<|image_pad|>", "<|video_pad|>", "<|vision_start|>", "<|vision_end|>", "<|vision_pad|>", "<|im_start|>"):
+            bad = good[:2] + [tok.convert_tokens_to_ids(token)] + good[2:]
+            for answers, field in (([bad], "answers[0][2]"), ([good, bad], "answers[1][2]")):
+                r = send(server.url, encoding, answers, messages, [IMG_A])
+                assert_error(r, 422, "invalid_answer_token", field, words=[token])
+    with TeacherClient(server.url) as c, pytest.raises(SopdError) as e:
+        c.score(messages, [good + [tok.convert_tokens_to_ids("<|image_pad|>")]], images=IMAGES, top_k=4)
+    assert e.value.status == 422 and e.value.code == ErrorCode.INVALID_ANSWER_TOKEN and e.value.param == f"answers[0][{len(good)}]"
+    # EOS ends every answer; grounding and tool-call tokens are text an assistant may write.
+    legal = [tok.convert_tokens_to_ids(t) for t in ("<|im_end|>", "<|endoftext|>", "<|box_start|>", "<tool_call>", "<think>")]
+    r = send(server.url, "binary", [good + legal], messages, [IMG_A])
+    assert r.status_code == 200, r.text
+    assert codec.decode_reply(r.content).lengths == [len(good) + len(legal)]
+    assert_still_serving(server.url)
+
+
 def test_too_many_images(server):
     three = [IMG_A, IMG_B, IMG_C]
     r = send(server.url, "binary", [[5, 6]], [user("x", *(sha(b) for b in three))], three)

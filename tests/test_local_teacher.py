@@ -106,6 +106,16 @@ def test_images_by_hash_and_errors(tiny_teacher, data_dir):
     assert e.value.code == ErrorCode.NOT_READY
 
 
+def test_answer_with_a_vision_placeholder_is_refused_as_over_http(local, data_dir):
+    messages, answers, images, _ = _request(data_dir)
+    pad = local.engine.tokenizer.convert_tokens_to_ids("<|image_pad|>")
+    with pytest.raises(SopdError) as e:
+        local.score(messages, [answers[0], [7, 7, pad]], images=images)
+    assert e.value.code == ErrorCode.INVALID_ANSWER_TOKEN and e.value.param == "answers[1][2]"
+    assert "<|image_pad|>" in e.value.message
+    assert local.score(messages, answers, images=images).lengths == [len(a) for a in answers]  # still scoring
+
+
 def test_concurrent_scores_equal_serial(local, data_dir):
     messages, answers, images, _ = _request(data_dir)
     kw = dict(temperature=2.0, top_k=5, logprobs_dtype="float32")

@@ -231,19 +231,26 @@ class TeacherEngine:
             raise SopdError(ErrorCode.INVALID_REQUEST, f"messages: this teacher ({self.name}) is text-only and takes no images", "messages")
         if len(hashes) > self.config.max_images:
             raise SopdError(ErrorCode.INVALID_REQUEST, f"messages: {len(hashes)} images, over this server's limit of {self.config.max_images}", "messages")
+        # 1. What the cache holds, taken before anything is added: this request's own images may
+        #    evict it. 2. The carried images it lacks, decoded into the request. 3. Those cached,
+        #    as far as they fit. So a request is scored even when its images exceed the cache.
+        found = {h: item for h in dict.fromkeys(hashes) if (item := self.images.get(h)) is not None}
+        new = []
         for i, blob in enumerate(req.images):
-            if blob.sha256 not in self.images:
+            if blob.sha256 not in found:
                 img = decode_image(blob.data, max_pixels=self.config.max_image_pixels, param=f"images[{i}]")
-                self.images.put(self._process_image(blob.sha256, img, param=f"images[{i}]"))
+                found[blob.sha256] = self._process_image(blob.sha256, img, param=f"images[{i}]")
+                new.append(found[blob.sha256])
+        for item in new:
+            self.images.put(item)
         out = []
         for m_i, msg in enumerate(req.messages):
             for p_i, part in enumerate(msg.content if isinstance(msg.content, list) else []):
                 if part.type != "image":
                     continue
-                item = self.images.get(part.sha256)
-                if item is None:
+                if part.sha256 not in found:
                     raise SopdError(ErrorCode.IMAGE_NOT_FOUND, f"messages[{m_i}].content[{p_i}]: image {part.sha256} is not held by this teacher; send its bytes in images", f"messages[{m_i}].content[{p_i}]")
-                out.append(item)
+                out.append(found[part.sha256])
         return out
 
     def _process_image(self, sha256: str, img, param: str) -> ProcessedImage:

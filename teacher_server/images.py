@@ -78,7 +78,8 @@ class ImageCache:
                 return
             self._items[item.sha256] = item
             self._bytes += item.nbytes
-            # Keep at least the newest item even if it alone is over budget: it is needed right now.
+            # Keep at least the newest item even if it alone is over budget: the request that sent
+            # it has its own copy, but the next one will most likely refer to it by hash.
             while self._bytes > self.max_bytes and len(self._items) > 1:
                 _, old = self._items.popitem(last=False)
                 self._bytes -= old.nbytes

@@ -119,8 +119,8 @@ class LocalTeacher:
         try:
             return cls._score(engine, req, images, force_images=False)
         except SopdError as e:
-            # The image cache evicted an image between our check and its use (a request with
-            # more image bytes than the cache holds): send every byte once, as the client does.
+            # Something else scoring on a shared engine evicted an image between our check and
+            # its use: send every byte once, as the client does on a 409.
             if e.code != ErrorCode.IMAGE_NOT_FOUND:
                 raise
             return cls._score(engine, req, images, force_images=True)

@@ -249,3 +249,22 @@ def test_image_cached_by_hash_gives_identical_scores(engine):
     second = engine.score([engine.prepare(request(msgs, [ans], (), temperature=2.0, top_k=5))])[0]
     for f in FIELDS:
         np.testing.assert_array_equal(getattr(first, f), getattr(second, f), err_msg=f)
+
+
+def test_images_over_the_cache_are_decoded_into_the_request(tiny_teacher, engine):
+    """A cache that holds one image: a request with two is scored as with a big cache, and so is
+    one that carries a new image next to one held by hash (the new one evicts the held one)."""
+    small = TeacherEngine(EngineConfig(model=str(tiny_teacher), chunk_positions=3, image_cache_bytes=1))
+    img_c = png_bytes(30, 30, seed=3)
+    msgs = [user("compare", sha(IMG_A), sha(IMG_B))]
+    ans = _answer(small, "the left one")
+    kw = dict(temperature=2.0, top_k=5)
+    got = small.score([small.prepare(request(msgs, [ans], (IMG_A, IMG_B), **kw))])[0]
+    want = engine.score([engine.prepare(request(msgs, [ans], (IMG_A, IMG_B), **kw))])[0]
+    assert len(small.images) == 1 and sha(IMG_B) in small.images
+    mixed = [user("compare", sha(IMG_B), sha(img_c))]
+    got_mixed = small.score([small.prepare(request(mixed, [ans], (img_c,), **kw))])[0]
+    want_mixed = engine.score([engine.prepare(request(mixed, [ans], (IMG_B, img_c), **kw))])[0]
+    for a, b in ((got, want), (got_mixed, want_mixed)):
+        for f in ("topk_logprobs", "tail_logprob", "entropy", "sampled_logprob"):
+            np.testing.assert_allclose(getattr(a, f), getattr(b, f), atol=1e-5, rtol=0, err_msg=f)

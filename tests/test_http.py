@@ -370,6 +370,25 @@ def test_client_recovers_from_image_not_found(tiny_teacher, tok):
     np.testing.assert_array_equal(first.topk_logprobs, again.topk_logprobs)
 
 
+def test_request_whose_images_exceed_the_cache_is_scored(tiny_teacher, reference, tok):
+    """A cache that holds one image and a request with two: both are decoded into the request and
+    scored (the second one evicted the first from the cache, which used to fail the request with
+    409 however often the client re-sent the bytes)."""
+    cfg = ServeConfig(EngineConfig(model=str(tiny_teacher), image_cache_bytes=1), port=0)
+    a, b = png_bytes(40, 40, seed=31), png_bytes(36, 44, seed=32)
+    imgs = {sha(a): a, sha(b): b}
+    messages = [user("compare", sha(a), sha(b))]
+    ans = ids(tok, "the left one")
+    with BackgroundServer(cfg) as srv, TeacherClient(srv.url) as c:
+        first = c.score(messages, [ans], images=imgs, temperature=2.0, top_k=4, logprobs_dtype="float32")
+        assert len(srv.app.state.sopd.engine.images) == 1
+        again = c.score(messages, [ans], images=imgs, temperature=2.0, top_k=4, logprobs_dtype="float32")  # by hash: 409, then the bytes
+        assert_still_serving(srv.url)
+    ref = reference.logprobs(messages, imgs, ans, 2.0)
+    assert_matches_reference(first.answer(0), ref, ans, 4)
+    np.testing.assert_array_equal(first.sampled_logprob, again.sampled_logprob)
+
+
 # ---------------------------------------------------------------------------------------------
 # 5. Bad input: a 4xx naming the field, and the server keeps serving. One test per case.
 # ---------------------------------------------------------------------------------------------

@@ -266,7 +266,7 @@ class Limits(BaseModel):
     max_answers: int
     max_images: int
     max_image_pixels: int
-    max_body_bytes: int
+    max_body_bytes: int | None = Field(default=None, description="the transport's body limit; None in-process, where there is no transport")
     max_seq_len: int
     max_batch_tokens: int
 

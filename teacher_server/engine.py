@@ -150,6 +150,7 @@ class TeacherEngine:
     # ---- info ------------------------------------------------------------------------------
 
     def info(self) -> TeacherInfo:
+        """What the model allows; `limits.max_body_bytes` is left to the transport that owns it."""
         c = self.config
         return TeacherInfo(
             model=self.name,
@@ -166,7 +167,6 @@ class TeacherEngine:
                 max_answers=c.max_answers,
                 max_images=c.max_images,
                 max_image_pixels=c.max_image_pixels,
-                max_body_bytes=0,  # filled in by the transport, which owns that limit
                 max_seq_len=self.max_seq_len,
                 max_batch_tokens=c.max_batch_tokens,
             ),

@@ -22,7 +22,7 @@ Differences from the HTTP path, all deliberate:
   request is its own forward;
 - errors are raised at once (a local engine does not come back by waiting), as `SopdError`
   with the code the server would have answered with;
-- `info().limits.max_body_bytes` is 0: there is no transport, hence no body limit.
+- `info().limits.max_body_bytes` is None: there is no transport, hence no body limit.
 
 CPU threads (`threads=`): when the teacher's forward runs on its own thread next to a student
 that computes on the main thread, torch (OpenMP) gives each of the two threads a team of intra-op
@@ -135,7 +135,7 @@ class LocalTeacher:
     # ---- the other endpoints -----------------------------------------------------------------
 
     def info(self) -> TeacherInfo:
-        return self.engine.info()  # limits.max_body_bytes stays 0: no transport
+        return self.engine.info()  # limits.max_body_bytes stays None: no transport
 
     def vocab(self) -> VocabReply:
         vocab, special = self.engine.vocab()

@@ -79,7 +79,7 @@ def test_replies_equal_the_servers(local, client, data_dir, kw):
 
 def test_info_vocab_tokenize_equal_the_servers(local, client):
     a, b = local.info(), client.info()
-    assert a.limits.max_body_bytes == 0  # no transport, no body limit
+    assert a.limits.max_body_bytes is None  # no transport, no body limit
     a.limits.max_body_bytes = b.limits.max_body_bytes
     assert a == b
     assert local.vocab() == client.vocab()

@@ -10,6 +10,7 @@ import os
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -168,6 +169,28 @@ def test_seed_determinism(tmp_path):
     assert first.keys() == again.keys() == other.keys()
     assert all(torch.equal(first[k], again[k]) for k in first)
     assert not torch.equal(first["lm_head.weight"], other["lm_head.weight"])
+
+
+def test_cached_tiny_is_keyed_by_every_preset_source(tmp_path):
+    """The cache folder's version changes with any file the preset is built from (the tokenizer
+    module and the calibration maths included), so a change there never reuses a stale model."""
+    names = {p.name for p in tiny.preset_sources()}
+    assert {"tiny.py", "tiny_tokenizer.py", "distributions.py"} <= names
+    shutil.copytree(Path(tiny.__file__).parent, tmp_path / "models")
+    code = ("import sys; from pathlib import Path; from models import tiny; v = [tiny._preset_version()]\n"
+            f"assert Path(tiny.__file__).resolve().parent == Path({str(tmp_path / 'models')!r}).resolve(), tiny.__file__\n"
+            "for name in sys.argv[1:]:\n"
+            "    path = Path(tiny.__file__).parent / name; path.write_text(path.read_text() + '# edited\\n')\n"
+            "    v.append(tiny._preset_version())\n"
+            "print(' '.join(v))")
+    env = {**os.environ, "PYTHONPATH": f"{tmp_path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    # cwd: `python -c` puts the working directory first on sys.path, ahead of PYTHONPATH
+    out = subprocess.run([sys.executable, "-c", code, "tiny_tokenizer.py", "distributions.py"], env=env,
+                         cwd=tmp_path, check=True, capture_output=True, text=True).stdout.split()
+    assert out[0] == tiny._preset_version()  # same sources, same key
+    assert len(set(out)) == 3, out  # each edit gives a new key
+    folder = tiny.cached_tiny("student", "xs", cache_dir=tmp_path / "cache")
+    assert folder.name.endswith(out[0]) and tiny.cached_tiny("student", "xs", cache_dir=tmp_path / "cache") == folder
 
 
 @pytest.mark.parametrize("fixture", ["tiny_teacher", "tiny_student", "tiny_teacher_s", "tiny_student_s"])

@@ -39,6 +39,7 @@ from teacher_fixtures import (
     user,
 )
 from teacher_server.engine import EngineConfig
+from teacher_server.http import STATUS
 from teacher_server.serve import BackgroundServer, ServeConfig
 
 MAX_SEQ = 192
@@ -531,6 +532,11 @@ def test_extreme_aspect_ratio_image_is_a_4xx(server):
     # pytest's own failure rendering in this thread (SystemError: AST constructor recursion depth).
     assert_still_serving(server.url)
     assert_error(r, 400, "invalid_image", "images[0]")
+
+
+def test_every_error_code_has_a_status():
+    assert set(STATUS) == set(ErrorCode)
+    assert all(400 <= STATUS[c] < 500 for c in ErrorCode if not c.retryable)
 
 
 def test_answer_with_a_forbidden_token_is_422_naming_it(server, tok):

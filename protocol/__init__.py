@@ -1,6 +1,6 @@
 """Everything that crosses the wire: schemas, the binary frame, the tokenizer fingerprint, the clients.
 
-Importable without torch (numpy, pydantic, httpx and safetensors only).
+Importable without torch (numpy, pydantic, httpx and safetensors; zenoh only for zenoh: addresses).
 """
 
 from protocol.errors import ErrorCode, ErrorInfo, SopdError

@@ -1,11 +1,18 @@
-"""Clients of the teacher service over HTTP: sync and async, one or many endpoints.
+"""Clients of the teacher service, sync and async, over HTTP and zenoh, one replica or many.
 
-- Load balancing: each call goes to the endpoint with the fewest requests outstanding from this
-  client (ties: round robin); an endpoint that fails is benched for a short back-off.
-- Retries: scoring is a pure function, so any request may be retried safely. Connection errors,
-  timeouts, 5xx and 503 are retried with exponential back-off until `RetryPolicy.deadline_s`,
-  then `TeacherUnavailable` is raised. 4xx errors are raised at once as `SopdError`.
-- Images: messages refer to images by sha256. The client remembers which endpoint holds which
+- Addresses: `http://host:port` or `zenoh:<endpoint>[@<model>]` (e.g. `zenoh:tcp/10.0.0.5:7447`, a
+  router or a replica; `@<model>` keeps to the replicas of that model), comma-separated for several. Over zenoh the replicas are discovered through
+  their liveliness tokens, picked up when they start and dropped when they vanish
+  (protocol/zenoh_transport.py); over HTTP the list is fixed.
+- Load balancing: each call goes to the replica with the fewest requests outstanding from this
+  client (ties: round robin); a replica that fails is benched for a short back-off.
+- Identity: before a replica's first request its info is checked against the pool's (the first
+  replica admitted): one serving a different model, vocabulary or tokenizer is refused, not mixed in.
+- Retries: scoring is a pure function, so any request may be retried safely, on any replica.
+  Connection errors, timeouts, a replica that vanishes mid-request, 5xx and 503 are retried with
+  exponential back-off until `RetryPolicy.deadline_s`, then `TeacherUnavailable` is raised. 4xx
+  errors are raised at once as `SopdError`.
+- Images: messages refer to images by sha256. The client remembers which replica holds which
   image and sends the bytes only the first time; on IMAGE_NOT_FOUND (evicted, or a restarted
   replica) it re-sends them once.
 """
@@ -14,6 +21,7 @@ from __future__ import annotations
 
 import asyncio
 import itertools
+import json as jsonlib
 import random
 import threading
 import time
@@ -23,7 +31,8 @@ from dataclasses import dataclass, field
 import httpx
 
 from protocol import codec
-from protocol.errors import ErrorCode, ErrorReply, SopdError
+from protocol.errors import ErrorCode, ErrorReply, SopdError, TransportFailure
+from protocol.load import load, parse_metrics
 from protocol.schema import (
     DetokenizeReply,
     ImageBlob,
@@ -35,12 +44,23 @@ from protocol.schema import (
     VocabReply,
 )
 
+ZENOH = "zenoh:"
+INFO = "/v1/info"
+
 
 class TeacherUnavailable(SopdError):
-    """No endpoint answered before the retry deadline."""
+    """No replica answered before the retry deadline."""
 
     def __init__(self, message: str):
         super().__init__(ErrorCode.OVERLOADED, message)
+
+
+class NoReplica(TransportFailure):
+    """No replica is usable right now (none discovered yet, all gone, or all refused)."""
+
+
+class ReplicaRefused(TransportFailure):
+    """A replica whose info does not match the pool's: it serves another model or tokenizer."""
 
 
 @dataclass
@@ -54,72 +74,165 @@ class RetryPolicy:
         return base * (0.5 + random.random() / 2)  # jitter: many students must not retry in step
 
 
-@dataclass
+@dataclass(eq=False)
 class _Endpoint:
+    """One replica: an HTTP URL, or a zenoh key prefix reached through `pool`."""
+
     url: str
+    pool: object | None = None  # a zenoh_transport.ZenohPool; None for HTTP
     outstanding: int = 0
     benched_until: float = 0.0
-    images: set[str] = field(default_factory=set)  # hashes this endpoint has received from us
+    images: set[str] = field(default_factory=set)  # hashes this replica has received from us
+    served: int = 0  # replies received from it
+    admitted: bool = False  # its info matched the pool's
+    refused: str | None = None  # why it was refused
+
+    @property
+    def address(self) -> str:
+        return f"{ZENOH}{self.url}" if self.pool is not None else self.url
 
 
-def _endpoints(endpoints: str | Sequence[str]) -> list[_Endpoint]:
-    urls = [u.strip().rstrip("/") for u in (endpoints.split(",") if isinstance(endpoints, str) else endpoints) if u.strip()]
-    if not urls:
-        raise ValueError("no teacher endpoint given")
-    for u in urls:
-        if not u.startswith(("http://", "https://")):
-            raise ValueError(f"teacher endpoint {u!r} must start with http:// or https://")
-    return [_Endpoint(u) for u in urls]
+@dataclass
+class _Reply:
+    """A transport's answer, whichever transport: ok or an error body, and its content type."""
+
+    ok: bool
+    content: bytes
+    content_type: str
+    status: int | None = None  # HTTP only
 
 
-def _raise_for(resp: httpx.Response) -> None:
-    if resp.status_code < 400:
+def _addresses(endpoints: str | Sequence[str]) -> list[str]:
+    items = endpoints.split(",") if isinstance(endpoints, str) else [a for e in endpoints for a in e.split(",")]
+    addrs = [a.strip().rstrip("/") for a in items if a.strip()]
+    if not addrs:
+        raise ValueError("no teacher address given")
+    for a in addrs:
+        if a.startswith(ZENOH):
+            if "/" not in a[len(ZENOH):]:
+                raise ValueError(f"teacher address {a!r}: zenoh:<endpoint> needs an endpoint such as zenoh:tcp/127.0.0.1:7447")
+        elif not a.startswith(("http://", "https://")):
+            raise ValueError(f"teacher address {a!r} must start with http://, https:// or zenoh: (e.g. zenoh:tcp/127.0.0.1:7447)")
+    return addrs
+
+
+def _http_reply(resp: httpx.Response) -> _Reply:
+    return _Reply(resp.status_code < 400, resp.content, resp.headers.get("content-type", ""), resp.status_code)
+
+
+def _raise_for(resp: _Reply) -> None:
+    if resp.ok:
         return
     try:
         info = ErrorReply.model_validate_json(resp.content).error
     except ValueError:
-        code = ErrorCode.INTERNAL if resp.status_code >= 500 else ErrorCode.INVALID_REQUEST
-        raise SopdError(code, f"HTTP {resp.status_code}: {resp.text[:300]}", status=resp.status_code) from None
-    raise SopdError.from_info(info, status=resp.status_code)
+        code = ErrorCode.INTERNAL if (resp.status or 500) >= 500 else ErrorCode.INVALID_REQUEST
+        where = f"HTTP {resp.status}" if resp.status else "zenoh error reply"
+        raise SopdError(code, f"{where}: {resp.content[:300].decode(errors='replace')}", status=resp.status) from None
+    raise SopdError.from_info(info, status=resp.status)
+
+
+_TRANSPORT = (httpx.TransportError, TransportFailure)  # retried on another replica
 
 
 def _retryable(e: Exception) -> bool:
-    if isinstance(e, httpx.TransportError):
+    if isinstance(e, _TRANSPORT):
         return True
     return isinstance(e, SopdError) and (e.code.retryable or (e.status or 0) >= 500)
 
 
-class _Balancer:
-    """Endpoint choice and image bookkeeping, shared by the sync and async clients."""
+def _identity(info: TeacherInfo) -> tuple:
+    return (info.model, info.model_type, info.vocab_size, info.tokenizer.sha256)
 
-    def __init__(self, endpoints: str | Sequence[str], retry: RetryPolicy | None, encoding: str):
-        self.endpoints = _endpoints(endpoints)
+
+class _Balancer:
+    """Replica choice, admission and image bookkeeping, shared by the sync and async clients."""
+
+    def __init__(self, endpoints: str | Sequence[str], retry: RetryPolicy | None, encoding: str, zenoh_config: str | None = None):
+        self.addresses = _addresses(endpoints)
         self.retry = retry or RetryPolicy()
         self.content_type = {"binary": codec.BINARY, "json": codec.JSON}[encoding]
         self._rr = itertools.count()
         self._lock = threading.Lock()
+        self.reference: TeacherInfo | None = None  # the first admitted replica's info
+        self.endpoints = [_Endpoint(a) for a in self.addresses if not a.startswith(ZENOH)]
+        self.pools = []
+        try:
+            for a in self.addresses:
+                if a.startswith(ZENOH):
+                    self._open_pool(a[len(ZENOH):], zenoh_config)
+        except BaseException:
+            self.close()
+            raise
+
+    def _open_pool(self, where: str, config_file: str | None) -> None:
+        from protocol.zenoh_transport import ROOT, ZenohPool, slug  # zenoh is loaded only for zenoh: addresses
+
+        endpoint, _, model = where.partition("@")  # zenoh:ENDPOINT@MODEL: only that model's replicas
+        key = f"{ROOT}/{slug(model)}/**" if model else f"{ROOT}/**"
+        self.pools.append(ZenohPool(endpoint, self._on_replica, config_file=config_file, key=key))
+
+    def _on_replica(self, pool, announced, alive: bool) -> None:
+        """A replica's token appeared (add it) or vanished (drop it: new requests go elsewhere)."""
+        with self._lock:
+            if not alive:
+                self.endpoints = [e for e in self.endpoints if e.url != announced.prefix]
+            elif all(e.url != announced.prefix for e in self.endpoints):
+                self.endpoints.append(_Endpoint(announced.prefix, pool=pool))
 
     def pick(self) -> _Endpoint:
         with self._lock:
+            usable = [e for e in self.endpoints if e.refused is None]
+            if not usable:
+                raise NoReplica(self._none_reason())
             now = time.monotonic()
-            live = [e for e in self.endpoints if e.benched_until <= now] or self.endpoints
+            live = [e for e in usable if e.benched_until <= now] or usable
             low = min(e.outstanding for e in live)
             cands = [e for e in live if e.outstanding == low]
             ep = cands[next(self._rr) % len(cands)]
             ep.outstanding += 1
             return ep
 
-    def release(self, ep: _Endpoint, failed: bool) -> None:
+    def _none_reason(self) -> str:
+        refused = [f"{e.address}: {e.refused}" for e in self.endpoints if e.refused]
+        if refused:
+            return "every replica was refused: " + "; ".join(refused)
+        return f"no replica has announced itself on {', '.join(self.addresses)}"
+
+    def release(self, ep: _Endpoint, failed: bool, counted: bool = True) -> None:
         with self._lock:
             ep.outstanding -= 1
             if failed:
                 ep.benched_until = time.monotonic() + 1.0
+            elif counted:
+                ep.served += 1
+
+    def admit(self, ep: _Endpoint, info: TeacherInfo) -> None:
+        """Check a replica's info against the pool's; refuse it (for good) if it differs."""
+        with self._lock:
+            if self.reference is None:
+                self.reference = info
+            ref = self.reference
+            if _identity(info) != _identity(ref):
+                ep.refused = (f"serves {info.model} ({info.model_type}, vocab {info.vocab_size}, tokenizer {info.tokenizer.sha256[:12]}); "
+                              f"the pool serves {ref.model} ({ref.model_type}, vocab {ref.vocab_size}, tokenizer {ref.tokenizer.sha256[:12]})")
+                raise ReplicaRefused(f"{ep.address} refused: {ep.refused}")
+            ep.admitted = True
 
     def build(self, ep: _Endpoint, req: ScoreRequest, images: Mapping[str, bytes], force_images: bool) -> bytes:
         return codec.encode_request(with_images(req, images, held=ep.images, force=force_images), self.content_type)
 
     def headers(self) -> dict[str, str]:
         return {"content-type": self.content_type, "accept": self.content_type}
+
+    def replicas(self) -> list[dict]:
+        """What this client knows of each replica (for `sopd teacher info` and tests)."""
+        with self._lock:
+            return [{"address": e.address, "outstanding": e.outstanding, "served": e.served, "refused": e.refused} for e in self.endpoints]
+
+    def close(self) -> None:
+        for p in self.pools:
+            p.close()
 
 
 def with_images(req: ScoreRequest, images: Mapping[str, bytes], held: Collection[str], force: bool = False) -> ScoreRequest:
@@ -155,32 +268,47 @@ def make_request(
 class _Attempts:
     """The retry loop without I/O: the sync and async clients drive it with their own transport.
 
-    `next()` gives the endpoint and body of the next try; `done(...)` returns the decoded reply,
-    raises a final error, or returns None after which the caller sleeps `wait()` and tries again.
+    `next()` gives the replica and the call of the next try (first, for a replica not admitted
+    yet, a probe of its info); `done(...)` returns the decoded reply, raises a final error, or
+    returns None after which the caller sleeps `wait()` and tries again.
     """
 
-    def __init__(self, b: _Balancer, path: str, req: ScoreRequest | None, images: Mapping[str, bytes] | None, decode):
-        self.b, self.path, self.req, self.images, self.decode = b, path, req, images or {}, decode
+    def __init__(self, b: _Balancer, method: str, path: str, decode, *, req: ScoreRequest | None = None,
+                 images: Mapping[str, bytes] | None = None, json: dict | None = None):
+        self.b, self.method, self.path, self.decode = b, method, path, decode
+        self.req, self.images, self.json = req, images or {}, json
         self.start, self.attempt, self.resend, self.last = time.monotonic(), 0, False, None
         self.ep: _Endpoint | None = None
-        self.immediate = False  # the next try needs no back-off (an image re-send)
+        self.probing = False  # this try asks a new replica for its info before it is used
+        self.immediate = False  # the next try needs no back-off (an image re-send, an admission)
 
-    def next(self) -> tuple[str, bytes | None]:
-        self.ep = self.b.pick()
+    def next(self) -> tuple[_Endpoint, str, str, bytes | None, dict | None]:
+        """(replica, method, path, body, json) of the next try; raises NoReplica when none is usable."""
+        self.ep = None
+        self.ep = ep = self.b.pick()
+        self.probing = not ep.admitted
+        if self.probing:
+            return ep, "GET", INFO, None, None
         body = None
         if self.req is not None:
             try:
-                body = self.b.build(self.ep, self.req, self.images, force_images=self.resend)
+                body = self.b.build(ep, self.req, self.images, force_images=self.resend)
             except Exception:
-                self.b.release(self.ep, failed=False)
+                self.b.release(ep, failed=False)
                 raise
-        return self.ep.url + self.path, body
+        return ep, self.method, self.path, body, self.json
 
-    def done(self, resp: httpx.Response | None, error: Exception | None):
+    def done(self, resp: _Reply | None, error: Exception | None):
         ep, failed = self.ep, False
         try:
             if resp is not None:
                 _raise_for(resp)
+                if self.probing:
+                    info = TeacherInfo.model_validate_json(resp.content)
+                    self.b.admit(ep, info)  # raises ReplicaRefused if it serves another model
+                    if self.path != INFO:
+                        self.immediate = True
+                        return None
                 if self.req is not None:
                     ep.images.update(h for h in self.req.image_hashes() if h in self.images)
                 return self.decode(resp)
@@ -194,14 +322,16 @@ class _Attempts:
             if not failed:
                 raise
             self.last = e
-        except httpx.TransportError as e:
+        except _TRANSPORT as e:
             failed, self.last = True, e
-            ep.images.clear()  # a replica that went away may come back empty
+            if ep is not None:
+                ep.images.clear()  # a replica that went away may come back empty
         finally:
-            self.b.release(ep, failed)
+            if ep is not None:
+                self.b.release(ep, failed, counted=not self.probing)
         if time.monotonic() - self.start > self.b.retry.deadline_s:
-            urls = ", ".join(e.url for e in self.b.endpoints)
-            raise TeacherUnavailable(f"no teacher answered {self.path} within {self.b.retry.deadline_s:.0f}s ({urls}); last error: {self.last}")
+            where = ", ".join(self.b.addresses)
+            raise TeacherUnavailable(f"no teacher answered {self.path} within {self.b.retry.deadline_s:.0f}s ({where}); last error: {self.last}")
         return None
 
     def wait(self) -> float:
@@ -213,50 +343,92 @@ class _Attempts:
 
 
 def _score_decoder(default_type: str):
-    return lambda resp: codec.decode_reply(resp.content, resp.headers.get("content-type", default_type))
+    return lambda resp: codec.decode_reply(resp.content, resp.content_type or default_type)
 
 
 def _model_decoder(model):
     return lambda resp: model.model_validate_json(resp.content)
 
 
-class TeacherClient:
-    """Blocking client. Thread-safe: a trainer may score from a background thread."""
+def _zenoh_exchange(b: _Balancer, ep: _Endpoint, path: str, body: bytes | None, json: dict | None, timeout: float) -> _Reply:
+    """One try over zenoh: the operation is the path's last segment (score, info, ...)."""
+    content_type = b.content_type if body is not None else codec.JSON
+    payload = body if body is not None else (jsonlib.dumps(json).encode() if json is not None else b"")
+    r = ep.pool.request(ep.url, path.rsplit("/", 1)[-1], payload, content_type, timeout)
+    return _Reply(r.ok, r.content, r.content_type or content_type)
 
-    def __init__(self, endpoints: str | Sequence[str], *, timeout: float = 120.0, retry: RetryPolicy | None = None, encoding: str = "binary"):
-        self._b = _Balancer(endpoints, retry, encoding)
+
+class TeacherClient:
+    """Blocking client. Thread-safe: a trainer may score from a background thread.
+
+    `timeout` bounds each try (a slow batch is not a dead replica: a vanished one is seen through
+    zenoh liveliness or a refused connection); `retry.deadline_s` bounds the whole call.
+    `zenoh_config`: a zenoh JSON5 file for zenoh: addresses (default: $ZENOH_CONFIG)."""
+
+    def __init__(self, endpoints: str | Sequence[str], *, timeout: float = 120.0, retry: RetryPolicy | None = None,
+                 encoding: str = "binary", zenoh_config: str | None = None):
+        self._b = _Balancer(endpoints, retry, encoding, zenoh_config)
+        self._timeout = timeout
         self._http = httpx.Client(timeout=timeout)
 
     @property
     def endpoints(self) -> list[str]:
-        return [e.url for e in self._b.endpoints]
+        """The addresses given (zenoh: addresses stand for every replica found through them)."""
+        return list(self._b.addresses)
+
+    def replicas(self) -> list[dict]:
+        return self._b.replicas()
 
     def score(self, messages, answers, *, images: Mapping[str, bytes] | None = None, **kw) -> ScoreReply:
         return self.score_request(make_request(messages, answers, **kw), images)
 
     def score_request(self, req: ScoreRequest, images: Mapping[str, bytes] | None = None) -> ScoreReply:
-        return self._run(_Attempts(self._b, "/v1/score", req, images, _score_decoder(self._b.content_type)), "POST")
+        return self._run(_Attempts(self._b, "POST", "/v1/score", _score_decoder(self._b.content_type), req=req, images=images))
 
-    def _run(self, tries: _Attempts, method: str, json=None):
-        while True:
-            url, body = tries.next()
+    def survey(self) -> list[dict]:
+        """Every replica known now, asked once (no retry): address, info, load, error, and whether
+        it matches the first one that answered (`sopd teacher info`)."""
+        rows, reference = [], None
+        for ep in list(self._b.endpoints):
+            row = {"address": ep.address, "answers": False, "info": None, "load": None, "error": None, "matches": None}
             try:
-                if body is not None:
-                    resp = self._http.post(url, content=body, headers=self._b.headers())
-                else:
-                    resp = self._http.request(method, url, json=json)
-                out = tries.done(resp, None)
-            except httpx.TransportError as e:
-                out = tries.done(None, e)
+                reply = self._exchange(ep, "GET", INFO, None, None)
+                _raise_for(reply)
+                info = TeacherInfo.model_validate_json(reply.content)
+                stats = self._exchange(ep, "GET", "/stats" if ep.pool is not None else "/metrics", None, None)
+                _raise_for(stats)
+                row["load"] = jsonlib.loads(stats.content) if ep.pool is not None else load(parse_metrics(stats.content.decode()))
+                reference = reference or info
+                row.update(answers=True, info=info, matches=_identity(info) == _identity(reference))
+            except (*_TRANSPORT, SopdError, ValueError) as e:
+                row["error"] = str(e)
+            rows.append(row)
+        return rows
+
+    def _exchange(self, ep: _Endpoint, method: str, path: str, body: bytes | None, json: dict | None) -> _Reply:
+        if ep.pool is not None:
+            return _zenoh_exchange(self._b, ep, path, body, json, self._timeout)
+        if body is not None:
+            return _http_reply(self._http.post(ep.url + path, content=body, headers=self._b.headers()))
+        return _http_reply(self._http.request(method, ep.url + path, json=json))
+
+    def _run(self, tries: _Attempts):
+        while True:
+            resp = error = None
+            try:
+                resp = self._exchange(*tries.next())
+            except _TRANSPORT as e:
+                error = e
+            out = tries.done(resp, error)
             if out is not None:
                 return out
             time.sleep(tries.wait())
 
     def _call(self, method: str, path: str, model, json=None):
-        return self._run(_Attempts(self._b, path, None, None, _model_decoder(model)), method, json)
+        return self._run(_Attempts(self._b, method, path, _model_decoder(model), json=json))
 
     def info(self) -> TeacherInfo:
-        return self._call("GET", "/v1/info", TeacherInfo)
+        return self._call("GET", INFO, TeacherInfo)
 
     def vocab(self) -> VocabReply:
         return self._call("GET", "/v1/vocab", VocabReply)
@@ -269,6 +441,7 @@ class TeacherClient:
 
     def close(self) -> None:
         self._http.close()
+        self._b.close()
 
     def __enter__(self) -> "TeacherClient":
         return self
@@ -280,40 +453,49 @@ class TeacherClient:
 class AsyncTeacherClient:
     """The asyncio twin of TeacherClient (same balancing, retries and image bookkeeping)."""
 
-    def __init__(self, endpoints: str | Sequence[str], *, timeout: float = 120.0, retry: RetryPolicy | None = None, encoding: str = "binary"):
-        self._b = _Balancer(endpoints, retry, encoding)
+    def __init__(self, endpoints: str | Sequence[str], *, timeout: float = 120.0, retry: RetryPolicy | None = None,
+                 encoding: str = "binary", zenoh_config: str | None = None):
+        self._b = _Balancer(endpoints, retry, encoding, zenoh_config)
+        self._timeout = timeout
         self._http = httpx.AsyncClient(timeout=timeout)
 
     @property
     def endpoints(self) -> list[str]:
-        return [e.url for e in self._b.endpoints]
+        return list(self._b.addresses)
+
+    def replicas(self) -> list[dict]:
+        return self._b.replicas()
 
     async def score(self, messages, answers, *, images: Mapping[str, bytes] | None = None, **kw) -> ScoreReply:
         return await self.score_request(make_request(messages, answers, **kw), images)
 
     async def score_request(self, req: ScoreRequest, images: Mapping[str, bytes] | None = None) -> ScoreReply:
-        return await self._run(_Attempts(self._b, "/v1/score", req, images, _score_decoder(self._b.content_type)), "POST")
+        return await self._run(_Attempts(self._b, "POST", "/v1/score", _score_decoder(self._b.content_type), req=req, images=images))
 
-    async def _run(self, tries: _Attempts, method: str, json=None):
+    async def _exchange(self, ep: _Endpoint, method: str, path: str, body: bytes | None, json: dict | None) -> _Reply:
+        if ep.pool is not None:  # zenoh has no asyncio API: its blocking get runs on a thread
+            return await asyncio.to_thread(_zenoh_exchange, self._b, ep, path, body, json, self._timeout)
+        if body is not None:
+            return _http_reply(await self._http.post(ep.url + path, content=body, headers=self._b.headers()))
+        return _http_reply(await self._http.request(method, ep.url + path, json=json))
+
+    async def _run(self, tries: _Attempts):
         while True:
-            url, body = tries.next()
+            resp = error = None
             try:
-                if body is not None:
-                    resp = await self._http.post(url, content=body, headers=self._b.headers())
-                else:
-                    resp = await self._http.request(method, url, json=json)
-                out = tries.done(resp, None)
-            except httpx.TransportError as e:
-                out = tries.done(None, e)
+                resp = await self._exchange(*tries.next())
+            except _TRANSPORT as e:
+                error = e
+            out = tries.done(resp, error)
             if out is not None:
                 return out
             await asyncio.sleep(tries.wait())
 
     async def _call(self, method: str, path: str, model, json=None):
-        return await self._run(_Attempts(self._b, path, None, None, _model_decoder(model)), method, json)
+        return await self._run(_Attempts(self._b, method, path, _model_decoder(model), json=json))
 
     async def info(self) -> TeacherInfo:
-        return await self._call("GET", "/v1/info", TeacherInfo)
+        return await self._call("GET", INFO, TeacherInfo)
 
     async def vocab(self) -> VocabReply:
         return await self._call("GET", "/v1/vocab", VocabReply)
@@ -326,6 +508,7 @@ class AsyncTeacherClient:
 
     async def aclose(self) -> None:
         await self._http.aclose()
+        self._b.close()
 
     async def __aenter__(self) -> "AsyncTeacherClient":
         return self

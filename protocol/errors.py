@@ -61,6 +61,10 @@ class SopdError(Exception):
         return cls(info.code, info.message, info.param, status=status)
 
 
+class TransportFailure(Exception):
+    """One try failed on its way (no reply, replica gone, replica refused): retry on another replica."""
+
+
 class FieldError(ValueError):
     """Raised inside schema validators when the precise field path is known (e.g. answers[2][7])."""
 

@@ -14,10 +14,12 @@ def build_parser() -> argparse.ArgumentParser:
     teacher = groups.add_parser("teacher", help="run or query a teacher service").add_subparsers(dest="cmd", required=True)
     student = groups.add_parser("student", help="train a student against a teacher").add_subparsers(dest="cmd", required=True)
 
-    # Imports stay inside: `sopd teacher query` must not pay for torch.
-    from sopd import query
+    # Imports stay inside: `sopd teacher query`, `teacher info` and `router` must not pay for torch.
+    from sopd import info, query, router
 
     query.add_cli(teacher)
+    info.add_cli(teacher)
+    router.add_cli(groups)
     if _wants(("models",)):
         from models import tiny
 

@@ -61,7 +61,7 @@ def _table(result: dict) -> str:
 
 def add_cli(subparsers) -> None:
     p = subparsers.add_parser("query", help="score one answer and print per-token teacher log-probs", description=__doc__)
-    p.add_argument("--teacher", required=True, help="teacher URL, e.g. http://127.0.0.1:8000")
+    p.add_argument("--teacher", required=True, help="teacher address: http://127.0.0.1:8000 or zenoh:tcp/127.0.0.1:7447 (comma-separated for several)")
     p.add_argument("--prompt", required=True, help="the user turn's text")
     p.add_argument("--image", type=Path, default=None, help="an image file placed before the prompt text")
     p.add_argument("--system", default=None, help="an optional system turn")

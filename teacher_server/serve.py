@@ -20,7 +20,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import httpx
@@ -96,16 +96,20 @@ class BackgroundServer:
 
 @contextlib.contextmanager
 def teacher_process(
-    model: str | Path, *, args: Sequence[str] = (), env: dict[str, str] | None = None, log: Path | None = None, timeout: float = 120.0
+    model: str | Path, *, args: Sequence[str] = (), env: dict[str, str] | None = None, log: Path | None = None, timeout: float = 120.0,
+    on_spawn: Callable[[subprocess.Popen], None] | None = None,
 ) -> Iterator[str]:
     """`sopd teacher serve --model MODEL --port 0 ARGS...` as a child process; yields its URL once
-    /readyz answers 200, and stops it with SIGTERM (it drains, then exits 0) when the block ends."""
+    /readyz answers 200, and stops it with SIGTERM (it drains, then exits 0) when the block ends.
+    `on_spawn` gets the process as soon as it starts (to signal it, or read its exit code)."""
     with tempfile.TemporaryDirectory(prefix="sopd-teacher-") as tmp:
         port_file = Path(tmp) / "port"
         cmd = [sys.executable, "-m", "sopd.cli", "teacher", "serve", "--model", str(model), "--port", "0",
                "--port-file", str(port_file), "--log-level", "warning", *args]
         out = open(log, "w") if log else subprocess.DEVNULL
         proc = subprocess.Popen(cmd, env={**os.environ, **(env or {})}, stdout=out, stderr=subprocess.STDOUT if log else None)
+        if on_spawn is not None:
+            on_spawn(proc)
         try:
             deadline = time.monotonic() + timeout
             while True:
@@ -159,6 +163,13 @@ def add_cli(subparsers) -> None:
     p.add_argument("--share-prompt", default="auto", choices=["auto", "always", "never"],
                    help="compute a prompt once for its n answers (KV cache); auto = when it saves >20%% of tokens")
     p.add_argument("--log-level", default="info")
+    z = p.add_argument_group("zenoh", "serve over zenoh too (protocol/zenoh_transport.py has the keys); any of these turns it on")
+    z.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/0.0.0.0:7447 (repeatable)")
+    z.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT", help="a router or peer, e.g. tcp/10.0.0.2:7447 (repeatable)")
+    z.add_argument("--zenoh-mode", default="peer", choices=["peer", "client"])
+    z.add_argument("--zenoh-config", default=None, metavar="FILE", help="a zenoh JSON5 config (auth, TLS, buffers), passed through")
+    z.add_argument("--replica-id", default=None, help="this replica's key chunk (default HOSTNAME-PID)")
+    z.add_argument("--no-http", action="store_true", help="serve over zenoh only (no HTTP socket)")
     p.set_defaults(func=serve_main)
 
 
@@ -180,6 +191,12 @@ def serve_main(args: argparse.Namespace) -> int:
         share_prompt=args.share_prompt,
     )
     config = ServeConfig(engine, host=args.host, port=args.port, max_body_bytes=int(args.max_body_mb * 2**20), max_wait_ms=args.max_wait_ms)
+    zenoh_on = bool(args.zenoh_listen or args.zenoh_connect or args.zenoh_config)
+    if args.no_http and not zenoh_on:
+        log.error("--no-http needs zenoh: give --zenoh-listen, --zenoh-connect or --zenoh-config")
+        return 2
+    if args.no_http:
+        return _serve_zenoh(args, config, None)
     sock = bind(config.host, config.port)
     port = sock.getsockname()[1]
     if args.port_file:
@@ -199,8 +216,57 @@ def serve_main(args: argparse.Namespace) -> int:
         server.should_exit = True
 
     server = _uvicorn(config, args.log_level, on_load_error=load_failed)
+    if zenoh_on:
+        rc = _serve_zenoh(args, config, (server, sock))
+        return 1 if failed else rc
     server.run(sockets=[sock])
     if failed:
         log.error("model %s failed to load: %s", args.model, failed[0])
         return 1
     return 0
+
+
+def _serve_zenoh(args: argparse.Namespace, config: ServeConfig, http: tuple[uvicorn.Server, socket.socket] | None) -> int:
+    """Serve over zenoh, beside HTTP (`http` = the server and its socket) or alone: one engine,
+    one batcher, one loop. On shutdown the token goes first, then the queue drains, then the
+    replies already computed go out, then the session closes."""
+    from teacher_server.zenoh_server import ZenohReplica
+
+    server = http[0] if http else _uvicorn(config, args.log_level)
+    app = server.config.app  # uvicorn loads it lazily; a FastAPI instance is returned as is
+    try:
+        replica = ZenohReplica(app.state.sopd, mode=args.zenoh_mode, listen=args.zenoh_listen, connect=args.zenoh_connect,
+                               config_file=args.zenoh_config, replica_id=args.replica_id)
+    except (ConnectionError, ValueError) as e:
+        log.error("%s", e)
+        return 2
+
+    async def main() -> None:
+        stop = asyncio.Event()
+        ready = asyncio.create_task(replica.run_when_ready())
+
+        async def watch() -> None:  # uvicorn (or our handler) sets should_exit on SIGTERM / load failure
+            while not server.should_exit and not app.state.sopd.load_error:
+                await asyncio.sleep(0.05)
+            replica.withdraw()
+            stop.set()
+
+        watcher = asyncio.create_task(watch())
+        try:
+            if http:
+                await server.serve(sockets=[http[1]])
+            else:
+                loop = asyncio.get_running_loop()
+                for sig in (signal.SIGTERM, signal.SIGINT):
+                    loop.add_signal_handler(sig, lambda: setattr(server, "should_exit", True))
+                async with app.router.lifespan_context(app):  # loads the model; drains the batcher on exit
+                    await stop.wait()
+        finally:
+            ready.cancel()
+            watcher.cancel()
+            replica.withdraw()
+            await replica.drain()
+            replica.close()
+
+    asyncio.run(main())
+    return 1 if app.state.sopd.load_error else 0

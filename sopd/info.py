@@ -1,0 +1,56 @@
+"""`sopd teacher info`: every replica behind an address, with its model, fingerprint, load, and
+whether it answers. The load is the replica's own counters, the numbers `/metrics` exports.
+No torch is imported."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from protocol.client import RetryPolicy, TeacherClient
+
+
+def survey(teacher: str, timeout: float = 10.0) -> list[dict]:
+    """One JSON-ready row per replica (see `TeacherClient.survey`)."""
+    with TeacherClient(teacher, timeout=timeout, retry=RetryPolicy(deadline_s=timeout)) as client:
+        rows = client.survey()
+    for r in rows:
+        info = r.pop("info")
+        r["model"] = info.model if info else None
+        r["fingerprint"] = info.tokenizer.sha256 if info else None
+        r["vocab_size"] = info.vocab_size if info else None
+        r["device"] = info.device if info else None
+    return rows
+
+
+def _table(rows: list[dict]) -> str:
+    out = [f"{'replica':<44} {'model':<16} {'fingerprint':<12} {'vocab':>6} {'queue':>5} {'ok':>6} {'failed':>6} {'tokens':>9}  status"]
+    for r in rows:
+        ld = r["load"] or {}
+        status = "answers" if r["answers"] else f"no answer: {r['error']}"
+        if r["answers"] and not r["matches"]:
+            status = "answers, but serves another model than the first replica (a client refuses it)"
+        out.append(f"{r['address']:<44} {str(r['model']):<16} {str(r['fingerprint'])[:12]:<12} {str(r['vocab_size']):>6} "
+                   f"{ld.get('queue_depth', '-'):>5} {ld.get('requests_ok', '-'):>6} {ld.get('requests_failed', '-'):>6} {ld.get('answer_tokens', '-'):>9}  {status}")
+    if not rows:
+        out.append("(no replica found)")
+    return "\n".join(out)
+
+
+def add_cli(subparsers) -> None:
+    p = subparsers.add_parser("info", help="list the replicas behind a teacher address, with model and load", description=__doc__)
+    p.add_argument("--teacher", required=True, help="http://HOST:PORT or zenoh:ENDPOINT, comma-separated for several")
+    p.add_argument("--json", action="store_true", help="print one JSON list")
+    p.add_argument("--timeout", type=float, default=10.0, help="seconds per replica")
+    p.set_defaults(func=_main)
+
+
+def _main(args: argparse.Namespace) -> int:
+    try:
+        rows = survey(args.teacher, args.timeout)
+    except (OSError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps(rows) if args.json else _table(rows))
+    return 0 if rows and all(r["answers"] for r in rows) else 1

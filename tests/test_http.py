@@ -334,7 +334,8 @@ def test_client_sends_image_bytes_only_once(server, tok):
     img = png_bytes(44, 44, seed=12)
     bodies = []
     with TeacherClient(server.url) as c:
-        c._http.event_hooks["request"].append(lambda req: bodies.append(req.content))
+        # score requests only: the client's first call to a replica is preceded by a GET of its info
+        c._http.event_hooks["request"].append(lambda req: req.method == "POST" and bodies.append(req.content))
         r1 = c.score([user("and this?", sha(img))], [ids(tok, "a red box")], images={sha(img): img}, top_k=4)
         r2 = c.score([user("and this?", sha(img))], [ids(tok, "a red box")], images={sha(img): img}, top_k=4)
     assert len(bodies) == 2 and img in bodies[0] and img not in bodies[1]

@@ -11,7 +11,8 @@ What is measured
   round trip minus the server's `queue_ms + compute_ms` (reported in the reply), printed too.
 - Throughput: `--clients` threads, each its own client to `zenoh:<router>`, send
   `--requests` typical requests in all; requests/s with 1, 2, then 3 replicas (replicas are
-  added to the running pool; the clients pick them up through liveliness).
+  added to the running pool; the clients pick them up through liveliness), then again with 3,
+  2, 1 as replicas are stopped; the mean of the two passes is the figure.
   Each replica runs torch with `--replica-threads` intra-op threads.
 
 This is a 2-core machine shared with other work: replicas compete for the same two cores, so
@@ -117,22 +118,30 @@ def main() -> int:
         for r in rows:
             print(f"| {r['kind']} | {r['bytes']:,} | {r['http_ms']:.1f} | {r['zenoh_ms']:.1f} | **{r['ratio']:.3f}** | "
                   f"{r['http_transport_ms']:.1f} | {r['zenoh_transport_ms']:.1f} |")
-        rates = [_throughput(args, address)]
+        # Up (1, 2, 3 replicas) then down (3, 2, 1: replicas stopped; clients drop them), so a
+        # change in the machine's other load during the run shows as a gap between the passes.
+        up = [_throughput(args, address)]
         extra = []
         try:
             for i in range(2, args.replicas + 1):
                 cm = teacher_process(model, args=["--zenoh-connect", endpoint, "--replica-id", f"b{i}"], env=env, timeout=900)
                 cm.__enter__()
                 extra.append(cm)
-                time.sleep(0.5)  # the token reaches the clients (they are opened after this anyway)
-                rates.append(_throughput(args, address))
+                up.append(_throughput(args, address))
+            down = [up[-1] if len(up) == 1 else _throughput(args, address)]
+            while extra:
+                extra.pop().__exit__(None, None, None)
+                down.append(_throughput(args, address))
         finally:
             for cm in extra:
                 cm.__exit__(None, None, None)
-    print(f"\n| replicas | requests/s ({args.clients} clients, {args.requests} requests) | vs 1 replica |")
-    print("|---:|---:|---:|")
-    for n, r in enumerate(rates, 1):
-        print(f"| {n} | {r:.2f} | {r / rates[0]:.2f} |")
+        down = down[::-1]
+        rates = [(a + b) / 2 for a, b in zip(up, down)]
+    print(f"\n| replicas | requests/s, up pass | requests/s, down pass | mean | mean vs 1 replica |")
+    print("|---:|---:|---:|---:|---:|")
+    for n, (a, b, r) in enumerate(zip(up, down, rates), 1):
+        print(f"| {n} | {a:.2f} | {b:.2f} | {r:.2f} | {r / rates[0]:.2f} |")
+    print(f"({args.clients} clients, {args.requests} typical requests per point, {args.replica_threads} torch thread(s) per replica)")
     print(f"\nload average at the end {os.getloadavg()[0]:.1f}")
     print("SUMMARY zenoh/http typical {:.3f} large {:.3f}; requests/s {}".format(
         rows[0]["ratio"], rows[1]["ratio"], " ".join(f"{r:.2f}" for r in rates)))

@@ -134,8 +134,9 @@ def max_message_size(config: zenoh.Config) -> int:
 
 
 # ---- sessions closed at exit --------------------------------------------------------------------
-# A session left open with Python callbacks declared keeps the process from exiting: close every
-# session this module opened when the interpreter exits, whoever forgot to.
+# Close every session this module opened when the interpreter exits, whoever forgot to. (atexit
+# runs after non-daemon threads are joined: sessions with Python callbacks, which zenoh runs on
+# non-daemon threads, must be closed explicitly, as `sopd teacher serve` does.)
 
 _open_sessions: weakref.WeakSet = weakref.WeakSet()
 
@@ -170,8 +171,8 @@ class Reply:
 class ZenohPool:
     """One session to a zenoh network; reports replicas as their tokens appear and vanish.
 
-    `on_change(pool, announced, alive)` is called from zenoh's thread (and from the constructor,
-    for the replicas already up); keep it short.
+    `on_change(pool, announced, alive)` is called from the pool's reader thread (and from the
+    constructor, for the replicas already up); keep it short.
     """
 
     def __init__(self, endpoint: str, on_change: Callable[["ZenohPool", Announced, bool], None], *, config_file: str | None = None, key: str = f"{ROOT}/**"):

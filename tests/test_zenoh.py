@@ -30,6 +30,7 @@ from protocol.errors import ErrorCode, SopdError
 from protocol.load import load, parse_metrics
 from protocol.zenoh_transport import Router, free_endpoint, slug
 from student_fixtures import data_dir, make_config, start_teacher, train_records  # noqa: F401 (fixtures)
+from sopd.info import survey
 from teacher_server.serve import teacher_process
 
 REPO = Path(__file__).resolve().parents[1]
@@ -192,6 +193,9 @@ def test_a_replica_serving_another_model_is_refused(pool, tiny_student, expected
     with start_teacher(tiny_student) as other, TeacherClient([pool.urls["r1"], other.url]) as c:
         replies = [c.score_request(request(i)) for i in range(6)]
         rows = {r["address"]: r for r in c.replicas()}
+        info = {r["address"]: r for r in survey(f"{pool.urls['r1']},{other.url}")}  # `sopd teacher info` over HTTP
+    assert info[pool.urls["r1"]]["matches"] and not info[other.url]["matches"] and info[other.url]["answers"]
+    assert info[pool.urls["r1"]]["load"]["requests_ok"] == pool.served_ok("r1")
     assert rows[pool.urls["r1"]]["refused"] is None and rows[pool.urls["r1"]]["served"] == 6
     assert "serves" in rows[other.url]["refused"] and rows[other.url]["served"] == 0, rows
     for i, reply in enumerate(replies):

@@ -48,7 +48,10 @@ def split_threshold(entropy: np.ndarray, bins: int = 256) -> float:
     m0 = np.cumsum(hist * centers)
     between = w0 * w1 * (m0 / np.maximum(w0, 1) - (m0[-1] - m0) / np.maximum(w1, 1)) ** 2
     between[w1 == 0] = -1.0
-    return float(edges[int(np.argmax(between)) + 1] ** 2)
+    # Across an empty gap between the groups the variance is flat: take the gap's middle, so
+    # positions just above the lower group's largest value are not selected by the next batch.
+    best = np.flatnonzero(between >= between.max() * (1 - 1e-12))
+    return float(edges[int(best[len(best) // 2]) + 1] ** 2)
 
 
 class AutoTau:

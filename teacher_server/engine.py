@@ -31,6 +31,7 @@ from protocol.errors import ErrorCode, SopdError
 from protocol.fingerprint import fingerprint, tokenizer_vocab
 from protocol.schema import Limits, Message, ScoreReply, ScoreRequest, TeacherInfo, TokenizerFingerprint
 from models import distributions
+from models.chat import template_chat
 from models.distributions import tempered_logprobs
 from models.loading import load_model, load_processor
 from models.special_tokens import forbidden_answer_ids
@@ -266,15 +267,7 @@ class TeacherEngine:
         """Render with the teacher's chat template, then expand each image placeholder to the
         number of tokens the teacher's own image processor gives (this is what differs between
         Qwen3-VL and Qwen2.5-VL for the same picture)."""
-        chat = []
-        for m in messages:
-            if isinstance(m.content, str):
-                content = m.content if not self.is_vision else [{"type": "text", "text": m.content}]
-            elif self.is_vision:
-                content = [{"type": "image"} if p.type == "image" else {"type": "text", "text": p.text} for p in m.content]
-            else:
-                content = "".join(p.text for p in m.content)
-            chat.append({"role": m.role, "content": content})
+        chat = template_chat(messages, vision=self.is_vision)
         text = self.processor.apply_chat_template(chat, add_generation_prompt=True, tokenize=False)
         if images:
             pieces = text.split(self.image_token)

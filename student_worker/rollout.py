@@ -1,19 +1,22 @@
-"""Rollouts: render a record for the student, sample n answers from the current student, lay the
+"""Rollouts: render a record for the student, generate answers from the current student, lay the
 answers out for the student's own forward pass, and build the teacher's request.
 
 Contracts:
 
-- Prompts are rendered with the student's **own** processor and chat template (the teacher renders
-  the same chat with its own; only answer token ids are shared, see docs/WIRE.md).
-- An answer is the sampled tokens up to and including the first EOS: the EOS stays as the last
+- Prompts are rendered with the student's **own** processor and chat template from the very
+  messages the teacher gets (`teacher_messages`, converted by `models.chat.template_chat`, as the
+  teacher does); the teacher expands images with its own processor, so only answer token ids are
+  shared (docs/WIRE.md).
+- All prompts of a micro-batch and their n samples come from ONE `model.generate` call (`generate`),
+  left-padded, images included.
+- An answer is the generated tokens up to and including the first EOS: the EOS stays as the last
   answer token, so the student is taught where to stop (and the teacher scores that decision). An
   answer that hits `max_new_tokens` has no EOS.
-- Sampling is seeded per prompt from (seed, epoch, record index) in a forked RNG, so the answers
-  of a prompt depend only on the current weights and those three numbers: not on the number of
-  ranks, on which other prompts share the batch, or on whether the run was resumed. The global
-  RNG streams are left untouched. (This is why prompts are generated one at a time, each with its
-  n answers in one batch: batching prompts together would couple their random streams and needs
-  left padding.)
+- Sampling is seeded per prompt from (seed, epoch, record index), and each of its n samples has
+  its own generator (`RowSampler`), so the answers of a prompt depend only on the current weights
+  and those numbers: not on the number of ranks, on which other prompts share the batch, or on
+  whether the run was resumed. The global RNG streams are left untouched.
+- Suppressed ids (`SamplingConfig.suppress_ids`) are never generated, whatever the weights say.
 - Answer position i is predicted by the logits at sequence position prompt_len + i - 1.
 """
 
@@ -27,8 +30,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from PIL import Image
+from transformers import GenerationConfig, LogitsProcessor, LogitsProcessorList, TopPLogitsWarper
 
 from protocol.schema import ImagePart, Message, TextPart
+from models.chat import template_chat
 from student_worker.data import DataError, Record
 
 
@@ -63,24 +68,24 @@ def load_image(data: bytes) -> Image.Image:
 
 def render_prompt(record: Record, processor) -> StudentPrompt:
     """Apply the student's chat template (with the generation prompt) and its image processor."""
-    if is_vision_processor(processor):
-        text = processor.apply_chat_template(record.prompt, add_generation_prompt=True, tokenize=False)
-        data = tuple(p.read_bytes() for p in record.images)  # read once: the teacher gets these bytes too
-        enc = processor(text=[text], images=[load_image(d) for d in data] or None, return_tensors="pt")
-        return StudentPrompt(
-            index=record.index,
-            input_ids=enc["input_ids"][0],
-            mm_token_type_ids=enc["mm_token_type_ids"][0] if "mm_token_type_ids" in enc else None,
-            pixel_values=enc.get("pixel_values"),
-            image_grid_thw=enc.get("image_grid_thw"),
-            image_bytes=data,
-        )
-    if record.images:
+    vision = is_vision_processor(processor)
+    if record.images and not vision:
         raise DataError(f"{record.source}: the record has images but the student is a text-only model")
-    chat = [{"role": m["role"], "content": "".join(p["text"] for p in m["content"])} for m in record.prompt]
-    text = processor.apply_chat_template(chat, add_generation_prompt=True, tokenize=False)
-    ids = processor(text, add_special_tokens=False, return_tensors="pt")["input_ids"][0]
-    return StudentPrompt(record.index, ids, None, None, None)
+    data = tuple(p.read_bytes() for p in record.images)  # read once: the teacher gets these bytes too
+    messages, _ = teacher_messages(record, data)
+    text = processor.apply_chat_template(template_chat(messages, vision), add_generation_prompt=True, tokenize=False)
+    if not vision:
+        ids = processor(text, add_special_tokens=False, return_tensors="pt")["input_ids"][0]
+        return StudentPrompt(record.index, ids, None, None, None)
+    enc = processor(text=[text], images=[load_image(d) for d in data] or None, return_tensors="pt")
+    return StudentPrompt(
+        index=record.index,
+        input_ids=enc["input_ids"][0],
+        mm_token_type_ids=enc["mm_token_type_ids"][0] if "mm_token_type_ids" in enc else None,
+        pixel_values=enc.get("pixel_values"),
+        image_grid_thw=enc.get("image_grid_thw"),
+        image_bytes=data,
+    )
 
 
 def reference_answer(record: Record, tokenizer, eos_id: int) -> list[int]:
@@ -90,7 +95,11 @@ def reference_answer(record: Record, tokenizer, eos_id: int) -> list[int]:
 
 def rollout_seed(seed: int, epoch: int, index: int) -> int:
     """A well-mixed 63-bit seed for one prompt's sampling."""
-    return int(np.random.SeedSequence([seed, epoch, index]).generate_state(2, np.uint64)[0] >> np.uint64(1))
+    return _mix(seed, epoch, index)
+
+
+def _mix(*words: int) -> int:
+    return int(np.random.SeedSequence(list(words)).generate_state(2, np.uint64)[0] >> np.uint64(1))
 
 
 @dataclass(frozen=True)
@@ -101,41 +110,119 @@ class SamplingConfig:
     max_new_tokens: int = 256
     eos_ids: tuple[int, ...] = ()
     pad_id: int = 0
-    suppress_ids: tuple[int, ...] = ()  # never sampled (ids outside the vocabulary both sides share)
+    # never sampled, whatever the weights say: ids outside the vocabulary both sides share, and the
+    # ids no answer may hold (vision placeholders, `<|im_start|>`: models/special_tokens.py)
+    suppress_ids: tuple[int, ...] = ()
     synced_gpus: bool = False  # FSDP: every rank runs forward until all ranks are done
 
 
+def generation_inputs(prompts: Sequence[StudentPrompt], pad_id: int, device) -> dict[str, torch.Tensor]:
+    """The prompts left-padded into one batch, with all their images, for `model.generate`.
+
+    Left padding puts every prompt's last token in the last column, where generation appends.
+    The attention mask keeps the padding out of attention, and Qwen-VL's M-RoPE (`get_rope_index`)
+    numbers only the attended tokens, so a prompt's positions are those it has alone.
+    """
+    width = max(p.length for p in prompts)
+    input_ids = torch.full((len(prompts), width), pad_id, dtype=torch.long)
+    attention_mask = torch.zeros((len(prompts), width), dtype=torch.long)
+    for b, p in enumerate(prompts):
+        input_ids[b, width - p.length :] = p.input_ids
+        attention_mask[b, width - p.length :] = 1
+    inputs = {"input_ids": input_ids, "attention_mask": attention_mask}
+    if prompts[0].mm_token_type_ids is not None:
+        mm = torch.zeros((len(prompts), width), dtype=prompts[0].mm_token_type_ids.dtype)
+        for b, p in enumerate(prompts):
+            mm[b, width - p.length :] = p.mm_token_type_ids
+        inputs["mm_token_type_ids"] = mm
+    with_images = [p for p in prompts if p.pixel_values is not None]
+    if with_images:  # in prompt order, as the image placeholders appear row by row
+        inputs["pixel_values"] = torch.cat([p.pixel_values for p in with_images])
+        inputs["image_grid_thw"] = torch.cat([p.image_grid_thw for p in with_images])
+    return {k: v.to(device) for k, v in inputs.items()}
+
+
+class RowSampler(LogitsProcessor):
+    """The whole sampling rule, one row at a time, as a logits processor for greedy `generate`.
+
+    Suppressed ids get -inf; then (sampling) the scores are tempered, nucleus-filtered (`top_p`)
+    and each row adds its own noise -log(E), E ~ Exp(1), drawn from its own generator. The argmax
+    that greedy decoding takes is then an exact sample of softmax(z / T) on the nucleus (the
+    exponential race, i.e. the Gumbel-max trick). Why not `do_sample=True`: HF draws every row from
+    one shared stream, so a prompt's samples would depend on which prompts share its batch; here
+    row r's draws depend only on its own seed, so batching changes nothing (DDP ranks, resumes and
+    micro-batch sizes all see the same samples of a prompt). Without generators: greedy decoding
+    (temperature and top-p do not move the argmax).
+    """
+
+    def __init__(self, suppress_ids: Sequence[int], temperature: float = 1.0, top_p: float = 1.0,
+                 generators: list[torch.Generator] | None = None):
+        self.suppress = torch.tensor(sorted(set(suppress_ids)), dtype=torch.long) if suppress_ids else None
+        self.temperature, self.generators = temperature, generators
+        self.top_p = TopPLogitsWarper(top_p) if top_p < 1.0 else None
+
+    def __call__(self, input_ids: torch.Tensor, scores: torch.Tensor) -> torch.Tensor:
+        if self.suppress is not None:
+            scores = scores.index_fill(-1, self.suppress.to(scores.device), float("-inf"))
+        if self.generators is None:
+            return scores
+        scores = scores / self.temperature
+        if self.top_p is not None:
+            scores = self.top_p(input_ids, scores)
+        noise = torch.stack([torch.empty(scores.shape[-1], device=scores.device).exponential_(generator=g)
+                             for g in self.generators])
+        return scores - noise.log()
+
+
 @torch.no_grad()
-def sample_answers(model, prompt: StudentPrompt, sampling: SamplingConfig, seed: int) -> list[list[int]]:
-    """n answers for one prompt from `model` (an unwrapped HF model), each cut after its first EOS."""
+def generate(model, prompts: Sequence[StudentPrompt], sampling: SamplingConfig, seeds: Sequence[int] | None, *,
+             return_logits: bool = False):
+    """Answers for every prompt in ONE `model.generate` call (left-padded, images included).
+
+    Returns per prompt a list of answers (token ids, each cut after its first EOS): `sampling.n`
+    samples when `seeds` (one per prompt, e.g. `rollout_seed`) is given, else one greedy answer
+    (evaluation). Sample j of a prompt is drawn from a generator seeded by (its seed, j), so the
+    answers of a prompt depend only on the weights and its seed, not on the batch (see RowSampler).
+    `model` is the unwrapped HF model; it is put in eval mode while sampling (no dropout) and the
+    global RNG streams are left untouched. return_logits: also the raw logits [len, V] that
+    predicted each answer token, in the same nesting (for checks and diagnostics).
+    """
+    if seeds is not None and len(seeds) != len(prompts):
+        raise ValueError(f"generate: {len(seeds)} seeds for {len(prompts)} prompts")
     device = next(model.parameters()).device
-    inputs = {"input_ids": prompt.input_ids[None].to(device)}
-    inputs["attention_mask"] = torch.ones_like(inputs["input_ids"])
-    if prompt.pixel_values is not None:
-        inputs["pixel_values"] = prompt.pixel_values.to(device)
-        inputs["image_grid_thw"] = prompt.image_grid_thw.to(device)
-    if prompt.mm_token_type_ids is not None:
-        inputs["mm_token_type_ids"] = prompt.mm_token_type_ids[None].to(device)
+    n = sampling.n if seeds is not None else 1
+    generators = None
+    if seeds is not None:
+        generators = [torch.Generator(device=device).manual_seed(_mix(seed, j)) for seed in seeds for j in range(n)]
+    config = GenerationConfig(
+        do_sample=False,  # the sampling is RowSampler's
+        num_beams=1, max_new_tokens=sampling.max_new_tokens,
+        eos_token_id=list(sampling.eos_ids), pad_token_id=sampling.pad_id,
+        # explicit neutral values: what is not set is taken from the model's generation_config, and
+        # real checkpoints set repetition_penalty (1.05), top_k, temperature there
+        repetition_penalty=1.0, no_repeat_ngram_size=0, temperature=1.0, top_k=50, top_p=1.0,
+        output_logits=return_logits, return_dict_in_generate=True,
+    )
     was_training = model.training
-    model.eval()  # no dropout while sampling
-    devices = [device] if device.type == "cuda" else []
-    with torch.random.fork_rng(devices=devices):
-        torch.manual_seed(seed)
+    model.eval()
+    # Each prompt n times as its own row (greedy `generate` refuses num_return_sequences > 1); the
+    # vision tower then runs once per row, as in the student's own forward (build_answer_batch).
+    inputs = generation_inputs([p for p in prompts for _ in range(n)], sampling.pad_id, device)
+    try:
         out = model.generate(
-            **inputs,
-            do_sample=True,
-            temperature=sampling.temperature,
-            top_p=sampling.top_p,
-            top_k=0,  # HF's default top_k=50 would silently truncate the student's distribution
-            max_new_tokens=sampling.max_new_tokens,
-            num_return_sequences=sampling.n,
-            eos_token_id=list(sampling.eos_ids),
-            pad_token_id=sampling.pad_id,
-            suppress_tokens=list(sampling.suppress_ids) or None,
+            **inputs, generation_config=config,
+            logits_processor=LogitsProcessorList([RowSampler(sampling.suppress_ids, sampling.temperature,
+                                                             sampling.top_p, generators)]),
             synced_gpus=sampling.synced_gpus,
         )
-    model.train(was_training)
-    return [cut_at_eos(row, sampling.eos_ids) for row in out[:, prompt.length :].tolist()]
+    finally:
+        model.train(was_training)
+    rows = [cut_at_eos(row, sampling.eos_ids) for row in out.sequences[:, inputs["input_ids"].shape[1] :].tolist()]
+    answers = [rows[b * n : (b + 1) * n] for b in range(len(prompts))]
+    if not return_logits:
+        return answers
+    logits = torch.stack(out.logits, dim=1)  # [B * n, new tokens, V]
+    return answers, [[logits[b * n + j, : len(a)] for j, a in enumerate(answers[b])] for b in range(len(prompts))]
 
 
 def cut_at_eos(tokens: list[int], eos_ids) -> list[int]:

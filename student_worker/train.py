@@ -58,11 +58,11 @@ from student_worker.rollout import (
     StudentPrompt,
     answer_logits,
     build_answer_batch,
+    generate,
     is_vision_processor,
     reference_answer,
     render_prompt,
     rollout_seed,
-    sample_answers,
     teacher_messages,
     tokenizer_of,
 )
@@ -280,7 +280,7 @@ class Recipe:
         self.sampling = SamplingConfig(
             n=cfg.samples_per_prompt, temperature=cfg.sample_temperature, top_p=cfg.top_p,
             max_new_tokens=cfg.max_new_tokens, eos_ids=self.eos_ids, pad_id=self.pad_id,
-            suppress_ids=suppress, synced_gpus=self.fsdp,
+            suppress_ids=tuple(sorted(self.suppress)), synced_gpus=self.fsdp,
         )
         if cfg.method != "sft":
             select = DIVERGENCE_METHODS[cfg.method]["select"] if cfg.selection == "auto" else cfg.selection
@@ -523,7 +523,7 @@ class Recipe:
         prompts = [self._prompt(i) for i in indices]
         if self.cfg.on_policy:
             with _unsharded(self.hf) if self.fsdp else contextlib.nullcontext():
-                answers = [sample_answers(self.hf, p, self.sampling, rollout_seed(self.cfg.seed, epoch, p.index)) for p in prompts]
+                answers = generate(self.hf, prompts, self.sampling, [rollout_seed(self.cfg.seed, epoch, p.index) for p in prompts])
             if self.suppress:
                 _check_shared(answers, self.suppress)
         else:
@@ -630,9 +630,13 @@ class Recipe:
             stored = json.loads(path.read_text())
             if all(str(i) in stored for i in indices):
                 return {i: stored[str(i)] for i in indices}
+        mine = {}
         with _unsharded(self.hf) if self.fsdp else contextlib.nullcontext():
-            mine = {i: sample_answers(self.hf, self._prompt(i, self.eval_records), self.sampling,
-                                      rollout_seed(cfg.seed, EVAL_EPOCH, i)) for i in indices}
+            for start in range(0, len(indices), cfg.batch_size):
+                chunk = indices[start : start + cfg.batch_size]
+                prompts = [self._prompt(i, self.eval_records) for i in chunk]
+                answers = generate(self.hf, prompts, self.sampling, [rollout_seed(cfg.seed, EVAL_EPOCH, i) for i in chunk])
+                mine.update(zip(chunk, answers))
         everything = {str(i): a for part in dist_utils.all_gather_object(mine) for i, a in part.items()}
         if self.dist.is_main:
             tmp = path.with_suffix(".tmp")

@@ -35,9 +35,9 @@ from student_worker.rollout import (
     answer_logits,
     build_answer_batch,
     cut_at_eos,
+    generate,
     render_prompt,
     rollout_seed,
-    sample_answers,
     teacher_messages,
 )
 from student_worker.train import (
@@ -69,20 +69,23 @@ def test_cut_at_eos_keeps_the_eos():
 
 def test_sampling_is_seeded_per_prompt_and_leaves_global_rng_alone(student, data_dir):
     model, processor = student
-    prompt = render_prompt(load_records(data_dir / "train.jsonl")[1], processor)
+    prompts = [render_prompt(r, processor) for r in load_records(data_dir / "train.jsonl")[:2]]
     eos = (processor.tokenizer.eos_token_id,)
     sampling = SamplingConfig(n=3, temperature=3.0, max_new_tokens=6, eos_ids=eos, pad_id=eos[0])
+    seeds = [rollout_seed(0, 0, p.index) for p in prompts]
     torch.manual_seed(123)
     expected_next = torch.rand(2)
     torch.manual_seed(123)
-    first = sample_answers(model, prompt, sampling, rollout_seed(0, 0, prompt.index))
+    first = generate(model, prompts, sampling, seeds)
     assert torch.equal(torch.rand(2), expected_next)  # the global stream did not move
-    assert sample_answers(model, prompt, sampling, rollout_seed(0, 0, prompt.index)) == first
-    assert len(first) == 3 and all(1 <= len(a) <= 6 for a in first)
+    assert generate(model, prompts, sampling, seeds) == first
+    assert generate(model, prompts[1:], sampling, seeds[1:]) == first[1:]  # batch-mates change nothing
+    assert len(first) == 2 and all(len(a) == 3 and all(1 <= len(x) <= 6 for x in a) for a in first)
+    assert len({tuple(x) for a in first for x in a}) > 1  # each sample has its own stream
     assert model.training  # restored after sampling in eval mode
     suppressed = SamplingConfig(**{**sampling.__dict__, "suppress_ids": tuple(range(0, 1100))})
-    for ans in sample_answers(model, prompt, suppressed, rollout_seed(0, 0, prompt.index)):
-        assert all(t >= 1100 for t in ans)
+    for answers in generate(model, prompts, suppressed, seeds):
+        assert all(t >= 1100 for ans in answers for t in ans)
 
 
 def test_answer_logits_match_one_row_at_a_time(student, data_dir):

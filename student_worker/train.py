@@ -46,6 +46,7 @@ from protocol.client import RetryPolicy, TeacherClient
 from protocol.errors import ErrorCode, SopdError
 from protocol.fingerprint import compare, fingerprint, tokenizer_vocab
 from protocol.schema import TeacherInfo
+from models.special_tokens import forbidden_answer_ids
 from student_worker import checkpoint
 from student_worker import distributed as dist_utils
 from student_worker.config import ConfigError, TrainConfig, from_args, launch_command
@@ -280,7 +281,7 @@ class Recipe:
         self.sampling = SamplingConfig(
             n=cfg.samples_per_prompt, temperature=cfg.sample_temperature, top_p=cfg.top_p,
             max_new_tokens=cfg.max_new_tokens, eos_ids=self.eos_ids, pad_id=self.pad_id,
-            suppress_ids=tuple(sorted(self.suppress)), synced_gpus=self.fsdp,
+            suppress_ids=tuple(sorted(self.suppress | set(forbidden_answer_ids(self.tokenizer)))), synced_gpus=self.fsdp,
         )
         if cfg.method != "sft":
             select = DIVERGENCE_METHODS[cfg.method]["select"] if cfg.selection == "auto" else cfg.selection

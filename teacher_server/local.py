@@ -17,9 +17,11 @@ are the server's replies, and the attach check (`info()`, `vocab()`) sees the sa
 
 Differences from the HTTP path, all deliberate:
 
-- one request per forward: the server's batcher may put concurrent requests into one device
-  batch; here a lock serialises `score` calls (the trainer scores from a thread pool), and each
-  request is its own forward;
+- batching without a batcher: the requests that are waiting while the engine is busy (the
+  trainer sends a micro-batch's requests at once, from a thread pool), plus those that arrive
+  within `max_wait_ms` of the first, go to the engine as ONE `score` call, within the engine's
+  token budget (one forward of 4 prompts took half the time of 4 forwards of one, on 2 CPU
+  cores); a batch that fails is retried request by request, so one bad request fails alone;
 - errors are raised at once (a local engine does not come back by waiting), as `SopdError`
   with the code the server would have answered with;
 - `info().limits.max_body_bytes` is None: there is no transport, hence no body limit.
@@ -37,6 +39,7 @@ default for new threads.
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -46,7 +49,7 @@ import torch
 from protocol.client import make_request, with_images
 from protocol.errors import ErrorCode, SopdError
 from protocol.schema import DetokenizeReply, ScoreReply, ScoreRequest, TeacherInfo, TokenizeReply, VocabReply
-from teacher_server.engine import EngineConfig, TeacherEngine
+from teacher_server.engine import EngineConfig, Prepared, TeacherEngine
 
 LOCAL_PREFIX = "local:"
 
@@ -67,10 +70,12 @@ class LocalTeacher:
     owned: `close()` then leaves it alone). `engine_kw` go to `EngineConfig` (e.g. `device=`).
     threads: None = score on the calling thread with torch's thread setting; N = score on one
     dedicated thread limited to N intra-op threads (see the module docstring).
-    Thread-safe: `score` calls are serialised by one lock around prepare + forward.
+    max_wait_ms: how long the first request of a batch waits for batch-mates (as the server's
+    `--max-wait-ms`). Thread-safe: one batch at a time is on the engine.
     """
 
-    def __init__(self, teacher: str | Path | EngineConfig | TeacherEngine, *, threads: int | None = None, **engine_kw):
+    def __init__(self, teacher: str | Path | EngineConfig | TeacherEngine, *, threads: int | None = None,
+                 max_wait_ms: float = 2.0, **engine_kw):
         if isinstance(teacher, TeacherEngine):
             if engine_kw:
                 raise TypeError("engine options apply only when LocalTeacher loads the engine itself")
@@ -78,7 +83,10 @@ class LocalTeacher:
         else:
             config = teacher if isinstance(teacher, EngineConfig) else EngineConfig(model=str(teacher), **engine_kw)
             self._engine, self._owned = TeacherEngine(config), True
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # held by the caller whose batch is on the engine
+        self._pending: list[_Pending] = []  # requests not yet taken into a batch
+        self._pending_lock = threading.Lock()
+        self._max_wait = max_wait_ms / 1e3
         self._name = LOCAL_PREFIX + self._engine.config.model
         self._worker: ThreadPoolExecutor | None = None
         if threads is not None:
@@ -107,30 +115,66 @@ class LocalTeacher:
         return self.score_request(make_request(messages, answers, **kw), images)
 
     def score_request(self, req: ScoreRequest, images: Mapping[str, bytes] | None = None) -> ScoreReply:
-        images = images or {}
+        mine = _Pending(req, images or {})
+        with self._pending_lock:
+            self._pending.append(mine)
         with self._lock:
-            engine, worker = self.engine, self._worker
-            if worker is None:
-                return self._score_once_more(engine, req, images)
-            return worker.submit(self._score_once_more, engine, req, images).result()
+            if not mine.done.is_set():  # no earlier caller took it into its batch: lead one
+                time.sleep(self._max_wait)  # batch-mates sent at the same moment arrive meanwhile
+                with self._pending_lock:
+                    batch, self._pending = self._pending, []
+                engine, worker = self.engine, self._worker
+                if worker is None:
+                    self._run(engine, batch)
+                else:
+                    worker.submit(self._run, engine, batch).result()
+        return mine.result()
 
     @classmethod
-    def _score_once_more(cls, engine: TeacherEngine, req: ScoreRequest, images: Mapping[str, bytes]) -> ScoreReply:
+    def _run(cls, engine: TeacherEngine, batch: list["_Pending"]) -> None:
+        """Prepare each request (its errors are its own), then score them in batches within the
+        engine's token budget; a batch that fails is scored again one request at a time."""
         try:
-            return cls._score(engine, req, images, force_images=False)
+            prepared = []
+            for item in batch:
+                try:
+                    prepared.append((item, cls._prepare_once_more(engine, item.request, item.images)))
+                except Exception as e:  # handed to its caller, who raises it
+                    item.finish(error=e)
+            for group in _within_budget(prepared, engine.config.max_batch_tokens):
+                try:
+                    replies = engine.score([p for _, p in group])
+                except Exception as e:
+                    if len(group) == 1:
+                        group[0][0].finish(error=e)
+                        continue
+                    replies = None  # one bad request must not fail its batch-mates
+                for i, (item, p) in enumerate(group):
+                    try:
+                        item.finish(reply=replies[i] if replies is not None else engine.score([p])[0])
+                    except Exception as e:
+                        item.finish(error=e)
+        finally:  # interrupted (KeyboardInterrupt): nobody may wait forever
+            for item in batch:
+                if not item.done.is_set():
+                    item.finish(error=SopdError(ErrorCode.INTERNAL, "the local teacher was interrupted while scoring"))
+
+    @classmethod
+    def _prepare_once_more(cls, engine: TeacherEngine, req: ScoreRequest, images: Mapping[str, bytes]) -> Prepared:
+        try:
+            return cls._prepare(engine, req, images, force_images=False)
         except SopdError as e:
             # Something else scoring on a shared engine evicted an image between our check and
             # its use: send every byte once, as the client does on a 409.
             if e.code != ErrorCode.IMAGE_NOT_FOUND:
                 raise
-            return cls._score(engine, req, images, force_images=True)
+            return cls._prepare(engine, req, images, force_images=True)
 
     @staticmethod
-    def _score(engine: TeacherEngine, req: ScoreRequest, images: Mapping[str, bytes], force_images: bool) -> ScoreReply:
+    def _prepare(engine: TeacherEngine, req: ScoreRequest, images: Mapping[str, bytes], force_images: bool) -> Prepared:
         # As the HTTP client, with "what the teacher holds" read off the engine itself.
         held = {h for h in req.image_hashes() if h in engine.images}
-        prepared = engine.prepare(with_images(req, images, held=held, force=force_images))
-        return engine.score([prepared])[0]
+        return engine.prepare(with_images(req, images, held=held, force=force_images))
 
     # ---- the other endpoints -----------------------------------------------------------------
 
@@ -164,3 +208,35 @@ class LocalTeacher:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+class _Pending:
+    """One caller's request waiting for its reply (set by whichever caller's batch scores it)."""
+
+    def __init__(self, request: ScoreRequest, images: Mapping[str, bytes]):
+        self.request, self.images = request, images
+        self.done = threading.Event()
+        self._reply: ScoreReply | None = None
+        self._error: BaseException | None = None
+
+    def finish(self, reply: ScoreReply | None = None, error: BaseException | None = None) -> None:
+        self._reply, self._error = reply, error
+        self.done.set()
+
+    def result(self) -> ScoreReply:
+        self.done.wait()
+        if self._error is not None:
+            raise self._error
+        return self._reply
+
+
+def _within_budget(items: list[tuple[_Pending, Prepared]], max_tokens: int) -> list[list[tuple[_Pending, Prepared]]]:
+    """Consecutive groups of at most max_tokens tokens each (a request alone may fill one)."""
+    groups, tokens = [], 0
+    for item in items:
+        if not groups or tokens + item[1].n_tokens > max_tokens:
+            groups.append([])
+            tokens = 0
+        groups[-1].append(item)
+        tokens += item[1].n_tokens
+    return groups

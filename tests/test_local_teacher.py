@@ -126,6 +126,27 @@ def test_concurrent_scores_equal_serial(local, data_dir):
         _assert_same(r, serial, atol=0)
 
 
+def test_concurrent_requests_share_a_forward_and_fail_alone(tiny_teacher, data_dir):
+    """Requests sent at once (as the trainer sends a micro-batch's) go to the engine together; a
+    bad one among them fails alone, and the others get the replies they get one at a time."""
+    messages, answers, images, _ = _request(data_dir)
+    kw = dict(temperature=2.0, top_k=5, logprobs_dtype="float32")
+    with LocalTeacher(tiny_teacher, threads=1, max_wait_ms=50) as t:
+        serial = t.score(messages, answers, images=images, **kw)
+        batches = []
+        score = t.engine.score
+        t.engine.score = lambda batch: batches.append(len(batch)) or score(batch)
+        bad = [[10**6]]
+        with ThreadPoolExecutor(4) as pool:
+            futures = [pool.submit(t.score, messages, bad if i == 2 else answers, images=images, **kw) for i in range(4)]
+        with pytest.raises(SopdError) as e:
+            futures[2].result()
+        assert e.value.code == ErrorCode.INVALID_REQUEST
+        for i in (0, 1, 3):
+            _assert_same(futures[i].result(), serial, atol=1e-5)
+        assert sum(batches) == 3 and len(batches) < 3, batches
+
+
 def test_dedicated_thread(tiny_teacher, local, data_dir):
     """threads=N: the engine runs on its own thread with N intra-op threads; the caller's own
     thread count is left alone, and the replies are the same."""

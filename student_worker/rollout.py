@@ -183,8 +183,8 @@ def generate(model, prompts: Sequence[StudentPrompt], sampling: SamplingConfig, 
     samples when `seeds` (one per prompt, e.g. `rollout_seed`) is given, else one greedy answer
     (evaluation). Sample j of a prompt is drawn from a generator seeded by (its seed, j), so the
     answers of a prompt depend only on the weights and its seed, not on the batch (see RowSampler).
-    `model` is the unwrapped HF model; it is put in eval mode while sampling (no dropout) and the
-    global RNG streams are left untouched. return_logits: also the raw logits [len, V] that
+    `model` is the unwrapped HF model; it samples in eval mode (no dropout) and the global RNG
+    streams are left untouched. return_logits: also the raw logits [len, V] that
     predicted each answer token, in the same nesting (for checks and diagnostics).
     """
     if seeds is not None and len(seeds) != len(prompts):
@@ -203,8 +203,11 @@ def generate(model, prompts: Sequence[StudentPrompt], sampling: SamplingConfig, 
         repetition_penalty=1.0, no_repeat_ngram_size=0, temperature=1.0, top_k=50, top_p=1.0,
         output_logits=return_logits, return_dict_in_generate=True,
     )
-    was_training = model.training
-    model.eval()
+    # Eval mode (no dropout) only where it changes something: switching a HF model's mode walks
+    # every module and cost ~10 ms each way on the tiny students, a few % of a step.
+    switch = model.training and _has_dropout(model)
+    if switch:
+        model.eval()
     # Each prompt n times as its own row (greedy `generate` refuses num_return_sequences > 1); the
     # vision tower then runs once per row, as in the student's own forward (build_answer_batch).
     inputs = generation_inputs([p for p in prompts for _ in range(n)], sampling.pad_id, device)
@@ -216,13 +219,20 @@ def generate(model, prompts: Sequence[StudentPrompt], sampling: SamplingConfig, 
             synced_gpus=sampling.synced_gpus,
         )
     finally:
-        model.train(was_training)
+        if switch:
+            model.train()
     rows = [cut_at_eos(row, sampling.eos_ids) for row in out.sequences[:, inputs["input_ids"].shape[1] :].tolist()]
     answers = [rows[b * n : (b + 1) * n] for b in range(len(prompts))]
     if not return_logits:
         return answers
     logits = torch.stack(out.logits, dim=1)  # [B * n, new tokens, V]
     return answers, [[logits[b * n + j, : len(a)] for j, a in enumerate(answers[b])] for b in range(len(prompts))]
+
+
+def _has_dropout(model) -> bool:
+    """Whether train mode would drop anything: a Dropout with p > 0 (LoRA's included) or attention dropout."""
+    return any((isinstance(m, torch.nn.Dropout) and m.p > 0) or (getattr(m, "attention_dropout", 0) or 0) > 0
+               for m in model.modules())
 
 
 def cut_at_eos(tokens: list[int], eos_ids) -> list[int]:

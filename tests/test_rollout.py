@@ -64,6 +64,24 @@ def test_batched_generation_equals_the_one_prompt_path(role, tiny_student, tiny_
         generate(model, prompts, sampling, seeds[:2])
 
 
+def test_generation_runs_without_dropout(tiny_student, data_dir):
+    """A student with attention dropout samples what it samples without: generation runs in eval
+    mode (and the model is back in train mode after)."""
+    model, processor = load_model(tiny_student).train(), load_processor(tiny_student)
+    prompts = [render_prompt(r, processor) for r in load_records(data_dir / "train.jsonl")[:2]]
+    sampling = _sampling(processor)
+    plain = generate(model, prompts, sampling, [1, 2], return_logits=True)[1]
+    attention = [m for m in model.modules() if hasattr(m, "attention_dropout")]
+    assert attention
+    for m in attention:
+        m.attention_dropout = 0.5
+    dropped = generate(model, prompts, sampling, [1, 2], return_logits=True)[1]
+    assert model.training
+    for a, b in zip(plain, dropped):
+        for x, y in zip(a, b):
+            torch.testing.assert_close(x, y)
+
+
 def test_row_sampler_draws_the_tempered_nucleus():
     """argmax(processed scores) over 4,000 rows, each with its own generator, has the frequencies of
     softmax(z / T) on the top-p nucleus, renormalised; suppressed ids and the rest never appear."""

@@ -26,6 +26,8 @@ bench: $(STAMP)
 	$(PY) benchmarks/wire_size.py
 	$(PY) benchmarks/step_time.py
 	$(PY) benchmarks/divergence_memory.py
+	@if $(PY) -c "import trl" 2>/dev/null; then $(PY) benchmarks/vs_trl.py; \
+	else echo "benchmarks/vs_trl.py skipped: TRL is not installed (pip install -e '.[bench]')"; fi
 
 clean:
 	rm -rf $(VENV) .pytest_cache build *.egg-info

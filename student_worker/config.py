@@ -18,18 +18,26 @@ import difflib
 import shlex
 import sys
 import typing
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import yaml
 
-METHODS = ("sopd", "opd", "gkd", "fkl", "rkl", "jsd", "kd", "sft")
-ON_POLICY = ("sopd", "opd", "gkd", "fkl", "rkl", "jsd")  # the student samples its own answers
+from student_worker.methods import METHODS
+
 SELECTIONS = ("auto", "all", "entropy", "quantile")
 NORMALIZE = ("selected", "tokens", "sum")
 SCHEDULES = ("cosine", "linear", "constant")
 PARALLEL = ("ddp", "fsdp")
 EVAL_ANSWERS = ("auto", "reference", "sampled")
+
+
+DEPRECATED = {
+    "allow_tokenizer_superset": "a teacher tokenizer that is a superset of the student's is accepted by default "
+                                "now; --strict-tokenizer refuses it",
+}
+"""Keys (and flags) that are read and ignored, so old config files and checkpoints still load."""
 
 
 class ConfigError(ValueError):
@@ -56,7 +64,7 @@ class TrainConfig:
     eval_max_records: int = _f(64, "at most this many held-out records are evaluated")
 
     # ---- method ---------------------------------------------------------------------------------
-    method: str = _f("sopd", "sopd | opd | gkd | fkl | rkl | jsd | kd | sft", choices=METHODS)
+    method: str = _f("sopd", " | ".join(METHODS), choices=tuple(METHODS))
     temperature: float = _f(2.0, "lambda: both distributions are softmax(z / lambda) inside the divergence")
     tau: float = _f(1.5, "entropy threshold (nats, tempered teacher) for selection=entropy")
     selection: str = _f("auto", "token selection: auto (the method's own) | all | entropy (H > tau) | quantile (top rho of H)", choices=SELECTIONS)
@@ -102,7 +110,7 @@ class TrainConfig:
     # ---- teacher --------------------------------------------------------------------------------
     teacher_timeout: float = _f(60.0, "seconds one teacher HTTP request may take")
     teacher_deadline: float = _f(300.0, "seconds to keep retrying an unreachable/overloaded teacher before stopping with a checkpoint")
-    allow_tokenizer_superset: bool = _f(False, "accept a teacher tokenizer that contains the student's (answers are kept to shared tokens)")
+    strict_tokenizer: bool = _f(False, "refuse a teacher tokenizer that is a superset of the student's (by default it is accepted, and the teacher-only ids are never sampled)")
     teacher_workers: int = _f(8, "concurrent teacher requests per rank (one request per prompt)")
 
     # ---- checkpoints and logs -------------------------------------------------------------------
@@ -119,7 +127,7 @@ class TrainConfig:
         for name in ("model", "data", "out"):
             if not getattr(self, name):
                 raise ConfigError(f"{name}: required (--{_flag(name)} or `{name}:` in the YAML file)")
-        if self.method != "sft" and not self.teacher:
+        if self.needs_teacher and not self.teacher:
             raise ConfigError(f"teacher: required for method {self.method!r} (--teacher URL[,URL...] or local:DIR); only sft trains without one")
         for name, spec in _fields().items():
             choices = spec.metadata.get("choices")
@@ -143,17 +151,21 @@ class TrainConfig:
                 raise ConfigError(f"{name}: must be in [0, 1], got {getattr(self, name)}")
         if len(self.adam_betas) != 2 or not all(0 <= b < 1 for b in self.adam_betas):
             raise ConfigError(f"adam_betas: two numbers in [0, 1), got {self.adam_betas}")
-        if self.top_k == 0 and not self.full_logprobs and self.method not in ("sft",):
+        if self.top_k == 0 and not self.full_logprobs and self.needs_teacher:
             raise ConfigError("top_k: 0 gives no distribution to distil from; set top_k > 0 or --full-logprobs")
         if self.lora and self.lora_r <= 0:
             raise ConfigError(f"lora_r: must be > 0 with --lora, got {self.lora_r}")
-        if self.method == "sft" and self.selection not in ("auto", "all"):
-            raise ConfigError(f"selection: {self.selection!r} needs teacher entropies; sft has no teacher (use auto)")
+        if not self.needs_teacher and self.selection not in ("auto", "all"):
+            raise ConfigError(f"selection: {self.selection!r} needs teacher entropies; {self.method} has no teacher (use auto)")
         return self
 
     @property
+    def needs_teacher(self) -> bool:
+        return METHODS[self.method].needs_teacher if self.method in METHODS else True
+
+    @property
     def on_policy(self) -> bool:
-        return self.method in ON_POLICY
+        return METHODS[self.method].on_policy
 
     @property
     def teacher_urls(self) -> list[str]:
@@ -242,6 +254,9 @@ def _coerce_all(data: dict, source: str) -> dict:
     known = _fields()
     out = {}
     for key, value in data.items():
+        if key in DEPRECATED:
+            warnings.warn(f"{source}: {key} is deprecated and has no effect: {DEPRECATED[key]}", stacklevel=2)
+            continue
         if key not in known:
             near = difflib.get_close_matches(key, known, n=1)
             hint = f" (did you mean {near[0]!r}?)" if near else ""
@@ -267,6 +282,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """`--config FILE.yaml` plus one flag per field. Flags default to None (= not given), so
     that only flags actually typed override the YAML file and the checkpoint's config."""
     parser.add_argument("--config", type=Path, help="YAML file of config keys (flags override it)")
+    for name, why in DEPRECATED.items():
+        parser.add_argument("--" + _flag(name), dest=name, action="store_const", const=True, default=None,
+                            help=f"deprecated, no effect: {why}")
     for name, spec in _fields().items():
         typ = _base_type(name)
         default = spec.default if spec.default is not dataclasses.MISSING else spec.default_factory()
@@ -287,7 +305,7 @@ def from_args(args: argparse.Namespace, base: TrainConfig | None = None) -> Trai
     data = base.to_dict() if base is not None else {}
     if getattr(args, "config", None):
         data.update(_coerce_all(_read_yaml(args.config), str(args.config)))
-    flags = {name: getattr(args, name) for name in _fields() if getattr(args, name, None) is not None}
+    flags = {name: getattr(args, name) for name in [*DEPRECATED, *_fields()] if getattr(args, name, None) is not None}
     data.update(_coerce_all(flags, "command line"))
     return TrainConfig(**data)
 

@@ -1,22 +1,23 @@
-"""Divergences, token selection and normalisation for selective on-policy distillation (pure torch).
+"""The divergences and the chunked, masked, normalised distillation loss (pure torch).
 
 Shapes: ``N`` answer positions (all answers of a batch concatenated), ``V`` vocabulary, ``k`` top-k.
 Position ``i`` is the distribution that predicts answer token ``i``.
 
-The teacher arrives already tempered, ``log_softmax(z_t / lam)``, in one of two forms (see
-`TeacherTargets`): the full ``[N, V]`` log-probs, or top-k ids and log-probs plus the log of the
-remaining tail mass. The student's raw logits are tempered here with the same ``lam`` and upcast to
-fp32 (fp64 stays fp64, so gradcheck works). On the top-k form every divergence is computed on
-``k + 1`` bins (the k teacher tokens + one tail bin): a lower bound of the full-vocabulary value
-(grouping bins never increases a divergence), exact when the tail is empty.
+The teacher arrives already tempered, ``log_softmax(z_t / lam)``, as `targets.TeacherTargets`: the
+full ``[N, V]`` log-probs, or top-k ids and log-probs plus the log of the remaining tail mass. The
+student's raw logits are tempered here with the same ``lam`` and upcast to fp32 (fp64 stays fp64,
+so gradcheck works). On the top-k form every divergence is computed on ``k + 1`` bins (the k
+teacher tokens + one tail bin): a lower bound of the full-vocabulary value (grouping bins never
+increases a divergence), exact when the tail is empty.
 
 Entry points:
 
 - `distillation_loss(student_logits, targets, config)`: selection -> chunked divergence -> sum and
   counts -> normalised loss, returned as a `DistillationResult`.
 - `sft_loss(student_logits, target_ids)`: plain cross entropy with the same result type.
-- the building blocks (`forward_kl`, `reverse_kl`, `generalized_jsd`, `jsd`, `topk_bins`,
-  `select_*`, `normalize_loss`) for tests, metrics and other callers.
+- the building blocks (`forward_kl`, `reverse_kl`, `generalized_jsd`, `jsd`, `normalize_loss`) for
+  tests, metrics and other callers; the targets, bins and selections live in `targets.py` and are
+  re-exported here, so a caller of the loss imports from one place.
 
 Conventions that hold everywhere here:
 
@@ -42,12 +43,26 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from models import distributions
 from models.distributions import compute_dtype, tempered_logprobs
+from student_worker.methods import METHODS
+from student_worker.targets import (
+    LOG_FLOOR,
+    TeacherTargets,
+    entropy_of,
+    floor_logprobs,
+    renormalize_logprobs,
+    select_all,
+    select_entropy_above,
+    select_quantile,
+    tail_logprob_from_topk,
+    teacher_bins,
+    teacher_entropy,
+    topk_bins,
+    valid_or_all,
+)
 
 __all__ = [
     "LOG_FLOOR",
-    "METHODS",
     "DistillationResult",
     "DivergenceConfig",
     "TeacherTargets",
@@ -61,8 +76,8 @@ __all__ = [
     "reverse_kl",
     "select_all",
     "select_entropy_above",
+    "select_quantile",
     "select_tokens",
-    "select_top_fraction",
     "sft_loss",
     "tail_logprob_from_topk",
     "teacher_bins",
@@ -71,160 +86,9 @@ __all__ = [
     "topk_bins",
 ]
 
-LOG_FLOOR = -1.0e4
-"""Log-probs below this are treated as zero mass (exp(-1e4) == 0 in fp32 and fp64)."""
-
 DivergenceName = Literal["jsd", "generalized_jsd", "forward_kl", "reverse_kl"]
-SelectName = Literal["all", "entropy", "top_fraction"]
+SelectName = Literal["all", "entropy", "quantile"]
 NormalizeName = Literal["selected", "tokens", "sum"]
-
-
-def _floor(logp: Tensor) -> Tensor:
-    return logp.clamp(min=LOG_FLOOR)
-
-
-def _log1mexp(x: Tensor) -> Tensor:
-    """log(1 - exp(x)) for x <= 0, accurate at both ends (Maechler 2012); -inf at x == 0."""
-    x = x.clamp(max=0.0)
-    return torch.where(x > -math.log(2.0), torch.log(-torch.expm1(x)), torch.log1p(-torch.exp(x)))
-
-
-# --------------------------------------------------------------------------------------------------
-# Teacher targets
-# --------------------------------------------------------------------------------------------------
-
-
-@dataclass
-class TeacherTargets:
-    """The teacher's tempered distributions at the N answer positions, in one of two forms.
-
-    Full form: ``logprobs`` [N, V] = log_softmax(z_t / lam).
-    Top-k form: ``topk_ids`` [N, k] (int32/int64, unique per row), ``topk_logprobs`` [N, k] (any float
-    dtype, fp16 on the wire) and ``tail_logprob`` [N] = log(1 - sum exp(topk_logprobs)), -inf when the
-    tail is empty; computed from ``topk_logprobs`` when left out (less accurate after fp16 rounding).
-
-    Either form may carry ``entropy`` [N] (the exact full-vocabulary tempered entropy, needed by the
-    entropy selections on the top-k form), ``sampled_logprob`` [N] (the tempered teacher log-prob of
-    the token the student sampled) and ``temperature`` (checked against the loss's ``lam``).
-    Tensors keep the dtype they arrive in; the loss upcasts chunk by chunk.
-    """
-
-    logprobs: Tensor | None = None
-    topk_ids: Tensor | None = None
-    topk_logprobs: Tensor | None = None
-    tail_logprob: Tensor | None = None
-    entropy: Tensor | None = None
-    sampled_logprob: Tensor | None = None
-    temperature: float | None = None
-
-    def __post_init__(self) -> None:
-        has_full = self.logprobs is not None
-        has_topk = self.topk_ids is not None or self.topk_logprobs is not None
-        if has_full == has_topk:
-            raise ValueError(
-                "TeacherTargets needs exactly one form: `logprobs` [N, V], or `topk_ids` + "
-                "`topk_logprobs` [N, k] (+ `tail_logprob` [N])"
-            )
-        if has_full:
-            if self.logprobs.dim() != 2:
-                raise ValueError(f"logprobs must be [N, V], got shape {tuple(self.logprobs.shape)}")
-            n = self.logprobs.shape[0]
-        else:
-            if self.topk_ids is None or self.topk_logprobs is None:
-                raise ValueError("the top-k form needs both `topk_ids` and `topk_logprobs`")
-            if self.topk_ids.dim() != 2 or self.topk_ids.shape != self.topk_logprobs.shape:
-                raise ValueError(
-                    f"topk_ids {tuple(self.topk_ids.shape)} and topk_logprobs "
-                    f"{tuple(self.topk_logprobs.shape)} must both be [N, k]"
-                )
-            if self.topk_ids.dtype not in (torch.int32, torch.int64):
-                raise ValueError(f"topk_ids must be int32 or int64, got {self.topk_ids.dtype}")
-            n = self.topk_ids.shape[0]
-            if self.tail_logprob is None:
-                self.tail_logprob = tail_logprob_from_topk(self.topk_logprobs)
-        for name in ("tail_logprob", "entropy", "sampled_logprob"):
-            value = getattr(self, name)
-            if value is not None and tuple(value.shape) != (n,):
-                raise ValueError(f"{name} must be [N] = [{n}], got shape {tuple(value.shape)}")
-
-    @property
-    def is_topk(self) -> bool:
-        return self.logprobs is None
-
-    @property
-    def num_positions(self) -> int:
-        return (self.logprobs if self.logprobs is not None else self.topk_ids).shape[0]
-
-    def tensors(self) -> tuple[Tensor, ...]:
-        """The per-position tensors the divergence reads: (logprobs,) or (ids, logprobs, tail)."""
-        if self.is_topk:
-            return (self.topk_ids, self.topk_logprobs, self.tail_logprob)
-        return (self.logprobs,)
-
-    def to(self, device: torch.device | str, *, non_blocking: bool = False) -> TeacherTargets:
-        """A copy with every tensor on ``device`` (dtypes kept: fp16 stays fp16 until the loss)."""
-        return self._map(lambda t: t.to(device, non_blocking=non_blocking))
-
-    def index_select(self, rows: Tensor) -> TeacherTargets:
-        """The targets at positions ``rows`` [n] (int64)."""
-        return self._map(lambda t: t.index_select(0, rows))
-
-    def _map(self, fn: Callable[[Tensor], Tensor]) -> TeacherTargets:
-        tensors = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        return dataclasses.replace(self, **{k: fn(v) for k, v in tensors.items() if isinstance(v, Tensor)})
-
-
-def tail_logprob_from_topk(topk_logprobs: Tensor) -> Tensor:
-    """[N, k] -> [N] fp32: log(1 - sum_j exp(topk_logprobs_j)), -inf when the top-k hold all mass."""
-    lse = topk_logprobs.to(compute_dtype(topk_logprobs.dtype)).logsumexp(-1)
-    return _log1mexp(lse)
-
-
-# --------------------------------------------------------------------------------------------------
-# Log-prob preparation
-# --------------------------------------------------------------------------------------------------
-
-
-def renormalize_logprobs(logprobs: Tensor, dtype: torch.dtype = torch.float32) -> Tensor:
-    """[..., B] log-probs (any dtype, -inf allowed) -> floored and renormalised in ``dtype``.
-
-    Wire rounding (fp16) leaves the mass off by ~1e-3; renormalising makes every divergence >= 0.
-    """
-    x = _floor(logprobs.to(dtype))
-    return x - x.logsumexp(-1, keepdim=True)
-
-
-def topk_bins(student_logprobs: Tensor, topk_ids: Tensor) -> Tensor:
-    """Student log-probs on the teacher's k + 1 bins.
-
-    student_logprobs [N, V] tempered log-probs, topk_ids [N, k] unique per row -> [N, k + 1]:
-    the log-probs gathered at ``topk_ids`` and, last, the tail log(sum_{j not in top-k} q_j).
-    The tail is a logsumexp over the non-top-k entries (not log(1 - sum): that loses all precision
-    when the top-k hold almost all mass); it is -inf when k = V. The -inf row's NaN gradient lands
-    only on masked entries, which masked_fill's backward sets to 0.
-    """
-    ids = topk_ids.long()
-    gathered = student_logprobs.gather(-1, ids)
-    in_topk = torch.zeros_like(student_logprobs, dtype=torch.bool).scatter_(-1, ids, True)
-    tail = student_logprobs.masked_fill(in_topk, float("-inf")).logsumexp(-1, keepdim=True)
-    return torch.cat([gathered, tail], dim=-1)
-
-
-def teacher_bins(topk_logprobs: Tensor, tail_logprob: Tensor, dtype: torch.dtype = torch.float32) -> Tensor:
-    """[N, k] top-k log-probs + [N] tail -> [N, k + 1] renormalised teacher log-probs in ``dtype``."""
-    bins = torch.cat([topk_logprobs.to(dtype), tail_logprob.to(dtype).unsqueeze(-1)], dim=-1)
-    return renormalize_logprobs(bins, dtype)
-
-
-def teacher_entropy(logprobs: Tensor, *, chunk_size: int | None = None) -> Tensor:
-    """[N, B] teacher log-probs -> [N] entropy -sum p log p in fp32 (no grad; chunked over rows)."""
-    dtype = compute_dtype(logprobs.dtype)
-    with torch.no_grad():
-        parts = []
-        for block in logprobs.split(chunk_size or max(1, logprobs.shape[0]), dim=0):
-            lp = renormalize_logprobs(block, dtype)
-            parts.append(distributions.entropy(lp))
-        return torch.cat(parts) if parts else logprobs.new_zeros(0, dtype=dtype)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -239,12 +103,12 @@ def _kl(logp: Tensor, logq: Tensor) -> Tensor:
 
 def forward_kl(student_logprobs: Tensor, teacher_logprobs: Tensor) -> Tensor:
     """KL(P || Q) = sum_b p_b log(p_b / q_b): mass-covering. [N, B], [N, B] -> [N]."""
-    return _kl(_floor(teacher_logprobs), _floor(student_logprobs))
+    return _kl(floor_logprobs(teacher_logprobs), floor_logprobs(student_logprobs))
 
 
 def reverse_kl(student_logprobs: Tensor, teacher_logprobs: Tensor) -> Tensor:
     """KL(Q || P) = sum_b q_b log(q_b / p_b): mode-seeking, the OPD objective. [N, B] x2 -> [N]."""
-    return _kl(_floor(student_logprobs), _floor(teacher_logprobs))
+    return _kl(floor_logprobs(student_logprobs), floor_logprobs(teacher_logprobs))
 
 
 def generalized_jsd(student_logprobs: Tensor, teacher_logprobs: Tensor, beta: float = 0.5) -> Tensor:
@@ -267,7 +131,7 @@ def generalized_jsd(student_logprobs: Tensor, teacher_logprobs: Tensor, beta: fl
         return forward_kl(student_logprobs, teacher_logprobs)
     if beta == 1.0:
         return reverse_kl(student_logprobs, teacher_logprobs)
-    lp, lq = _floor(teacher_logprobs), _floor(student_logprobs)
+    lp, lq = floor_logprobs(teacher_logprobs), floor_logprobs(student_logprobs)
     log_m = torch.logaddexp(lp + math.log(beta), lq + math.log1p(-beta))
     return beta * _kl(lp, log_m) + (1.0 - beta) * _kl(lq, log_m)
 
@@ -285,22 +149,6 @@ _DIVERGENCES: dict[str, Callable[[Tensor, Tensor, float], Tensor]] = {
 }
 
 
-# --------------------------------------------------------------------------------------------------
-# Configuration
-# --------------------------------------------------------------------------------------------------
-
-METHODS: dict[str, dict[str, Any]] = {
-    "sopd": {"divergence": "jsd", "select": "entropy"},  # the paper's method
-    "jsd": {"divergence": "jsd", "select": "all"},  # ablation: no mask
-    "opd": {"divergence": "reverse_kl", "select": "all"},  # standard on-policy distillation
-    "gkd": {"divergence": "generalized_jsd", "select": "all"},  # set beta
-    "fkl": {"divergence": "forward_kl", "select": "all"},
-    "rkl": {"divergence": "reverse_kl", "select": "all"},
-    "kd": {"divergence": "forward_kl", "select": "all"},  # the trainer supplies fixed answers
-}
-"""Method name -> DivergenceConfig fields. "sft" has no teacher: use `sft_loss`."""
-
-
 @dataclass(frozen=True)
 class DivergenceConfig:
     """How the per-token distillation loss is computed. Validated on construction.
@@ -309,9 +157,9 @@ class DivergenceConfig:
     beta: generalized_jsd weight, 0 = forward KL ... 1 = reverse KL (see `generalized_jsd`)
     lam: temperature applied to the student logits; must equal the teacher's (checked when the
         targets carry their temperature)
-    select: "all" | "entropy" (teacher entropy > tau) | "top_fraction" (top rho of the batch)
+    select: "all" | "entropy" (teacher entropy > tau) | "quantile" (the top rho of the entropies)
     tau: entropy threshold in nats, on the tempered teacher distribution
-    rho: fraction of valid positions kept by "top_fraction"
+    rho: fraction of valid positions kept by "quantile"
     normalize: "selected" (divide by selected tokens) | "tokens" (by valid tokens) | "sum"
     chunk_size: positions per chunk; peak extra memory is a few [chunk_size, V] fp32 tensors.
         None = one pass with ordinary autograd (memory O(N V), but double backward works).
@@ -329,8 +177,8 @@ class DivergenceConfig:
     def __post_init__(self) -> None:
         if self.divergence not in _DIVERGENCES:
             raise ValueError(f"divergence must be one of {sorted(_DIVERGENCES)}, got {self.divergence!r}")
-        if self.select not in ("all", "entropy", "top_fraction"):
-            raise ValueError(f"select must be 'all', 'entropy' or 'top_fraction', got {self.select!r}")
+        if self.select not in ("all", "entropy", "quantile"):
+            raise ValueError(f"select must be 'all', 'entropy' or 'quantile', got {self.select!r}")
         if self.normalize not in ("selected", "tokens", "sum"):
             raise ValueError(f"normalize must be 'selected', 'tokens' or 'sum', got {self.normalize!r}")
         if not 0.0 <= self.beta <= 1.0:
@@ -346,12 +194,13 @@ class DivergenceConfig:
 
     @classmethod
     def for_method(cls, method: str, **overrides: Any) -> DivergenceConfig:
-        """The config of a named method (`METHODS`), e.g. ``for_method("gkd", beta=0.9)``."""
-        if method == "sft":
-            raise ValueError("sft has no teacher divergence: use sft_loss(student_logits, target_ids)")
+        """The config of a named method (`methods.METHODS`), e.g. ``for_method("gkd", beta=0.9)``."""
         if method not in METHODS:
-            raise ValueError(f"unknown method {method!r}; choose one of {sorted(METHODS)} or 'sft'")
-        return cls(**{**METHODS[method], **overrides})
+            raise ValueError(f"unknown method {method!r}; choose one of {sorted(METHODS)}")
+        row = METHODS[method]
+        if not row.needs_teacher:
+            raise ValueError(f"{method} has no teacher divergence: use sft_loss(student_logits, target_ids)")
+        return cls(**{"divergence": row.divergence, "select": row.select, **overrides})
 
 
 @dataclass
@@ -376,51 +225,12 @@ class DistillationResult:
     per_token: Tensor
 
 
-# --------------------------------------------------------------------------------------------------
-# Token selection: each returns an [N] bool mask, False on invalid (padding) positions
-# --------------------------------------------------------------------------------------------------
+def select_tokens(config: DivergenceConfig, valid: Tensor, entropy: Tensor | None, *,
+                  quantile_pool: Tensor | None = None) -> Tensor:
+    """Dispatch on ``config.select``: valid [N] bool, entropy [N] or None -> [N] bool.
 
-
-def _valid_or_all(valid: Tensor | None, n: int, device: torch.device) -> Tensor:
-    if valid is None:
-        return torch.ones(n, dtype=torch.bool, device=device)
-    if tuple(valid.shape) != (n,):
-        raise ValueError(f"valid must be [N] = [{n}], got shape {tuple(valid.shape)}")
-    return valid.to(device=device, dtype=torch.bool)
-
-
-def select_all(num_positions: int, valid: Tensor | None = None, *, device: torch.device | str | None = None) -> Tensor:
-    """Every valid position. -> [N] bool."""
-    if valid is not None:
-        return _valid_or_all(valid, num_positions, valid.device)
-    return torch.ones(num_positions, dtype=torch.bool, device=device)
-
-
-def select_entropy_above(entropy: Tensor, tau: float, valid: Tensor | None = None) -> Tensor:
-    """The SOPD mask: valid positions whose teacher entropy is strictly above ``tau``. [N] -> [N] bool."""
-    return (entropy > tau) & _valid_or_all(valid, entropy.shape[0], entropy.device)
-
-
-def select_top_fraction(entropy: Tensor, rho: float, valid: Tensor | None = None) -> Tensor:
-    """The ceil(rho * n_valid) valid positions with the highest teacher entropy. [N] -> [N] bool.
-
-    An adaptive threshold that does not depend on vocabulary size or temperature. At least one
-    position is kept when rho > 0 and any is valid. Ties are broken by position (earlier first,
-    a stable sort), so the count is exact. The fraction is per call (per rank under DDP).
+    quantile_pool: for "quantile", the entropies the fraction is taken over (see `select_quantile`).
     """
-    keep = _valid_or_all(valid, entropy.shape[0], entropy.device)
-    n_valid = int(keep.sum())
-    count = min(n_valid, math.ceil(rho * n_valid - 1e-9)) if rho > 0 else 0
-    mask = torch.zeros_like(keep)
-    if count > 0:
-        scores = entropy.masked_fill(~keep, float("-inf"))
-        order = torch.sort(scores, descending=True, stable=True).indices
-        mask[order[:count]] = True
-    return mask
-
-
-def select_tokens(config: DivergenceConfig, valid: Tensor, entropy: Tensor | None) -> Tensor:
-    """Dispatch on ``config.select``: valid [N] bool, entropy [N] or None -> [N] bool."""
     if config.select == "all":
         return select_all(valid.shape[0], valid)
     if entropy is None:
@@ -430,16 +240,7 @@ def select_tokens(config: DivergenceConfig, valid: Tensor, entropy: Tensor | Non
         )
     if config.select == "entropy":
         return select_entropy_above(entropy, config.tau, valid)
-    return select_top_fraction(entropy, config.rho, valid)
-
-
-def _entropy_of(targets: TeacherTargets, chunk_size: int | None) -> Tensor | None:
-    """The teacher entropy [N]: as sent, else computed from full logprobs, else None."""
-    if targets.entropy is not None:
-        return targets.entropy
-    if targets.logprobs is not None:
-        return teacher_entropy(targets.logprobs, chunk_size=chunk_size)
-    return None
+    return select_quantile(entropy, config.rho, valid, pool=quantile_pool)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -594,12 +395,15 @@ def distillation_loss(
     config: DivergenceConfig | None = None,
     *,
     valid: Tensor | None = None,
+    quantile_pool: Tensor | None = None,
     **overrides: Any,
 ) -> DistillationResult:
     """The masked, normalised distillation loss of one batch.
 
     student_logits [N, V] raw (any float dtype; tempered by ``config.lam`` and upcast here),
     targets: the teacher at the same N positions, valid [N] bool (False = padding, never counted).
+    quantile_pool [M]: for select="quantile", the entropies its fraction is taken over (the trainer
+    passes every rank's, so the fraction is of the global batch); default this batch's own.
     ``overrides`` replace config fields: ``distillation_loss(logits, targets, tau=2.0)``.
 
     1. select positions (on the teacher only, so unselected rows are never computed);
@@ -621,11 +425,11 @@ def distillation_loss(
     elif targets.logprobs.shape[1] != vocab:
         raise ValueError(f"teacher logprobs have V={targets.logprobs.shape[1]} but the student has V={vocab}")
     targets = targets.to(student_logits.device)
-    valid = _valid_or_all(valid, n, student_logits.device)
+    valid = valid_or_all(valid, n, student_logits.device)
 
     # 1. selection
-    entropy = _entropy_of(targets, config.chunk_size)
-    mask = select_tokens(config, valid, entropy)
+    entropy = entropy_of(targets, config.chunk_size)
+    mask = select_tokens(config, valid, entropy, quantile_pool=quantile_pool)
     rows = mask.nonzero().squeeze(1)  # host sync: the chunk loop needs the count anyway
 
     # 2. divergences
@@ -668,7 +472,7 @@ def sft_loss(
     if tuple(target_ids.shape) != (n,):
         raise ValueError(f"target_ids must be [N] = [{n}], got shape {tuple(target_ids.shape)}")
     target_ids = target_ids.to(student_logits.device)
-    mask = _valid_or_all(valid, n, student_logits.device) & (target_ids >= 0)
+    mask = valid_or_all(valid, n, student_logits.device) & (target_ids >= 0)
     rows = mask.nonzero().squeeze(1)
     safe_ids = target_ids.clamp(min=0)
     loss_sum, per_token = _row_sum(_cross_entropy_rows, student_logits, rows, (safe_ids,), chunk_size)

@@ -1,4 +1,5 @@
-"""Training visibility: one JSONL line per step, a tqdm bar, and a PNG of the curves at the end.
+"""Training visibility: what a step sums and reports, one JSONL line per step, a tqdm bar, and a
+PNG of the curves at the end.
 
 Only rank 0 writes; the other ranks get a logger whose methods do nothing, so the loop calls it
 unconditionally. Each line is a flat JSON object with `kind` ("train" or "eval") and `step`.
@@ -10,7 +11,43 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import dataclass
 from pathlib import Path
+
+
+@dataclass
+class StepTotals:
+    """Sums over this rank's micro-batches; all-reduced once per step."""
+
+    loss_sum: float = 0.0
+    n_selected: float = 0.0
+    n_tokens: float = 0.0
+    entropy_sum: float = 0.0
+    n_answers: float = 0.0
+    teacher_ms: float = 0.0  # request latency, summed over requests
+    n_requests: float = 0.0
+    wait_ms: float = 0.0  # time the student sat idle waiting for the teacher
+    rollout_ms: float = 0.0
+
+    def as_list(self) -> list[float]:
+        return list(vars(self).values())
+
+    def report(self, *, count: float, world_size: int, elapsed_s: float, has_teacher: bool) -> dict:
+        """The step's metrics from the global (all-reduced) totals; ``count`` is the loss normaliser."""
+        return {
+            "loss": self.loss_sum / count,
+            "n_selected": int(self.n_selected),
+            "n_tokens": int(self.n_tokens),
+            "selected_frac": self.n_selected / max(self.n_tokens, 1.0),
+            "teacher_entropy": self.entropy_sum / self.n_tokens if has_teacher and self.n_tokens else None,
+            "answer_len": self.n_tokens / max(self.n_answers, 1.0),
+            "teacher_ms": self.teacher_ms / self.n_requests if self.n_requests else None,
+            "teacher_wait_ms": self.wait_ms / world_size if self.n_requests else None,
+            "rollout_ms": self.rollout_ms / world_size,
+            "step_ms": elapsed_s * 1e3,
+            "tokens_per_s": self.n_tokens / elapsed_s,
+        }
+
 
 # The curves drawn at the end, in this order, when the log has them.
 CURVES = (

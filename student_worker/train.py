@@ -29,9 +29,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import dataclasses
 import json
-import math
 import signal
 import sys
 import time
@@ -42,18 +40,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from protocol.client import RetryPolicy, TeacherClient
 from protocol.errors import ErrorCode, SopdError
-from protocol.fingerprint import compare, fingerprint, tokenizer_vocab
-from protocol.schema import TeacherInfo
 from models.special_tokens import forbidden_answer_ids
-from student_worker import checkpoint
+from student_worker import checkpoint, teacher
 from student_worker import distributed as dist_utils
 from student_worker.config import ConfigError, TrainConfig, from_args, launch_command
 from student_worker.data import DataError, ShardedBatches, load_records
-from student_worker.divergences import METHODS as DIVERGENCE_METHODS
 from student_worker.divergences import DivergenceConfig, TeacherTargets, distillation_loss, sft_loss
-from student_worker.metrics import MetricsLogger, NullLogger, plot_curves
+from student_worker.methods import METHODS
+from student_worker.metrics import MetricsLogger, NullLogger, StepTotals, plot_curves
 from student_worker.rollout import (
     SamplingConfig,
     StudentPrompt,
@@ -67,13 +62,11 @@ from student_worker.rollout import (
     teacher_messages,
     tokenizer_of,
 )
+from student_worker.student import build_optimizer, clip_grad_norm, eos_ids, load_student, lr_factor, no_sync, wrap_student
+from student_worker.teacher import AttachError
 
 EXIT_OK, EXIT_USAGE, EXIT_TEACHER, EXIT_SIGNAL = 0, 2, 3, 143
 EVAL_EPOCH = 2**31 - 1  # the rollout-seed "epoch" of held-out samples (training epochs never reach it)
-
-
-class AttachError(RuntimeError):
-    """The teacher cannot score this student's answers (tokenizer, vocabulary, modality)."""
 
 
 class StepAborted(RuntimeError):
@@ -85,119 +78,8 @@ class StepAborted(RuntimeError):
 
 
 # ---------------------------------------------------------------------------------------------
-# Attach check
-# ---------------------------------------------------------------------------------------------
-
-
-def attach_check(info: TeacherInfo, get_vocab, tokenizer, *, student_rows: int, allow_superset: bool,
-                 full_logprobs: bool, needs_images: bool) -> tuple[int, ...]:
-    """Check that the teacher reads the student's token ids as the same tokens; returns the ids
-    the student must never sample (empty when nothing needs suppressing).
-
-    get_vocab: called only on a fingerprint mismatch (fetches the teacher's `/v1/vocab`).
-    Raises AttachError with what differs and what to do.
-    """
-    vocab, special = tokenizer_vocab(tokenizer)
-    suppress: set[int] = set()
-    if fingerprint(vocab, special).sha256 != info.tokenizer.sha256:
-        teacher = get_vocab()
-        report = compare(vocab, teacher.vocab, special, teacher.special_tokens)
-        if report.status == "mismatch":
-            raise AttachError(f"the teacher {info.model} cannot score this student's answers:\n{report.message()}")
-        if not allow_superset:
-            raise AttachError(
-                f"{report.message()}\nthe tokenizers differ, but compatibly: pass --allow-tokenizer-superset "
-                "to train with answers restricted to the tokens both sides share"
-            )
-        # Every student token is in the teacher at the same id: keep answers to those tokens, so
-        # the student cannot sample an unused embedding row the teacher reads as something else.
-        shared = set(vocab.values())
-        suppress = {i for i in range(student_rows) if i not in shared}
-    if full_logprobs and info.vocab_size != student_rows:
-        raise AttachError(f"--full-logprobs needs equal vocabularies: teacher {info.vocab_size} rows, student {student_rows}; use --top-k")
-    if info.vocab_size > student_rows:
-        raise AttachError(f"the teacher's vocabulary ({info.vocab_size} rows) is larger than the student's ({student_rows}): "
-                          "its top-k could name tokens the student cannot produce")
-    suppress |= set(range(info.vocab_size, student_rows))  # ids the teacher would reject
-    if needs_images and not info.is_vision:
-        raise AttachError(f"the data has images but the teacher {info.model} ({info.model_type}) is text-only")
-    return tuple(sorted(suppress))
-
-
-# ---------------------------------------------------------------------------------------------
-# The teacher
-# ---------------------------------------------------------------------------------------------
-
-LOCAL_TEACHER = "local:"
-
-
-def parse_teacher_address(address: str) -> tuple[str, str | list[str]]:
-    """`--teacher` -> ("http", [URL, ...]) or, for `local:DIR`, ("local", DIR)."""
-    address = address.strip()
-    if address.startswith(LOCAL_TEACHER):
-        folder = address[len(LOCAL_TEACHER):]
-        if not Path(folder).is_dir():
-            raise ConfigError(f"teacher: {address!r}: local:DIR needs the teacher's model folder; {folder!r} is not a folder")
-        return "local", folder
-    urls = [u.strip() for u in address.split(",") if u.strip()]
-    if any(u.startswith(LOCAL_TEACHER) for u in urls):
-        raise ConfigError(f"teacher: {address!r}: local:DIR is one teacher in this process; it cannot be mixed with URLs")
-    return "http", urls
-
-
-def connect_teacher(cfg: TrainConfig, device: torch.device):
-    """The teacher the trainer talks to: a `TeacherClient` over HTTP, or for `local:DIR` a
-    `teacher_server.local.LocalTeacher` (the engine in this process, on this rank's device;
-    every rank loads its own copy) with the same interface. On the CPU the local teacher scores
-    on one thread with one intra-op thread: a second OpenMP team next to the student's made a
-    step 2.2x as long on 2 cores (see teacher_server/local.py)."""
-    kind, where = parse_teacher_address(cfg.teacher)
-    if kind == "local":
-        from teacher_server.local import LocalTeacher
-
-        return LocalTeacher(where, device=str(device), threads=1 if device.type == "cpu" else None)
-    return TeacherClient(where, timeout=cfg.teacher_timeout, retry=RetryPolicy(deadline_s=cfg.teacher_deadline))
-
-
-# ---------------------------------------------------------------------------------------------
-# Schedule
-# ---------------------------------------------------------------------------------------------
-
-
-def lr_factor(step: int, total: int, warmup: float, schedule: str, min_ratio: float) -> float:
-    """Multiplier of the peak lr for optimizer step `step` (0-based): linear warm-up over
-    ceil(warmup * total) steps (the first step already gets lr / warm-up steps), then decay."""
-    n_warm = math.ceil(warmup * total)
-    if step < n_warm:
-        return (step + 1) / n_warm
-    if schedule == "constant":
-        return 1.0
-    progress = (step - n_warm) / max(1, total - n_warm)
-    shape = 0.5 * (1 + math.cos(math.pi * progress)) if schedule == "cosine" else 1 - progress
-    return min_ratio + (1 - min_ratio) * shape
-
-
-# ---------------------------------------------------------------------------------------------
 # The recipe
 # ---------------------------------------------------------------------------------------------
-
-
-@dataclass
-class StepTotals:
-    """Sums over this rank's micro-batches; all-reduced once per step."""
-
-    loss_sum: float = 0.0
-    n_selected: float = 0.0
-    n_tokens: float = 0.0
-    entropy_sum: float = 0.0
-    n_answers: float = 0.0
-    teacher_ms: float = 0.0  # request latency, summed over requests
-    n_requests: float = 0.0
-    wait_ms: float = 0.0  # time the student sat idle waiting for the teacher
-    rollout_ms: float = 0.0
-
-    def as_list(self) -> list[float]:
-        return list(vars(self).values())
 
 
 @dataclass
@@ -210,13 +92,15 @@ class _Micro:
 
 
 class Recipe:
+    """One training job: `setup()` (numbered steps), `train()` (the loop), `cleanup()` (always)."""
+
     def __init__(self, cfg: TrainConfig, command: list[str] | None = None):
         self.cfg = cfg
         self.command = command
         self.out = Path(cfg.out)
         self.dist = dist_utils.info()
         self.stop_requested = False
-        self.client: TeacherClient | None = None  # or a LocalTeacher (same interface); see connect_teacher
+        self.client = None  # a TeacherClient, or a LocalTeacher (same interface); see teacher.connect_teacher
         self.pool: ThreadPoolExecutor | None = None
         self.log = NullLogger()
         self._old_handlers: dict = {}
@@ -226,16 +110,40 @@ class Recipe:
     # =========================================================================================
 
     def setup(self) -> None:
+        """Each step fails fast, with a message saying what to fix, before the costlier next one:
+
+        1. ranks, devices, seeds;
+        2. data (a bad file fails before any model loads);
+        3. the student's processor (the tokenizer the attach check compares);
+        4. the teacher: connect and attach check, before the student's weights load;
+        5. the student, its DDP/FSDP wrapper and its sampling settings;
+        6. the loss;
+        7. optimizer and LR schedule;
+        8. the resumed state, when resuming;
+        9. the metrics log and the signal handlers.
+        """
+        self._setup_distributed()
+        self._setup_data()
+        self._setup_processor()
+        self._attach_teacher()
+        self._setup_student()
+        self._setup_loss()
+        self._setup_optimizer()
+        self._resume()
+        self._setup_logging()
+
+    def _setup_distributed(self) -> None:
         cfg = self.cfg
-        # 1. ranks, devices, seeds (the same seed everywhere, so LoRA init agrees across ranks)
         self.dist = dist_utils.init(cfg.device, timeout_s=max(1800.0, 2 * cfg.teacher_deadline))
         self.device = self.dist.device
+        # the same seed on every rank, so LoRA init agrees across ranks
         torch.manual_seed(cfg.seed)
         np.random.seed(cfg.seed)
         self.ckpt = checkpoint.resolve(cfg.resume) if cfg.resume else None
         self.fsdp = cfg.parallel == "fsdp" and self.dist.is_distributed
 
-        # 2. data (fail fast on a bad file, before any model loads)
+    def _setup_data(self) -> None:
+        cfg = self.cfg
         self.records = load_records(cfg.data)
         self.batches = ShardedBatches(len(self.records), cfg.batch_size, self.dist.world_size, self.dist.rank, cfg.seed)
         self.eval_records = load_records(cfg.eval_data, limit=cfg.eval_max_records) if cfg.eval_data else []
@@ -243,136 +151,85 @@ class Recipe:
         if cfg.max_steps is None and steps_per_epoch == 0:
             raise DataError(f"one epoch has {self.batches.batches_per_epoch} global batches, fewer than grad_accum={cfg.grad_accum}")
         self.total_steps = cfg.max_steps or cfg.epochs * steps_per_epoch
+        self.needs_images = any(r.images for r in self.records + self.eval_records)
 
-        # 3. the teacher, before the student's weights load: attach check, and the pool that
-        #    keeps one request per prompt in flight
+    def _setup_processor(self) -> None:
         from models.loading import load_processor, model_info
 
-        self.processor = load_processor(cfg.model)
+        self.processor = load_processor(self.cfg.model)
         self.tokenizer = tokenizer_of(self.processor)
-        needs_images = any(r.images for r in self.records + self.eval_records)
-        if needs_images and not is_vision_processor(self.processor):
-            raise DataError(f"the data has images but the student {cfg.model} is text-only")
-        self.student_rows = model_info(cfg.model)["vocab_size"]
-        suppress = ()
-        if cfg.method != "sft":
-            self.client = connect_teacher(cfg, self.device)
-            info = self.client.info()  # waits (retrying) while the teacher starts up
-            suppress = attach_check(info, self.client.vocab, self.tokenizer, student_rows=self.student_rows,
-                                    allow_superset=cfg.allow_tokenizer_superset, full_logprobs=cfg.full_logprobs,
-                                    needs_images=needs_images)
-            if cfg.top_k > info.limits.max_top_k:
-                raise AttachError(f"top_k {cfg.top_k} is above the teacher's limit {info.limits.max_top_k}")
-            if cfg.samples_per_prompt > info.limits.max_answers:
-                raise AttachError(f"samples_per_prompt {cfg.samples_per_prompt} is above the teacher's limit of {info.limits.max_answers} answers per request")
-            self.pool = ThreadPoolExecutor(max_workers=cfg.teacher_workers, thread_name_prefix="teacher")
-            dist_utils.print0(f"teacher {info.model} ({info.model_type}, {info.device}) at {', '.join(self.client.endpoints)}")
+        if self.needs_images and not is_vision_processor(self.processor):
+            raise DataError(f"the data has images but the student {self.cfg.model} is text-only")
+        self.student_rows = model_info(self.cfg.model)["vocab_size"]
 
-        # 4. the student and the wrapper that syncs its gradients
-        self.hf = self._load_student()
-        self.model = self._wrap(self.hf)
+    def _attach_teacher(self) -> None:
+        """The teacher and the pool that keeps one request per prompt in flight; sets the ids the
+        student must never sample (none for methods without a teacher)."""
+        cfg = self.cfg
+        self.suppress: set[int] = set()
+        if not METHODS[cfg.method].needs_teacher:
+            return
+        self.client, info, attachment = teacher.attach(cfg, self.device, self.tokenizer, student_rows=self.student_rows,
+                                                       needs_images=self.needs_images)
+        if attachment.warning:
+            dist_utils.print0(attachment.warning)
+        self.suppress = set(attachment.suppress)
+        self.pool = ThreadPoolExecutor(max_workers=cfg.teacher_workers, thread_name_prefix="teacher")
+        dist_utils.print0(f"teacher {info.model} ({info.model_type}, {info.device}) at {', '.join(self.client.endpoints)}")
+
+    def _setup_student(self) -> None:
+        cfg = self.cfg
+        self.hf = load_student(cfg, self.ckpt, self.device)
+        self.model = wrap_student(self.hf, cfg, self.dist, fsdp=self.fsdp, has_text_only_records=any(not r.images for r in self.records))
         self.params = [p for p in self.hf.parameters() if p.requires_grad]
         n_train = sum(p.numel() for p in self.params)
         dist_utils.print0(f"student {cfg.model}: {n_train:,} trainable parameters; {self.dist.world_size} rank(s) on {self.device}"
                           + (" (FSDP)" if self.fsdp else ""))
-        self.suppress = set(suppress)
-        self.eos_ids = _eos_ids(self.hf, self.tokenizer)
+        self.eos_ids = eos_ids(self.hf, self.tokenizer)
         self.pad_id = self.tokenizer.pad_token_id if self.tokenizer.pad_token_id is not None else self.eos_ids[0]
         self.sampling = SamplingConfig(
             n=cfg.samples_per_prompt, temperature=cfg.sample_temperature, top_p=cfg.top_p,
             max_new_tokens=cfg.max_new_tokens, eos_ids=self.eos_ids, pad_id=self.pad_id,
             suppress_ids=tuple(sorted(self.suppress | set(forbidden_answer_ids(self.tokenizer)))), synced_gpus=self.fsdp,
         )
-        if cfg.method != "sft":
-            select = DIVERGENCE_METHODS[cfg.method]["select"] if cfg.selection == "auto" else cfg.selection
-            self.quantile = select == "quantile"
-            self.div = DivergenceConfig.for_method(
-                cfg.method, lam=cfg.temperature, tau=cfg.tau, beta=cfg.beta, normalize="sum",
-                select="entropy" if self.quantile else select,
-            )
 
-        # 5. optimizer, schedule, and the resumed state
-        self.optimizer = torch.optim.AdamW(self.params, lr=cfg.lr, betas=tuple(cfg.adam_betas), eps=cfg.adam_eps,
-                                           weight_decay=cfg.weight_decay)
-        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
-            self.optimizer, lambda s: lr_factor(s, self.total_steps, cfg.warmup, cfg.schedule, cfg.min_lr_ratio))
+    def _setup_loss(self) -> None:
+        """The divergence of the method (sft has none: `sft_loss`); the loss is a sum, divided once per step."""
+        cfg = self.cfg
+        if not METHODS[cfg.method].needs_teacher:
+            return
+        select = METHODS[cfg.method].select if cfg.selection == "auto" else cfg.selection
+        self.div = DivergenceConfig.for_method(cfg.method, lam=cfg.temperature, tau=cfg.tau, rho=cfg.rho, beta=cfg.beta,
+                                               select=select, normalize="sum")
+
+    def _setup_optimizer(self) -> None:
+        self.optimizer, self.scheduler = build_optimizer(self.params, self.cfg, self.total_steps)
+
+    def _resume(self) -> None:
+        cfg = self.cfg
         # Per-rank streams from here on (dropout, if any; rollouts are seeded per prompt); a
         # resumed run gets its streams back from the checkpoint instead.
         torch.manual_seed(cfg.seed + 1000 * self.dist.rank)
         self.step = 0
-        if self.ckpt is not None:
-            state = checkpoint.load_training_state(self.ckpt, model=self.hf, optimizer=self.optimizer,
-                                                   scheduler=self.scheduler, fsdp=self.fsdp)
-            self.step = int(state["step"])
-            self.batches.load_state_dict(state["data"])
-            # The lr of the next step, from this run's schedule (a resume may change max_steps;
-            # unchanged, this is the very value the scheduler stored).
-            for group, base in zip(self.optimizer.param_groups, self.scheduler.base_lrs):
-                group["lr"] = base * lr_factor(self.step, self.total_steps, cfg.warmup, cfg.schedule, cfg.min_lr_ratio)
-            dist_utils.print0(f"resumed from {self.ckpt} at step {self.step}")
+        if self.ckpt is None:
+            return
+        state = checkpoint.load_training_state(self.ckpt, model=self.hf, optimizer=self.optimizer,
+                                               scheduler=self.scheduler, fsdp=self.fsdp)
+        self.step = int(state["step"])
+        self.batches.load_state_dict(state["data"])
+        # The lr of the next step, from this run's schedule (a resume may change max_steps;
+        # unchanged, this is the very value the scheduler stored).
+        for group, base in zip(self.optimizer.param_groups, self.scheduler.base_lrs):
+            group["lr"] = base * lr_factor(self.step, self.total_steps, cfg.warmup, cfg.schedule, cfg.min_lr_ratio)
+        dist_utils.print0(f"resumed from {self.ckpt} at step {self.step}")
 
-        # 6. visibility and signals
+    def _setup_logging(self) -> None:
         if self.dist.is_main:
             self.out.mkdir(parents=True, exist_ok=True)
             self.log = MetricsLogger(self.out / "metrics.jsonl", total_steps=self.total_steps, start_step=self.step,
-                                     progress=cfg.progress)
+                                     progress=self.cfg.progress)
         self._eval_targets: list | None = None
         self._install_signal_handlers()
-
-    def _load_student(self):
-        from models.loading import load_model
-
-        cfg = self.cfg
-        weights = self.ckpt / "model" if (self.ckpt is not None and not cfg.lora) else cfg.model
-        model = load_model(str(weights), dtype="float32", device=str(self.device))  # fp32 master weights
-        if cfg.freeze_vision:
-            for name, p in model.named_parameters():
-                if ".visual." in f".{name}":
-                    p.requires_grad_(False)
-        if cfg.gradient_checkpointing:
-            # Non-reentrant: works with DDP, frozen inputs and LoRA without enable_input_require_grads.
-            kwargs = {"use_reentrant": False}
-            if hasattr(model, "activation_checkpointing_enable"):  # transformers >= 5.2x
-                model.activation_checkpointing_enable(activation_checkpointing_kwargs=kwargs)
-            else:
-                model.gradient_checkpointing_enable(gradient_checkpointing_kwargs=kwargs)
-        if cfg.lora:
-            from peft import LoraConfig, PeftModel, get_peft_model
-
-            if self.ckpt is not None:
-                model = PeftModel.from_pretrained(model, str(self.ckpt / "model"), is_trainable=True)
-            else:
-                model = get_peft_model(model, LoraConfig(r=cfg.lora_r, lora_alpha=cfg.lora_alpha, lora_dropout=cfg.lora_dropout,
-                                                         target_modules=list(cfg.lora_targets)))
-        return model.train()
-
-    def _wrap(self, model):
-        """DDP (or FSDP2) around the student; the plain model in one process."""
-        if not self.dist.is_distributed:
-            return model
-        if self.fsdp:
-            from torch.distributed.fsdp import MixedPrecisionPolicy, fully_shard
-
-            mp = MixedPrecisionPolicy(param_dtype=torch.bfloat16, reduce_dtype=torch.float32) \
-                if self.device.type == "cuda" and self.cfg.autocast_bf16 else MixedPrecisionPolicy()
-            # One FSDP unit per transformer block (text and vision), then the root for the rest
-            # (embeddings, tied head, norms): a block's weights are gathered only while it runs.
-            for name, module in model.named_modules():
-                if name.endswith(("layers", "blocks")) and isinstance(module, torch.nn.ModuleList):
-                    for block in module:
-                        fully_shard(block, mp_policy=mp)
-            fully_shard(model, mp_policy=mp)
-            # FSDP picks its root at the first forward; generation calls the vision blocks before
-            # any forward of the root (get_image_features), so fix the root now.
-            model._get_fsdp_state()._lazy_init()
-            return model
-        from torch.nn.parallel import DistributedDataParallel as DDP
-
-        # A batch without images leaves the vision tower without gradients: DDP must look for that.
-        has_vision = any(p.requires_grad for n, p in model.named_parameters() if "visual" in n)
-        unused = has_vision and any(not r.images for r in self.records)
-        ids = [self.device.index] if self.device.type == "cuda" else None
-        return DDP(model, device_ids=ids, find_unused_parameters=unused)
 
     def _install_signal_handlers(self) -> None:
         def handler(signum, frame):
@@ -445,7 +302,7 @@ class Recipe:
             # 2. teacher requests in flight ...
             self._submit(mb)
             # Gradients are reduced across ranks only on the last micro-batch.
-            sync = contextlib.nullcontext() if last or not self.dist.is_distributed else _no_sync(self.model)
+            sync = contextlib.nullcontext() if last or not self.dist.is_distributed else no_sync(self.model)
             with sync:
                 # 3. ... while the student computes its own logits
                 batch = build_answer_batch(mb.prompts, mb.answers, self.pad_id, self.device)
@@ -481,34 +338,18 @@ class Recipe:
                 p.grad.div_(count)
 
         # 6. clip, step, schedule
-        grad_norm = _clip(self.params, cfg.max_grad_norm)
+        grad_norm = clip_grad_norm(self.params, cfg.max_grad_norm)
         lr = self.optimizer.param_groups[0]["lr"]
         self.optimizer.step()
         self.scheduler.step()
         self.optimizer.zero_grad(set_to_none=True)
 
-        elapsed = time.perf_counter() - t0
-        return {
-            "epoch": epoch,
-            "loss": g.loss_sum / count,
-            "n_selected": int(g.n_selected),
-            "n_tokens": int(g.n_tokens),
-            "selected_frac": g.n_selected / max(g.n_tokens, 1.0),
-            "teacher_entropy": g.entropy_sum / g.n_tokens if self.client is not None and g.n_tokens else None,
-            "answer_len": g.n_tokens / max(g.n_answers, 1.0),
-            "teacher_ms": g.teacher_ms / g.n_requests if g.n_requests else None,
-            "teacher_wait_ms": g.wait_ms / world if g.n_requests else None,
-            "rollout_ms": g.rollout_ms / world,
-            "step_ms": elapsed * 1e3,
-            "tokens_per_s": g.n_tokens / elapsed,
-            "lr": lr,
-            "grad_norm": grad_norm,
-            "stop": stop > 0,
-        }
+        stats = g.report(count=count, world_size=world, elapsed_s=time.perf_counter() - t0, has_teacher=self.client is not None)
+        return {"epoch": epoch, **stats, "lr": lr, "grad_norm": grad_norm, "stop": stop > 0}
 
     def _count(self, n_selected: float, n_tokens: float) -> float:
         """The loss normaliser: selected tokens, all answer tokens, or 1 (sft: answer tokens)."""
-        mode = "tokens" if self.cfg.method == "sft" else self.cfg.normalize
+        mode = self.cfg.normalize if METHODS[self.cfg.method].needs_teacher else "tokens"
         return max(1.0, {"selected": n_selected, "tokens": n_tokens, "sum": 1.0}[mode])
 
     # ---- the pieces of a step ----------------------------------------------------------------
@@ -538,7 +379,7 @@ class Recipe:
         records = records if records is not None else self.records
         for prompt, answers in zip(mb.prompts, mb.answers):
             messages, images = teacher_messages(records[prompt.index], prompt.image_bytes)
-            mb.futures.append(self.pool.submit(_timed_score, self.client, messages, answers, images, self.cfg))
+            mb.futures.append(self.pool.submit(teacher.timed_score, self.client, messages, answers, images, self.cfg))
 
     def _join(self, mb: _Micro, totals: StepTotals | None) -> TeacherTargets | None:
         """Wait for every reply of the micro-batch; all ranks agree before anyone goes on.
@@ -573,13 +414,15 @@ class Recipe:
         for reply, answers in zip(replies, mb.answers):
             if reply.lengths != [len(a) for a in answers]:
                 raise SopdError(ErrorCode.INTERNAL, f"teacher reply lengths {reply.lengths} do not match the answers {[len(a) for a in answers]}")
-        return _targets(replies, self.cfg)
+        return TeacherTargets.from_replies(replies, full=self.cfg.full_logprobs)
 
     def _distill(self, logits: torch.Tensor, targets: TeacherTargets):
-        div = self.div
-        if self.quantile:
-            div = _global_quantile(div, targets.entropy, self.cfg.rho)
-        return distillation_loss(logits, targets, div)
+        pool = None
+        if self.div.select == "quantile":
+            # The fraction is of the global micro-batch: every rank's entropies (their order does
+            # not matter: ties at the threshold are kept), so DDP selects what one process would.
+            pool = torch.from_numpy(np.concatenate(dist_utils.all_gather_object(targets.entropy.float().numpy())))
+        return distillation_loss(logits, targets, self.div, quantile_pool=pool)
 
     def _autocast(self):
         enabled = self.device.type == "cuda" and self.cfg.autocast_bf16
@@ -681,70 +524,12 @@ class Recipe:
 # ---------------------------------------------------------------------------------------------
 
 
-def _eos_ids(model, tokenizer) -> tuple[int, ...]:
-    """The generation config's EOS ids (Qwen: <|im_end|>, <|endoftext|>), the tokenizer's first."""
-    ids = getattr(model.generation_config, "eos_token_id", None)
-    ids = [ids] if isinstance(ids, int) else list(ids or [])
-    first = tokenizer.eos_token_id
-    if first is not None:
-        ids = [first] + [i for i in ids if i != first]
-    if not ids:
-        raise ConfigError("model: neither the generation config nor the tokenizer names an EOS token")
-    return tuple(ids)
-
-
-def _timed_score(client: TeacherClient, messages, answers, images, cfg: TrainConfig):
-    t0 = time.perf_counter()
-    reply = client.score(messages, answers, images=images, temperature=cfg.temperature, top_k=cfg.top_k,
-                         return_full_logprobs=cfg.full_logprobs,
-                         # fp32 when the exact loss is asked for; fp16 (6 bytes an entry) otherwise
-                         logprobs_dtype="float32" if cfg.full_logprobs else "float16")
-    return reply, (time.perf_counter() - t0) * 1e3
-
-
-def _targets(replies, cfg: TrainConfig) -> TeacherTargets:
-    """Replies of one micro-batch, concatenated in answer order, as divergence targets."""
-    def cat(name: str) -> torch.Tensor:
-        return torch.from_numpy(np.concatenate([getattr(r, name) for r in replies]))
-
-    common = dict(entropy=cat("entropy"), sampled_logprob=cat("sampled_logprob"), temperature=replies[0].temperature)
-    if cfg.full_logprobs:
-        return TeacherTargets(logprobs=cat("full_logprobs"), **common)
-    return TeacherTargets(topk_ids=cat("topk_ids"), topk_logprobs=cat("topk_logprobs"), tail_logprob=cat("tail_logprob"), **common)
-
-
-def _global_quantile(div: DivergenceConfig, entropy: torch.Tensor, rho: float) -> DivergenceConfig:
-    """selection=quantile over the whole global micro-batch (every rank's positions together):
-    the entropy threshold of the top rho fraction, as an entropy mask (ties at it are kept)."""
-    everything = np.concatenate(dist_utils.all_gather_object(entropy.float().numpy()))
-    count = max(1, math.ceil(rho * len(everything) - 1e-9))
-    threshold = np.float32(np.sort(everything)[::-1][count - 1])
-    return dataclasses.replace(div, tau=float(np.nextafter(threshold, np.float32(-np.inf))))
-
-
 def _check_shared(answers, suppress: set[int]) -> None:
     for prompt_answers in answers:
         for ans in prompt_answers:
             bad = [t for t in ans if t in suppress]
             if bad:
                 raise AttachError(f"a sampled answer holds token {bad[0]}, which the teacher does not share")
-
-
-def _no_sync(model):
-    if hasattr(model, "no_sync"):  # DDP
-        return model.no_sync()
-    if hasattr(model, "set_requires_gradient_sync"):  # FSDP2
-
-        @contextlib.contextmanager
-        def ctx():
-            model.set_requires_gradient_sync(False)
-            try:
-                yield
-            finally:
-                model.set_requires_gradient_sync(True)
-
-        return ctx()
-    return contextlib.nullcontext()
 
 
 @contextlib.contextmanager
@@ -757,17 +542,6 @@ def _unsharded(model):
         yield
     finally:
         model.reshard()
-
-
-def _clip(params, max_norm: float) -> float:
-    """Clip (when max_norm > 0) and return the global gradient norm before clipping."""
-    grads = [p for p in params if p.grad is not None]
-    if not grads:
-        return 0.0
-    norm = torch.nn.utils.clip_grad_norm_(grads, max_norm if max_norm > 0 else float("inf"))
-    if hasattr(norm, "full_tensor"):  # FSDP2: a DTensor
-        norm = norm.full_tensor()
-    return float(norm)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -24,7 +24,7 @@ from student_worker.divergences import (
     reverse_kl,
     select_all,
     select_entropy_above,
-    select_top_fraction,
+    select_quantile,
     sft_loss,
     tail_logprob_from_topk,
     teacher_entropy,
@@ -260,7 +260,7 @@ def test_gradcheck(name, form):
 def test_gradcheck_of_the_unchunked_loss_with_a_mask(name):
     z_s, teacher = _random_case(n=6, vocab=5, seed=5)
     targets = TeacherTargets(logprobs=teacher)
-    cfg = DivergenceConfig(divergence=name, select="top_fraction", rho=0.5, chunk_size=None)
+    cfg = DivergenceConfig(divergence=name, select="quantile", rho=0.5, chunk_size=None)
     z = z_s.clone().requires_grad_(True)
     assert torch.autograd.gradcheck(lambda x: distillation_loss(x, targets, cfg).loss, (z,))
 
@@ -312,24 +312,43 @@ def test_entropy_from_the_wire_is_used_for_topk():
 @pytest.mark.parametrize(
     "n,rho,expected", [(10, 0.5, 5), (10, 0.3, 3), (10, 0.01, 1), (7, 0.5, 4), (10, 0.0, 0), (10, 1.0, 10)]
 )
-def test_top_fraction_count(n, rho, expected):
+def test_quantile_count(n, rho, expected):
     entropy = torch.linspace(0.0, 1.0, n).flip(0)
-    mask = select_top_fraction(entropy, rho)
+    mask = select_quantile(entropy, rho)
     assert int(mask.sum()) == expected
     assert mask[:expected].all()  # the highest entropies are first here
 
 
-def test_top_fraction_ties_and_padding():
+def test_quantile_keeps_ties_and_ignores_padding():
     entropy = torch.tensor([1.0, 2.0, 2.0, 2.0, 5.0, 0.5])
     valid = torch.tensor([True, True, True, True, False, True])
-    # 5 valid -> ceil(0.5 * 5) = 3: the padded 5.0 never counts, ties go to the earlier position
-    assert select_top_fraction(entropy, 0.5, valid).tolist() == [False, True, True, True, False, False]
-    assert select_top_fraction(entropy, 0.3, valid).tolist() == [False, True, True, False, False, False]
-    assert not select_top_fraction(entropy, 0.5, torch.zeros(6, dtype=torch.bool)).any()
-    # many ties: exactly the earliest tied positions are kept
-    many = torch.tensor([2.0] * 300 + [1.0] * 300)[torch.randperm(600, generator=torch.Generator().manual_seed(0))]
-    expected = [i for i, h in enumerate(many.tolist()) if h == 2.0][:150]
-    assert select_top_fraction(many, 0.25).nonzero().squeeze(1).tolist() == expected
+    # 5 valid -> ceil(0.5 * 5) = 3: the padded 5.0 never counts
+    assert select_quantile(entropy, 0.5, valid).tolist() == [False, True, True, True, False, False]
+    # ceil(0.3 * 5) = 2, but the third 2.0 ties with the second: ties at the threshold are all kept
+    assert select_quantile(entropy, 0.3, valid).tolist() == [False, True, True, True, False, False]
+    assert not select_quantile(entropy, 0.5, torch.zeros(6, dtype=torch.bool)).any()
+    # the mask depends on the values only, not on their order
+    many = torch.tensor([2.0] * 300 + [1.0] * 300)
+    order = torch.randperm(600, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(select_quantile(many[order], 0.25), select_quantile(many, 0.25)[order])
+    assert int(select_quantile(many, 0.25).sum()) == 300
+
+
+def test_quantile_over_a_pool_is_each_shard_of_the_whole_mask():
+    """The trainer's DDP case: each rank passes every rank's entropies as the pool and gets its
+    share of the mask one process would compute over the whole batch."""
+    entropy = torch.rand(40, generator=torch.Generator().manual_seed(1))
+    whole = select_quantile(entropy, 0.2)
+    assert int(whole.sum()) == 8
+    shards = [entropy[:15], entropy[15:]]
+    pool = torch.cat(shards[::-1])  # gathered in another order
+    assert torch.cat([select_quantile(s, 0.2, pool=pool) for s in shards]).tolist() == whole.tolist()
+    # through the loss: the same selection as the whole batch's, shard by shard
+    z_s, teacher = _random_case(n=40, vocab=6, seed=8)
+    targets = TeacherTargets(logprobs=teacher, entropy=entropy)
+    mask = distillation_loss(z_s[:15], targets.index_select(torch.arange(15)), select="quantile", rho=0.2,
+                             quantile_pool=pool).mask
+    assert mask.tolist() == whole[:15].tolist()
 
 
 def test_select_all_respects_valid():
@@ -614,3 +633,29 @@ def test_sft_loss_is_cross_entropy_over_valid_tokens(chunk_size):
     assert (z.grad[2] == 0).all()
     p = _softmax(logits[0])
     assert z.grad[0].tolist() == pytest.approx([(p[j] - (j == 1)) / 3 for j in range(3)], abs=1e-12)
+
+
+def test_targets_detach_and_refuse_repeated_topk_ids():
+    lp = torch.log(torch.tensor([[0.5, 0.2], [0.6, 0.3]], requires_grad=True))
+    t = TeacherTargets(topk_ids=torch.tensor([[1, 0], [2, 1]]), topk_logprobs=lp, entropy=lp.sum(-1))
+    assert not t.topk_logprobs.requires_grad and not t.entropy.requires_grad and not t.tail_logprob.requires_grad
+    with pytest.raises(ValueError, match="topk_ids row 1 names token 3 twice"):
+        TeacherTargets(topk_ids=torch.tensor([[1, 0], [3, 3]]), topk_logprobs=lp.detach())
+
+
+def test_targets_from_replies_concatenate_in_answer_order():
+    """The trainer's conversion of the teacher's wire replies (one per prompt)."""
+    import numpy as np
+
+    from protocol.schema import ScoreReply
+
+    def reply(ids, entropy):
+        n = len(entropy)
+        return ScoreReply(request_id="r", model="t", temperature=2.0, top_k=2, lengths=[n],
+                          topk_ids=np.array(ids, dtype=np.int32), topk_logprobs=np.full((n, 2), -1.0, dtype=np.float16),
+                          tail_logprob=np.full(n, -2.0, dtype=np.float32), entropy=np.array(entropy, dtype=np.float32),
+                          sampled_logprob=np.zeros(n, dtype=np.float32))
+
+    targets = TeacherTargets.from_replies([reply([[1, 2]], [0.5]), reply([[3, 4], [5, 6]], [1.0, 1.5])], full=False)
+    assert targets.topk_ids.tolist() == [[1, 2], [3, 4], [5, 6]] and targets.entropy.tolist() == [0.5, 1.0, 1.5]
+    assert targets.topk_logprobs.dtype == torch.float16 and targets.temperature == 2.0

@@ -24,7 +24,8 @@ from protocol.errors import ErrorCode, SopdError
 from protocol.schema import ImagePart, Message, TextPart
 from sopd import cli
 from student_worker.config import ConfigError
-from student_worker.train import EXIT_OK, EXIT_USAGE, parse_teacher_address, train
+from student_worker.teacher import parse_teacher_address
+from student_worker.train import EXIT_OK, EXIT_USAGE, train
 from teacher_server.local import LocalTeacher
 
 FIELDS = ("topk_logprobs", "tail_logprob", "entropy", "sampled_logprob", "full_logprobs")

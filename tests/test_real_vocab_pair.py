@@ -1,13 +1,14 @@
 """The paper's pair on the real Qwen vocabularies: a Qwen3-VL teacher (which adds <think>, </think>
 and more to Qwen2.5's tokens) and a Qwen2.5-VL student are compatible as a superset, not identical,
-and the attach check says so, then keeps the student off the ids it does not share."""
+and the attach check accepts it by default with one warning, then keeps the student off the ids it
+does not share."""
 
 import pytest
 
 from protocol.fingerprint import compare, tokenizer_vocab
 from protocol.schema import Message
 from models.loading import load_model, load_processor
-from student_worker.train import AttachError, attach_check
+from student_worker.teacher import AttachError, attach_check
 from teacher_server.local import LocalTeacher
 
 HELLO_WORLD = [9707, 1879]  # "Hello world" in the real Qwen vocabulary
@@ -32,13 +33,17 @@ def test_teacher_vocabulary_is_a_strict_superset(pair):
     assert {"<think>", "</think>"} <= extra and report.extra_in_teacher == len(extra)
 
 
-def test_attach_needs_the_flag_then_suppresses_teacher_only_ids(pair):
+def test_attach_accepts_the_superset_with_a_warning_and_suppresses_teacher_only_ids(pair):
     teacher, student_tok, rows = pair
     info = teacher.info()
     kw = dict(student_rows=rows, full_logprobs=False, needs_images=True)
-    with pytest.raises(AttachError, match="--allow-tokenizer-superset"):
-        attach_check(info, teacher.vocab, student_tok, allow_superset=False, **kw)
-    suppress = set(attach_check(info, teacher.vocab, student_tok, allow_superset=True, **kw))
+    with pytest.raises(AttachError, match="--strict-tokenizer refuses"):
+        attach_check(info, teacher.vocab, student_tok, strict=True, **kw)
+    attached = attach_check(info, teacher.vocab, student_tok, **kw)
+    # one line naming the teacher-only ids, and saying they are never sampled
+    assert "\n" not in attached.warning and "the student never samples them" in attached.warning
+    assert "151667 <think>, 151668 </think>" in attached.warning
+    suppress = set(attached.suppress)
     think = teacher.vocab().vocab["<think>"]
     assert think == 151667 and think in suppress  # the student must never sample it
     assert not suppress & set(student_tok.get_vocab().values())  # every shared token stays available

@@ -108,3 +108,16 @@ def test_lr_schedule_warmup_then_cosine():
     assert lr_factor(55, total, 0.1, "linear", 0.0) == pytest.approx(0.5)
     assert lr_factor(90, total, 0.1, "constant", 0.0) == 1.0
     assert lr_factor(0, 10, 0.0, "cosine", 0.0) == 1.0  # no warm-up
+
+
+def test_the_old_superset_flag_and_key_are_accepted_and_ignored(tmp_path):
+    """A superset is accepted by default now: `--allow-tokenizer-superset` and the key in old
+    config files and checkpoints still load, with a deprecation warning, and change nothing."""
+    with pytest.warns(UserWarning, match="allow_tokenizer_superset is deprecated"):
+        c = from_args(_parse(["--allow-tokenizer-superset"]), TrainConfig(**REQUIRED))
+    assert c == TrainConfig(**REQUIRED) and not c.strict_tokenizer
+    (tmp_path / "old.yaml").write_text("model: m\nallow_tokenizer_superset: true\n")
+    with pytest.warns(UserWarning, match="--strict-tokenizer refuses it"):
+        assert TrainConfig.load(tmp_path / "old.yaml") == TrainConfig(model="m")
+    assert from_args(_parse(["--strict-tokenizer"]), TrainConfig(**REQUIRED)).strict_tokenizer
+

@@ -40,12 +40,11 @@ from student_worker.rollout import (
     rollout_seed,
     teacher_messages,
 )
+from student_worker.teacher import AttachError, attach_check
 from student_worker.train import (
     EXIT_SIGNAL,
     EXIT_TEACHER,
-    AttachError,
     add_cli,
-    attach_check,
     config_from_args,
     run_cli,
     train,
@@ -141,8 +140,9 @@ def test_attach_check(student):
     def getter(v, s):
         return lambda: fetched.append(1) or VocabReply(vocab=v, special_tokens=s)
 
-    # identical: no vocabulary fetch, nothing suppressed
-    assert attach_check(_info(vocab, special, rows), getter(vocab, special), tokenizer, allow_superset=False, **kw) == ()
+    # identical: no vocabulary fetch, nothing suppressed, nothing to warn about
+    same = attach_check(_info(vocab, special, rows), getter(vocab, special), tokenizer, **kw)
+    assert same.suppress == () and same.warning is None
     assert not fetched
 
     # a mismatch says what differs
@@ -150,26 +150,30 @@ def test_attach_check(student):
     a, b = by_id[300], by_id[301]
     swapped = {**vocab, a: vocab[b], b: vocab[a]}
     with pytest.raises(AttachError, match="mismatch") as err:
-        attach_check(_info(swapped, special, rows), getter(swapped, special), tokenizer, allow_superset=True, **kw)
+        attach_check(_info(swapped, special, rows), getter(swapped, special), tokenizer, **kw)
     assert "2 tokens with different ids" in str(err.value) and repr(a) in str(err.value)
     renamed = {**special, "eos_token": 7}
     with pytest.raises(AttachError, match="special token eos_token"):
-        attach_check(_info(vocab, renamed, rows), getter(vocab, renamed), tokenizer, allow_superset=True, **kw)
+        attach_check(_info(vocab, renamed, rows), getter(vocab, renamed), tokenizer, **kw)
 
-    # a superset needs the flag, then suppresses every id the student's tokenizer lacks
+    # a superset is accepted by default with one warning line, and every id the student's
+    # tokenizer lacks is suppressed; --strict-tokenizer refuses it
     bigger = {**vocab, "<|teacher_only|>": len(vocab)}
-    with pytest.raises(AttachError, match="--allow-tokenizer-superset"):
-        attach_check(_info(bigger, special, rows), getter(bigger, special), tokenizer, allow_superset=False, **kw)
-    suppress = attach_check(_info(bigger, special, rows), getter(bigger, special), tokenizer, allow_superset=True, **kw)
-    assert suppress == tuple(range(len(vocab), rows))  # the teacher-only id and the padded rows
+    attached = attach_check(_info(bigger, special, rows), getter(bigger, special), tokenizer, **kw)
+    assert attached.suppress == tuple(range(len(vocab), rows))  # the teacher-only id and the padded rows
+    assert attached.warning == (f"warning: the teacher's tokenizer has 1 id the student's lacks ({len(vocab)} <|teacher_only|>); "
+                                "the student never samples them (--strict-tokenizer refuses such a teacher)")
+    with pytest.raises(AttachError, match="superset") as err:
+        attach_check(_info(bigger, special, rows), getter(bigger, special), tokenizer, strict=True, **kw)
+    assert "--strict-tokenizer refuses" in str(err.value)
 
     with pytest.raises(AttachError, match="text-only"):
-        attach_check(_info(vocab, special, rows, is_vision=False), getter(vocab, special), tokenizer, allow_superset=False, **kw)
+        attach_check(_info(vocab, special, rows, is_vision=False), getter(vocab, special), tokenizer, **kw)
     with pytest.raises(AttachError, match="larger than the student"):
-        attach_check(_info(vocab, special, rows + 64), getter(vocab, special), tokenizer, allow_superset=False, **kw)
+        attach_check(_info(vocab, special, rows + 64), getter(vocab, special), tokenizer, **kw)
     # a smaller teacher vocabulary: the ids it would reject are never sampled
-    assert attach_check(_info(vocab, special, rows - 16), getter(vocab, special), tokenizer, allow_superset=False,
-                        **kw) == tuple(range(rows - 16, rows))
+    assert attach_check(_info(vocab, special, rows - 16), getter(vocab, special), tokenizer,
+                        **kw).suppress == tuple(range(rows - 16, rows))
 
 
 def test_attach_mismatch_stops_the_cli(tiny_student, teacher, data_dir, tmp_path, monkeypatch, capsys):
@@ -197,6 +201,41 @@ def test_attach_mismatch_stops_the_cli(tiny_student, teacher, data_dir, tmp_path
     out = capsys.readouterr().err
     assert "cannot score this student's answers" in out and "'Ġrobot': student" in out
     assert not (tmp_path / "o" / "metrics.jsonl").exists()
+
+
+@pytest.mark.parametrize("strict", [False, True], ids=["default", "strict"])
+def test_superset_teacher_is_accepted_by_default_and_refused_when_strict(tiny_student, teacher, data_dir, tmp_path,
+                                                                         monkeypatch, capsys, strict):
+    """Over HTTP: a teacher whose tokenizer adds a token trains with one warning line, or with
+    --strict-tokenizer stops before any step, saying why."""
+    from protocol import client as client_module
+
+    vocab, special = tokenizer_vocab(load_processor(tiny_student).tokenizer)
+    bigger = {**vocab, "<|teacher_only|>": len(vocab)}
+    real_info = client_module.TeacherClient.info
+
+    def superset_info(self):
+        info = real_info(self)
+        return info.model_copy(update={"tokenizer": fingerprint(bigger, special)})
+
+    monkeypatch.setattr(client_module.TeacherClient, "info", superset_info)
+    monkeypatch.setattr(client_module.TeacherClient, "vocab", lambda self: VocabReply(vocab=bigger, special_tokens=special))
+    parser = argparse.ArgumentParser()
+    add_cli(parser.add_subparsers())
+    argv = ["train", "--teacher", teacher.url, "--model", str(tiny_student), "--data", str(data_dir / "train.jsonl"),
+            "--out", str(tmp_path / "o"), "--max-steps", "1", "--no-progress", "--batch-size", "2",
+            "--max-new-tokens", "6", "--sample-temperature", "1.0"]
+    args = parser.parse_args(argv + (["--strict-tokenizer"] if strict else []))
+    code = args.func(args)
+    captured = capsys.readouterr()
+    if strict:
+        assert code == 2 and "--strict-tokenizer refuses" in captured.err
+        assert not (tmp_path / "o" / "metrics.jsonl").exists()
+    else:
+        assert code == 0 and [r["step"] for r in train_records(tmp_path / "o")] == [1]
+        warnings = [line for line in captured.out.splitlines() if line.startswith("warning: the teacher's tokenizer")]
+        assert warnings == [f"warning: the teacher's tokenizer has 1 id the student's lacks ({len(vocab)} <|teacher_only|>); "
+                            "the student never samples them (--strict-tokenizer refuses such a teacher)"]
 
 
 # ---------------------------------------------------------------------------------------------

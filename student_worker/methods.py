@@ -1,0 +1,40 @@
+"""The training methods, defined once: which divergence, which tokens, whose answers.
+
+`config.py` takes its `--method` choices from this table and `divergences.DivergenceConfig.for_method`
+its divergence and selection, so a new method is one row here (no torch, so the config stays light).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Method:
+    """One row of the table.
+
+    divergence: a `divergences.DivergenceConfig.divergence` name; None = cross entropy, no teacher
+    select: the tokens it trains on by default, "all" | "entropy" (teacher entropy > tau) | "quantile"
+    on_policy: answers are the student's own samples (else the dataset's reference answers)
+    """
+
+    divergence: str | None
+    select: str
+    on_policy: bool
+
+    @property
+    def needs_teacher(self) -> bool:
+        return self.divergence is not None
+
+
+METHODS: dict[str, Method] = {
+    "sopd": Method("jsd", "entropy", on_policy=True),  # the paper's method
+    "opd": Method("reverse_kl", "all", on_policy=True),  # standard on-policy distillation
+    "gkd": Method("generalized_jsd", "all", on_policy=True),  # set --beta
+    "fkl": Method("forward_kl", "all", on_policy=True),
+    "rkl": Method("reverse_kl", "all", on_policy=True),
+    "jsd": Method("jsd", "all", on_policy=True),  # ablation: sopd without its mask
+    "kd": Method("forward_kl", "all", on_policy=False),  # the teacher scores the reference answers
+    "sft": Method(None, "all", on_policy=False),  # cross entropy on the reference answers
+}
+"""Method name -> Method, in the order `--help` lists them."""

@@ -16,6 +16,7 @@ and fp64, so ``0 * log 0 = 0`` comes out without NaN in values or gradients.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 from collections.abc import Callable, Sequence
@@ -142,8 +143,14 @@ class TeacherTargets:
         return self._map(lambda t: t.index_select(0, rows))
 
     def _map(self, fn: Callable[[Tensor], Tensor]) -> TeacherTargets:
-        tensors = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        return dataclasses.replace(self, **{k: fn(v) for k, v in tensors.items() if isinstance(v, Tensor)})
+        # A row-wise copy keeps what __post_init__ checked, so the checks (a sort of the top-k
+        # ids) are not run again on every move to the device.
+        out = copy.copy(self)
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, Tensor):
+                setattr(out, f.name, fn(value))
+        return out
 
 
 def _check_unique_rows(topk_ids: Tensor) -> None:

@@ -167,10 +167,6 @@ class TrainConfig:
     def on_policy(self) -> bool:
         return METHODS[self.method].on_policy
 
-    @property
-    def teacher_urls(self) -> list[str]:
-        return [u.strip() for u in (self.teacher or "").split(",") if u.strip()]
-
     # ---- YAML -------------------------------------------------------------------------------
 
     def to_dict(self) -> dict:

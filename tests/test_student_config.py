@@ -7,6 +7,7 @@ import argparse
 import pytest
 
 from student_worker.config import ConfigError, TrainConfig, add_arguments, from_args
+from student_worker.teacher import parse_teacher_address
 from student_worker.train import lr_factor
 
 REQUIRED = dict(model="m", teacher="http://t:8000", data="d.jsonl", out="o")
@@ -41,7 +42,7 @@ def test_flags_override_yaml_override_defaults(tmp_path):
     assert c.model == "from-yaml" and c.batch_size == 3  # YAML over defaults
     assert c.lr == 3e-4 and c.lora is False  # flags over YAML
     assert c.lora_targets == ["q_proj", "v_proj"]
-    assert c.teacher_urls == ["http://a:1", "http://b:2"]
+    assert parse_teacher_address(c.teacher) == ("http", ["http://a:1", "http://b:2"])  # the one address parser
     assert c.epochs == 5  # untouched default
 
 

@@ -55,7 +55,7 @@ def _f(default, help: str = "", **kw):
 class TrainConfig:
     # ---- what to train, against whom, on what -------------------------------------------------
     model: str | None = _f(None, "student model folder (Hugging Face format)", metavar="DIR")
-    teacher: str | None = _f(None, "teacher URL, or a comma-separated list of URLs; or local:DIR to load the teacher model folder DIR into this process (no server; each rank its own copy). Not needed for sft", metavar="ADDR")
+    teacher: str | None = _f(None, "teacher address (http://host:port or zenoh:ENDPOINT), or a comma-separated list of them; or local:DIR to load the teacher model folder DIR into this process (no server; each rank its own copy). Not needed for sft", metavar="ADDR")
     data: str | None = _f(None, "training data: a JSONL file or a folder of JSONL files", metavar="DATA")
     out: str | None = _f(None, "output folder: checkpoints, metrics.jsonl, curves.png", metavar="DIR")
     eval_data: str | None = _f(None, "held-out JSONL: the training divergence on fixed answers to it is logged as eval_loss", metavar="DATA")
@@ -128,7 +128,7 @@ class TrainConfig:
             if not getattr(self, name):
                 raise ConfigError(f"{name}: required (--{_flag(name)} or `{name}:` in the YAML file)")
         if self.needs_teacher and not self.teacher:
-            raise ConfigError(f"teacher: required for method {self.method!r} (--teacher URL[,URL...] or local:DIR); only sft trains without one")
+            raise ConfigError(f"teacher: required for method {self.method!r} (--teacher ADDRESS[,ADDRESS...] or local:DIR); only sft trains without one")
         for name, spec in _fields().items():
             choices = spec.metadata.get("choices")
             if choices and getattr(self, name) not in choices:

@@ -1,7 +1,7 @@
 """The trainer's teacher: parse `--teacher`, connect, check that it can score this student, score.
 
 `attach` is what the recipe calls at set-up; `timed_score` is one request of a step. The teacher is
-either a `protocol.client.TeacherClient` over HTTP or, for `local:DIR`, a
+either a `protocol.client.TeacherClient` (HTTP or zenoh addresses) or, for `local:DIR`, a
 `teacher_server.local.LocalTeacher` (the engine in this process) with the same interface.
 """
 
@@ -32,9 +32,11 @@ class AttachError(RuntimeError):
 
 
 def parse_teacher_address(address: str) -> tuple[str, str | list[str]]:
-    """`--teacher` -> ("http", [URL, ...]) or, for `local:DIR`, ("local", DIR).
+    """`--teacher` -> ("client", [ADDRESS, ...]) or, for `local:DIR`, ("local", DIR).
 
-    Every kind of address is told apart here, and only here (a new transport is one more branch).
+    The trainer tells its kinds of teacher apart here, and only here. The client's addresses
+    (`http://host:port`, `zenoh:<endpoint>[@model]`, comma-separated) are checked by
+    `TeacherClient` itself, which knows its transports.
     """
     address = address.strip()
     if address.startswith(LOCAL_TEACHER):
@@ -42,14 +44,14 @@ def parse_teacher_address(address: str) -> tuple[str, str | list[str]]:
         if not Path(folder).is_dir():
             raise ConfigError(f"teacher: {address!r}: local:DIR needs the teacher's model folder; {folder!r} is not a folder")
         return "local", folder
-    urls = [u.strip() for u in address.split(",") if u.strip()]
-    if any(u.startswith(LOCAL_TEACHER) for u in urls):
-        raise ConfigError(f"teacher: {address!r}: local:DIR is one teacher in this process; it cannot be mixed with URLs")
-    return "http", urls
+    addresses = [a.strip() for a in address.split(",") if a.strip()]
+    if any(a.startswith(LOCAL_TEACHER) for a in addresses):
+        raise ConfigError(f"teacher: {address!r}: local:DIR is one teacher in this process; it cannot be mixed with other addresses")
+    return "client", addresses
 
 
 def connect_teacher(cfg: TrainConfig, device: torch.device):
-    """The teacher the trainer talks to: a `TeacherClient` over HTTP, or for `local:DIR` a
+    """The teacher the trainer talks to: a `TeacherClient` (HTTP or zenoh), or for `local:DIR` a
     `teacher_server.local.LocalTeacher` (the engine in this process, on this rank's device;
     every rank loads its own copy) with the same interface. On the CPU the local teacher scores
     on one thread with one intra-op thread: a second OpenMP team next to the student's made a

@@ -168,7 +168,7 @@ def test_dedicated_thread(tiny_teacher, local, data_dir):
 
 def test_address_parsing(tiny_teacher, tmp_path):
     assert parse_teacher_address(f"local:{tiny_teacher}") == ("local", str(tiny_teacher))
-    assert parse_teacher_address("http://a:1, http://b:2") == ("http", ["http://a:1", "http://b:2"])
+    assert parse_teacher_address("http://a:1, http://b:2") == ("client", ["http://a:1", "http://b:2"])
     with pytest.raises(ConfigError, match="not a folder"):
         parse_teacher_address(f"local:{tmp_path / 'missing'}")
     with pytest.raises(ConfigError, match="cannot be mixed"):

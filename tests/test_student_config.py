@@ -42,7 +42,7 @@ def test_flags_override_yaml_override_defaults(tmp_path):
     assert c.model == "from-yaml" and c.batch_size == 3  # YAML over defaults
     assert c.lr == 3e-4 and c.lora is False  # flags over YAML
     assert c.lora_targets == ["q_proj", "v_proj"]
-    assert parse_teacher_address(c.teacher) == ("http", ["http://a:1", "http://b:2"])  # the one address parser
+    assert parse_teacher_address(c.teacher) == ("client", ["http://a:1", "http://b:2"])  # the one address parser
     assert c.epochs == 5  # untouched default
 
 

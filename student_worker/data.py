@@ -8,7 +8,9 @@ A record is one chat in the format
      "images": ["relative/path.png"]}
 
 The last assistant turn is the reference answer (used by `sft` and `kd`, and by the held-out
-eval); everything before it is the prompt. Image paths are relative to the JSONL file, and the
+eval); everything before it is the prompt. A record that ends with a user turn is an unlabelled
+prompt (reference None): on-policy methods need no answer, `sft` and `kd` refuse such data
+(`require_references`). Image paths are relative to the JSONL file, and the
 n-th `{"type": "image"}` part takes the n-th path.
 
 Order: the global batch b of epoch e is a fixed slice of a permutation seeded by (seed, e), and
@@ -36,7 +38,7 @@ class Record:
 
     index: int  # position in the dataset (stable: files in sorted order, lines in order)
     prompt: list[dict]  # messages before the last assistant turn, content as a list of parts
-    reference: str  # text of the last assistant turn
+    reference: str | None  # text of the last assistant turn; None for an unlabelled prompt
     images: tuple[Path, ...]  # absolute paths, in the order of the image parts
     source: str = ""  # "file.jsonl:line" for error messages
 
@@ -65,17 +67,20 @@ def parse_record(obj: dict, *, base_dir: Path, index: int, source: str) -> Recor
         if not isinstance(m, dict) or m.get("role") not in ("system", "user", "assistant"):
             raise DataError(f"{where}: role must be system, user or assistant")
         messages.append({"role": m["role"], "content": _parts(m.get("content"), where)})
-    if messages[-1]["role"] != "assistant":
-        raise DataError(f"{source}: the last message must be the assistant's reference answer")
-    if len(messages) < 2:
+    if messages[-1]["role"] == "user":  # an unlabelled prompt
+        prompt, reference = messages, None
+    elif messages[-1]["role"] != "assistant":
+        raise DataError(f"{source}: the last message must be the assistant's reference answer or a user prompt")
+    elif len(messages) < 2:
         raise DataError(f"{source}: a prompt turn must come before the reference answer")
-    last = messages[-1]["content"]
-    if any(p["type"] == "image" for p in last):
-        raise DataError(f"{source}: the reference answer (last assistant turn) may not hold images")
-    reference = "".join(p["text"] for p in last)
-    if not reference:
-        raise DataError(f"{source}: the reference answer is empty")
-    prompt = messages[:-1]
+    else:
+        last = messages[-1]["content"]
+        if any(p["type"] == "image" for p in last):
+            raise DataError(f"{source}: the reference answer (last assistant turn) may not hold images")
+        reference = "".join(p["text"] for p in last)
+        if not reference:
+            raise DataError(f"{source}: the reference answer is empty")
+        prompt = messages[:-1]
     n_parts = sum(p["type"] == "image" for m in prompt for p in m["content"])
     paths = obj.get("images", [])
     if not isinstance(paths, list) or not all(isinstance(p, str) for p in paths):
@@ -89,6 +94,14 @@ def parse_record(obj: dict, *, base_dir: Path, index: int, source: str) -> Recor
             raise DataError(f"{source}: image {p!r} not found (looked at {path}; paths are relative to the JSONL file)")
         images.append(path)
     return Record(index=index, prompt=prompt, reference=reference, images=tuple(images), source=source)
+
+
+def require_references(records: list[Record], why: str) -> None:
+    """Stop with the first record that has no reference answer (an unlabelled prompt)."""
+    missing = [r for r in records if r.reference is None]
+    if missing:
+        raise DataError(f"{missing[0].source}: no reference answer (the record ends with a user turn), "
+                        f"but {why}; {len(missing)} of {len(records)} records are unlabelled")
 
 
 def data_files(path: str | Path) -> list[Path]:

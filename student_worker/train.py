@@ -45,7 +45,7 @@ from models.special_tokens import forbidden_answer_ids
 from student_worker import checkpoint, teacher
 from student_worker import distributed as dist_utils
 from student_worker.config import ConfigError, TrainConfig, from_args, launch_command
-from student_worker.data import DataError, ShardedBatches, load_records
+from student_worker.data import DataError, ShardedBatches, load_records, require_references
 from student_worker.divergences import DivergenceConfig, TeacherTargets, distillation_loss, sft_loss
 from student_worker.methods import METHODS
 from student_worker.metrics import MetricsLogger, NullLogger, StepTotals, plot_curves
@@ -147,6 +147,10 @@ class Recipe:
         self.records = load_records(cfg.data)
         self.batches = ShardedBatches(len(self.records), cfg.batch_size, self.dist.world_size, self.dist.rank, cfg.seed)
         self.eval_records = load_records(cfg.eval_data, limit=cfg.eval_max_records) if cfg.eval_data else []
+        if not cfg.on_policy:
+            require_references(self.records, f"--method {cfg.method} trains on the dataset's answers")
+        if cfg.eval_answers == "reference" or (cfg.eval_answers == "auto" and not cfg.on_policy):
+            require_references(self.eval_records, "the held-out divergence is taken on the reference answers")
         steps_per_epoch = self.batches.batches_per_epoch // cfg.grad_accum
         if cfg.max_steps is None and steps_per_epoch == 0:
             raise DataError(f"one epoch has {self.batches.batches_per_epoch} global batches, fewer than grad_accum={cfg.grad_accum}")

@@ -7,7 +7,7 @@ import json
 import pytest
 from student_fixtures import write_dataset
 
-from student_worker.data import DataError, ShardedBatches, load_records
+from student_worker.data import DataError, ShardedBatches, load_records, require_references
 
 
 def _record(text="hi", answer="ok", images=()):
@@ -41,7 +41,7 @@ def test_load_folder_in_sorted_order_with_string_content(tmp_path):
 @pytest.mark.parametrize(
     "record, message",
     [
-        ({"messages": [{"role": "user", "content": "q"}]}, "last message must be the assistant"),
+        ({"messages": [{"role": "user", "content": "q"}, {"role": "system", "content": "s"}]}, "last message must be the assistant"),
         ({"messages": [{"role": "assistant", "content": "a"}]}, "prompt turn must come before"),
         (_record(images=["missing.png"]), "not found"),
         ({**_record(), "images": ["x.png"]}, "0 image parts in the messages but 1 paths"),
@@ -112,3 +112,15 @@ def test_position_resumes_the_same_stream():
 def test_too_few_records_for_a_global_batch():
     with pytest.raises(DataError, match="fewer than one global batch"):
         ShardedBatches(n_records=3, batch_size=2, world_size=2)
+
+
+def test_unlabelled_prompts_load_and_sft_refuses_them(tmp_path):
+    path = tmp_path / "mixed.jsonl"
+    prompt = {"messages": [{"role": "user", "content": "where to?"}]}
+    path.write_text(json.dumps(_record()) + "\n" + json.dumps(prompt) + "\n")
+    labelled, unlabelled = load_records(path)
+    assert labelled.reference == "ok" and unlabelled.reference is None
+    assert unlabelled.prompt == [{"role": "user", "content": [{"type": "text", "text": "where to?"}]}]
+    require_references([labelled], "sft needs answers")  # no error
+    with pytest.raises(DataError, match=r"mixed.jsonl:2: no reference answer .*but sft needs answers; 1 of 2"):
+        require_references([labelled, unlabelled], "sft needs answers")

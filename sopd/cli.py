@@ -13,6 +13,7 @@ def build_parser() -> argparse.ArgumentParser:
     models = groups.add_parser("models", help="model presets").add_subparsers(dest="cmd", required=True)
     teacher = groups.add_parser("teacher", help="run or query a teacher service").add_subparsers(dest="cmd", required=True)
     student = groups.add_parser("student", help="train a student against a teacher").add_subparsers(dest="cmd", required=True)
+    data = groups.add_parser("data", help="convert or synthesise task data").add_subparsers(dest="cmd", required=True)
 
     # Imports stay inside: `sopd teacher query`, `teacher info` and `router` must not pay for torch.
     from sopd import info, query, router
@@ -20,6 +21,11 @@ def build_parser() -> argparse.ArgumentParser:
     query.add_cli(teacher)
     info.add_cli(teacher)
     router.add_cli(groups)
+    if _wants(("data",)):  # torch-free (task/)
+        from task import convert, synth
+
+        convert.add_cli(data)
+        synth.add_cli(data)
     if _wants(("models",)):
         from models import tiny
 

@@ -38,6 +38,10 @@ def build_parser() -> argparse.ArgumentParser:
         from student_worker import train
 
         train.add_cli(student)
+    if _wants(("eval",)):
+        from student_worker import evaluate
+
+        evaluate.add_cli(groups)
     return parser
 
 

@@ -1,0 +1,227 @@
+"""`sopd eval`: how well a student does the task. Greedy answers on a chat JSONL, parsed into the
+five parts, scored by the paper's metrics.
+
+Figures (all in `EvalResult`): Action accuracy (exact match of the parsed action; an unparseable
+answer is wrong), macro-F1 and per-action accuracy (the classes are long-tailed), the confusion
+matrix, the number of unparseable answers, and Per-cos / Rea-cos: the mean cosine of the
+Sentence-BERT embeddings (models/sentence.py) of the generated vs reference perception and
+reasoning parts, a missing generated part scoring 0. The gold action is parsed from each record's
+reference answer; records without a reference (unlabelled prompts) or whose reference names no
+action are skipped and counted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from student_worker.data import Record, load_records
+from student_worker.rollout import StudentPrompt, render_prompt, tokenizer_of
+from task import metrics
+from task.answer import parse_answer
+
+
+@dataclass
+class EvalResult:
+    """Every figure of one evaluation (`to_dict` is what `--json` prints)."""
+
+    n: int  # examples scored
+    accuracy: float
+    macro_f1: float
+    per_action_accuracy: dict[str, float | None]
+    f1_per_action: dict[str, float | None]
+    unparseable: int
+    per_cos: float | None  # None when the encoder was not used
+    rea_cos: float | None
+    confusion: list[list[int]]  # [gold action][predicted action, then unparsed]
+    skipped: int = 0  # records without a reference or without a gold action
+    answers: list[dict] = field(default_factory=list, repr=False)  # per example: id, gold, pred, text
+
+    def to_dict(self, with_answers: bool = False) -> dict:
+        d = asdict(self)
+        if not with_answers:
+            d.pop("answers")
+        return d
+
+    def confusion_table(self) -> str:
+        return metrics.confusion_table(np.array(self.confusion))
+
+    def summary(self) -> str:
+        cos = "" if self.per_cos is None else f", Per-cos {self.per_cos:.3f}, Rea-cos {self.rea_cos:.3f}"
+        per = ", ".join(f"{a} {v:.2f}" for a, v in self.per_action_accuracy.items() if v is not None)
+        return (f"{self.n} examples: Action accuracy {self.accuracy:.3f}, macro-F1 {self.macro_f1:.3f}{cos}, "
+                f"unparseable {self.unparseable}" + (f", skipped {self.skipped}" if self.skipped else "")
+                + f"\nper-action accuracy: {per}")
+
+
+@torch.no_grad()
+def greedy_answers(model, prompts: list[StudentPrompt], max_new_tokens: int, eos_ids, pad_id: int,
+                   suppress_ids=()) -> list[list[int]]:
+    """One greedy answer per prompt, cut after its first EOS.
+
+    TODO: switch to the batched, left-padded `student_worker.rollout.generate` (greedy when seeds is
+    None) once it is on main, and delete this helper; until then one `generate` call per prompt.
+    """
+    device = next(model.parameters()).device
+    out = []
+    for prompt in prompts:
+        inputs = {"input_ids": prompt.input_ids[None].to(device)}
+        inputs["attention_mask"] = torch.ones_like(inputs["input_ids"])
+        if prompt.pixel_values is not None:
+            inputs["pixel_values"] = prompt.pixel_values.to(device)
+            inputs["image_grid_thw"] = prompt.image_grid_thw.to(device)
+        if prompt.mm_token_type_ids is not None:
+            inputs["mm_token_type_ids"] = prompt.mm_token_type_ids[None].to(device)
+        ids = model.generate(**inputs, do_sample=False, max_new_tokens=max_new_tokens, eos_token_id=list(eos_ids),
+                             pad_token_id=pad_id, suppress_tokens=list(suppress_ids) or None,
+                             temperature=None, top_p=None, top_k=None)[0, prompt.length :].tolist()
+        eos = set(eos_ids)
+        out.append(next((ids[: i + 1] for i, t in enumerate(ids) if t in eos), ids))
+    return out
+
+
+def _eos_and_pad(model, tokenizer) -> tuple[tuple[int, ...], int]:
+    ids = getattr(model.generation_config, "eos_token_id", None)
+    ids = [ids] if isinstance(ids, int) else list(ids or [])
+    if tokenizer.eos_token_id is not None and tokenizer.eos_token_id not in ids:
+        ids.insert(0, tokenizer.eos_token_id)
+    if not ids:
+        raise ValueError("the model names no EOS token (generation config or tokenizer)")
+    pad = model.generation_config.pad_token_id
+    return tuple(ids), int(pad if pad is not None else ids[0])
+
+
+def score(records: list[Record], texts: list[str], encoder=None) -> EvalResult:
+    """The figures for generated `texts` (one per record) against the records' references."""
+    if len(records) != len(texts):
+        raise ValueError(f"{len(records)} records but {len(texts)} answers")
+    gold, pred, answers, refs, gens = [], [], [], [], []
+    skipped = 0
+    for record, text in zip(records, texts):
+        ref = parse_answer(record.reference) if record.reference is not None else None
+        if ref is None or ref.action is None:
+            skipped += 1
+            continue
+        got = parse_answer(text)
+        gold.append(ref.action)
+        pred.append(got.action)
+        refs.append(ref)
+        gens.append(got)
+        answers.append({"source": record.source, "gold": ref.action, "pred": got.action, "text": text,
+                        "problems": list(got.problems)})
+    if not gold:
+        raise ValueError(f"none of the {len(records)} records has a reference answer naming an action")
+    per_cos = rea_cos = None
+    if encoder is not None:
+        per_cos, rea_cos = (_part_cosine(encoder, refs, gens, part) for part in ("perception", "reasoning"))
+    return EvalResult(
+        n=len(gold), accuracy=metrics.accuracy(gold, pred), macro_f1=metrics.macro_f1(gold, pred),
+        per_action_accuracy=metrics.per_action_accuracy(gold, pred), f1_per_action=metrics.f1_per_class(gold, pred),
+        unparseable=sum(p is None for p in pred), per_cos=per_cos, rea_cos=rea_cos,
+        confusion=metrics.confusion_matrix(gold, pred).tolist(), skipped=skipped, answers=answers,
+    )
+
+
+def _part_cosine(encoder, refs, gens, part: str) -> float | None:
+    """Mean cosine over the examples whose reference has the part; a missing generated part scores 0."""
+    pairs = [(r.part(part), g.part(part)) for r, g in zip(refs, gens) if r.part(part)]
+    if not pairs:
+        return None
+    ref_emb = encoder.encode([r for r, _ in pairs])
+    gen_emb = encoder.encode([g or " " for _, g in pairs])
+    cos = metrics.cosine(ref_emb, gen_emb)
+    cos[[not g for _, g in pairs]] = 0.0
+    return float(cos.mean())
+
+
+def evaluate(model, processor, records: list[Record], *, max_new_tokens: int = 256, batch_size: int = 8,
+             encoder=None, progress: bool = True) -> EvalResult:
+    """Greedy answers for `records` from `model` (an unwrapped HF model), then `score`."""
+    from models.special_tokens import forbidden_answer_ids
+
+    tokenizer = tokenizer_of(processor)
+    eos_ids, pad_id = _eos_and_pad(model, tokenizer)
+    suppress = tuple(forbidden_answer_ids(tokenizer))
+    was_training = model.training
+    model.eval()
+    texts: list[str] = []
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(records), desc="eval", unit="answer", dynamic_ncols=True, file=sys.stderr)
+    try:
+        for start in range(0, len(records), batch_size):
+            chunk = records[start : start + batch_size]
+            prompts = [render_prompt(r, processor) for r in chunk]
+            for ids in greedy_answers(model, prompts, max_new_tokens, eos_ids, pad_id, suppress):
+                texts.append(tokenizer.decode(ids, skip_special_tokens=True))
+            if bar is not None:
+                bar.update(len(chunk))
+    finally:
+        if bar is not None:
+            bar.close()
+        model.train(was_training)
+    return score(records, texts, encoder)
+
+
+def write_outputs(result: EvalResult, out: str | Path) -> None:
+    """OUT/eval.json (every figure), answers.jsonl, confusion.txt and confusion.png."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "eval.json").write_text(json.dumps(result.to_dict(), indent=2) + "\n")
+    with (out / "answers.jsonl").open("w", encoding="utf-8") as fh:
+        fh.writelines(json.dumps(a, ensure_ascii=False) + "\n" for a in result.answers)
+    (out / "confusion.txt").write_text(result.confusion_table() + "\n")
+    metrics.save_confusion_png(np.array(result.confusion), out / "confusion.png")
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    from models.loading import load_model, load_processor
+
+    torch.manual_seed(0)
+    records = load_records(args.data, limit=args.limit)
+    encoder = None
+    if not args.no_cosine:
+        from models.sentence import SentenceEncoder
+
+        encoder = SentenceEncoder(device=args.device)
+    model = load_model(args.model, device=args.device)
+    processor = load_processor(args.model)
+    result = evaluate(model, processor, records, max_new_tokens=args.max_new_tokens, batch_size=args.batch_size,
+                      encoder=encoder, progress=not args.no_progress)
+    if args.out:
+        write_outputs(result, args.out)
+    if args.json:
+        print(json.dumps(result.to_dict()))
+    else:
+        print(result.summary())
+        print(result.confusion_table())
+        if args.out:
+            print(f"-> {args.out}/eval.json, answers.jsonl, confusion.txt, confusion.png")
+    return 0
+
+
+def add_cli(subparsers) -> argparse.ArgumentParser:
+    """Register `eval` on the top-level `sopd` subparsers."""
+    p = subparsers.add_parser("eval", help="score a student on a chat JSONL (Action accuracy, macro-F1, Per-/Rea-cos)",
+                              description=__doc__.split("\n\n")[0])
+    p.add_argument("--model", required=True, help="the student folder (a checkpoint's model or a preset)")
+    p.add_argument("--data", required=True, help="chat JSONL (file or folder) with reference answers")
+    p.add_argument("--max-new-tokens", type=int, default=256, help="answer budget; above the answers' length (default 256)")
+    p.add_argument("--batch-size", type=int, default=8, help="prompts rendered and generated together (default 8)")
+    p.add_argument("--limit", type=int, default=None, help="only the first N records")
+    p.add_argument("--device", default="cpu", help="cpu or cuda[:i] (default cpu)")
+    p.add_argument("--no-cosine", action="store_true", help="skip Per-cos/Rea-cos (no Sentence-BERT load)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--json", action="store_true", help="print one JSON object with every figure")
+    p.add_argument("--out", type=Path, help="also write eval.json, answers.jsonl, confusion.txt/.png here")
+    p.set_defaults(func=run_cli)
+    return p
+

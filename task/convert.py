@@ -111,15 +111,14 @@ def write_split(records: list[dict], out: Path, split: float = 0.8, seed: int = 
 @dataclass
 class _Context:
     out: Path
-    images_root: Path
-    base_dir: Path = None  # chat: image paths are relative to the input file
+    images_root: Path  # relative image paths start here
     seen: set = field(default_factory=set)
 
     def image(self, i: int, rid, value, name: str = "image") -> str:
         """The image path relative to OUT, after checking the file opens as a picture."""
         if not isinstance(value, str) or not value:
             raise ConvertError(i, rid, name, "missing (a path to the image file)")
-        path = Path(value) if Path(value).is_absolute() else (self.base_dir or self.images_root) / value
+        path = Path(value) if Path(value).is_absolute() else self.images_root / value
         if not path.is_file():
             raise ConvertError(i, rid, name, f"image not found: {path}")
         try:
@@ -140,7 +139,7 @@ class _Context:
 
 def _text(i: int, rid, name: str, value) -> str:
     if not isinstance(value, str) or not value.strip():
-        raise ConvertError(i, rid, name, "empty" if value in (None, "") or isinstance(value, str) else
+        raise ConvertError(i, rid, name, "empty" if isinstance(value, str) else "missing" if value is None else
                            f"expected text, got {type(value).__name__}")
     return value.strip()
 
@@ -307,7 +306,7 @@ def convert(fmt: str, input_path: str | Path, out: str | Path, *, split: float =
     if not input_path.is_file():
         raise ValueError(f"{input_path}: no such file")
     root = Path(images_root) if images_root else input_path.parent
-    ctx = _Context(out=out, images_root=root, base_dir=None if fmt != "chat" or images_root else input_path.parent)
+    ctx = _Context(out=out, images_root=root)
     fields = fields or DEFAULT_FIELDS
     read = {"snei": lambda i, r: _snei(i, r, ctx, snei_mode), "muson": lambda i, r: _muson(i, r, ctx, fields),
             "chat": lambda i, r: _chat(i, r, ctx)}[fmt]
@@ -331,8 +330,8 @@ def convert(fmt: str, input_path: str | Path, out: str | Path, *, split: float =
 
 
 def _run(args: argparse.Namespace) -> int:
-    fields = load_field_map(args.field_map, args.field or [])
     try:
+        fields = load_field_map(args.field_map, args.field or [])
         report = convert(args.format, args.input, args.out, split=args.split, seed=args.seed,
                          images_root=args.images_root, skip_bad=args.skip_bad, snei_mode=args.snei_mode,
                          fields=fields)

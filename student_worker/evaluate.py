@@ -24,7 +24,7 @@ import torch
 from student_worker.data import Record, load_records
 from student_worker.rollout import StudentPrompt, render_prompt, tokenizer_of
 from task import metrics
-from task.answer import parse_answer
+from task.answer import ACTIONS, parse_answer
 
 
 @dataclass
@@ -97,8 +97,42 @@ def _eos_and_pad(model, tokenizer) -> tuple[tuple[int, ...], int]:
     return tuple(ids), int(pad if pad is not None else ids[0])
 
 
-def score(records: list[Record], texts: list[str], encoder=None) -> EvalResult:
-    """The figures for generated `texts` (one per record) against the records' references."""
+@dataclass
+class TaskCounts:
+    """The sums every figure is a function of: add them over batches or ranks, then `result`."""
+
+    confusion: np.ndarray  # [6, 7] int counts (metrics.confusion_matrix)
+    cos: np.ndarray  # [4] perception cosine sum, its count, reasoning cosine sum, its count
+    skipped: int = 0
+    with_cosine: bool = True
+
+    def vector(self) -> list[float]:
+        """Flat, for an all-reduce (sum)."""
+        return [*self.confusion.ravel().tolist(), *self.cos.tolist(), float(self.skipped)]
+
+    def from_vector(self, v) -> "TaskCounts":
+        k = self.confusion.size
+        return TaskCounts(np.rint(np.asarray(v[:k])).astype(np.int64).reshape(self.confusion.shape),
+                          np.asarray(v[k : k + 4], dtype=np.float64), int(round(v[k + 4])), self.with_cosine)
+
+    def result(self, answers: list[dict] = ()) -> EvalResult:
+        m = self.confusion
+        if m.sum() == 0:
+            raise ValueError(f"no record has a reference answer naming an action ({self.skipped} skipped)")
+        per_sum, per_n, rea_sum, rea_n = self.cos.tolist()
+        return EvalResult(
+            n=int(m.sum()), accuracy=metrics.accuracy_of(m), macro_f1=metrics.macro_f1_of(m),
+            per_action_accuracy=metrics.per_action_accuracy_of(m), f1_per_action=metrics.f1_of(m),
+            unparseable=int(m[:, -1].sum()),
+            per_cos=per_sum / per_n if self.with_cosine and per_n else None,
+            rea_cos=rea_sum / rea_n if self.with_cosine and rea_n else None,
+            confusion=m.tolist(), skipped=self.skipped, answers=list(answers),
+        )
+
+
+def count(records: list[Record], texts: list[str], encoder=None) -> tuple[TaskCounts, list[dict]]:
+    """The sums for generated `texts` (one per record) against the records' references, and one
+    row per scored example (source, gold, pred, text, problems)."""
     if len(records) != len(texts):
         raise ValueError(f"{len(records)} records but {len(texts)} answers")
     gold, pred, answers, refs, gens = [], [], [], [], []
@@ -115,29 +149,29 @@ def score(records: list[Record], texts: list[str], encoder=None) -> EvalResult:
         gens.append(got)
         answers.append({"source": record.source, "gold": ref.action, "pred": got.action, "text": text,
                         "problems": list(got.problems)})
-    if not gold:
-        raise ValueError(f"none of the {len(records)} records has a reference answer naming an action")
-    per_cos = rea_cos = None
-    if encoder is not None:
-        per_cos, rea_cos = (_part_cosine(encoder, refs, gens, part) for part in ("perception", "reasoning"))
-    return EvalResult(
-        n=len(gold), accuracy=metrics.accuracy(gold, pred), macro_f1=metrics.macro_f1(gold, pred),
-        per_action_accuracy=metrics.per_action_accuracy(gold, pred), f1_per_action=metrics.f1_per_class(gold, pred),
-        unparseable=sum(p is None for p in pred), per_cos=per_cos, rea_cos=rea_cos,
-        confusion=metrics.confusion_matrix(gold, pred).tolist(), skipped=skipped, answers=answers,
-    )
+    confusion = metrics.confusion_matrix(gold, pred) if gold else np.zeros((len(ACTIONS), len(ACTIONS) + 1), np.int64)
+    cos = np.zeros(4)
+    if encoder is not None and gold:
+        cos[0:2] = _part_cosine(encoder, refs, gens, "perception")
+        cos[2:4] = _part_cosine(encoder, refs, gens, "reasoning")
+    return TaskCounts(confusion, cos, skipped, with_cosine=encoder is not None), answers
 
 
-def _part_cosine(encoder, refs, gens, part: str) -> float | None:
-    """Mean cosine over the examples whose reference has the part; a missing generated part scores 0."""
+def score(records: list[Record], texts: list[str], encoder=None) -> EvalResult:
+    """The figures for generated `texts` (one per record) against the records' references."""
+    counts, answers = count(records, texts, encoder)
+    return counts.result(answers)
+
+
+def _part_cosine(encoder, refs, gens, part: str) -> tuple[float, int]:
+    """(sum, count) of the cosine over the examples whose reference has the part; a missing
+    generated part scores 0."""
     pairs = [(r.part(part), g.part(part)) for r, g in zip(refs, gens) if r.part(part)]
     if not pairs:
-        return None
-    ref_emb = encoder.encode([r for r, _ in pairs])
-    gen_emb = encoder.encode([g or " " for _, g in pairs])
-    cos = metrics.cosine(ref_emb, gen_emb)
+        return 0.0, 0
+    cos = metrics.cosine(encoder.encode([r for r, _ in pairs]), encoder.encode([g or " " for _, g in pairs]))
     cos[[not g for _, g in pairs]] = 0.0
-    return float(cos.mean())
+    return float(cos.sum()), len(pairs)
 
 
 def evaluate(model, processor, records: list[Record], *, max_new_tokens: int = 256, batch_size: int = 8,

@@ -32,40 +32,6 @@ def _check(gold: Sequence[str], pred: Sequence[str | None]) -> None:
         raise ValueError(f"unknown actions {sorted(unknown)}: expected one of {ACTIONS} (or None for unparsed)")
 
 
-def accuracy(gold: Sequence[str], pred: Sequence[str | None]) -> float:
-    """Exact-match accuracy; an unparsed prediction (None) counts as wrong."""
-    _check(gold, pred)
-    return float(np.mean([g == p for g, p in zip(gold, pred)]))
-
-
-def f1_per_class(gold: Sequence[str], pred: Sequence[str | None]) -> dict[str, float | None]:
-    """{action: F1}, None for an action absent from both gold and predictions."""
-    _check(gold, pred)
-    out = {}
-    for a in ACTIONS:
-        tp = sum(g == a and p == a for g, p in zip(gold, pred))
-        fp = sum(g != a and p == a for g, p in zip(gold, pred))
-        fn = sum(g == a and p != a for g, p in zip(gold, pred))
-        out[a] = None if tp + fp + fn == 0 else 2 * tp / (2 * tp + fp + fn)
-    return out
-
-
-def macro_f1(gold: Sequence[str], pred: Sequence[str | None]) -> float:
-    """Mean F1 over the actions present in the gold labels or the predictions (see the module doc)."""
-    scores = [f for f in f1_per_class(gold, pred).values() if f is not None]
-    return float(np.mean(scores))
-
-
-def per_action_accuracy(gold: Sequence[str], pred: Sequence[str | None]) -> dict[str, float | None]:
-    """{action: fraction of its gold examples predicted right} (recall), None when absent from gold."""
-    _check(gold, pred)
-    out = {}
-    for a in ACTIONS:
-        hits = [p == a for g, p in zip(gold, pred) if g == a]
-        out[a] = float(np.mean(hits)) if hits else None
-    return out
-
-
 def confusion_matrix(gold: Sequence[str], pred: Sequence[str | None]) -> np.ndarray:
     """[6, 7] counts: rows the gold action (ACTIONS order), columns the predicted one, then unparsed."""
     _check(gold, pred)
@@ -74,6 +40,51 @@ def confusion_matrix(gold: Sequence[str], pred: Sequence[str | None]) -> np.ndar
     for g, p in zip(gold, pred):
         m[ACTIONS.index(g), cols.index(p if p is not None else UNPARSED)] += 1
     return m
+
+
+# Every figure is a function of the confusion matrix, so matrices summed over ranks or batches
+# give the figures of the whole set. The (gold, pred) forms below build the matrix first.
+
+
+def accuracy_of(m: np.ndarray) -> float:
+    """Exact-match accuracy; an unparsed prediction counts as wrong."""
+    return float(np.trace(m[:, : len(ACTIONS)]) / m.sum())
+
+
+def f1_of(m: np.ndarray) -> dict[str, float | None]:
+    """{action: F1}, None for an action absent from both gold and predictions."""
+    out = {}
+    for i, a in enumerate(ACTIONS):
+        tp = int(m[i, i])
+        fp, fn = int(m[:, i].sum()) - tp, int(m[i].sum()) - tp
+        out[a] = None if tp + fp + fn == 0 else 2 * tp / (2 * tp + fp + fn)
+    return out
+
+
+def macro_f1_of(m: np.ndarray) -> float:
+    """Mean F1 over the actions present in the gold labels or the predictions (see the module doc)."""
+    return float(np.mean([f for f in f1_of(m).values() if f is not None]))
+
+
+def per_action_accuracy_of(m: np.ndarray) -> dict[str, float | None]:
+    """{action: fraction of its gold examples predicted right} (recall), None when absent from gold."""
+    return {a: float(m[i, i] / m[i].sum()) if m[i].sum() else None for i, a in enumerate(ACTIONS)}
+
+
+def accuracy(gold: Sequence[str], pred: Sequence[str | None]) -> float:
+    return accuracy_of(confusion_matrix(gold, pred))
+
+
+def f1_per_class(gold: Sequence[str], pred: Sequence[str | None]) -> dict[str, float | None]:
+    return f1_of(confusion_matrix(gold, pred))
+
+
+def macro_f1(gold: Sequence[str], pred: Sequence[str | None]) -> float:
+    return macro_f1_of(confusion_matrix(gold, pred))
+
+
+def per_action_accuracy(gold: Sequence[str], pred: Sequence[str | None]) -> dict[str, float | None]:
+    return per_action_accuracy_of(confusion_matrix(gold, pred))
 
 
 def _short(action: str) -> str:

@@ -2,11 +2,13 @@
 
 import json
 
+import numpy as np
+
 import pytest
 
 from models.loading import load_model, load_processor
 from student_worker.data import load_records
-from student_worker.evaluate import evaluate, score
+from student_worker.evaluate import count, evaluate, score
 from task.synth import synthesize
 
 
@@ -30,6 +32,11 @@ def test_score_on_known_answers(scenes, sentence_encoder):
     assert result.accuracy == 0.5
     assert result.per_cos == pytest.approx(0.5, abs=1e-5) and result.rea_cos == pytest.approx(0.5, abs=1e-5)
     assert sum(map(sum, result.confusion)) == 2
+    # sums over parts (batches, ranks) give the figures of the whole
+    (c1, _), (c2, _) = count(records[:1], texts[:1], sentence_encoder), count(records[1:], texts[1:], sentence_encoder)
+    merged = c1.from_vector(np.add(c1.vector(), c2.vector())).result()
+    for key, value in result.to_dict().items():
+        assert getattr(merged, key) == (pytest.approx(value) if isinstance(value, float) else value), key
     unparsed = score(records[:2], ["no idea", first.reference], None)
     assert unparsed.unparseable == 1 and unparsed.per_cos is None and unparsed.confusion[_row(second)][-1] + unparsed.confusion[_row(first)][-1] == 1
 

@@ -7,7 +7,7 @@ from collections import Counter
 import pytest
 
 from student_worker.data import load_records
-from task.answer import ACTIONS, parse_answer
+from task.answer import ACTIONS, format_answer, parse_answer
 from task.render import png_bytes, render
 from task.scenes import Box, Formation, Person, Scene, decide, reference_answer
 from task.synth import MUSON_BALANCE, action_plan, balance_weights, scene_at, synthesize
@@ -154,3 +154,12 @@ def test_sopd_data_synth_cli(tmp_path, capsys):
     assert main(["data", "synth", "--out", str(tmp_path), "--n", "10", "--balance", "uniform", "--size", "48"]) == 0
     assert "10 scenes" in capsys.readouterr().out
     assert json.loads((tmp_path / "synth.json").read_text())["balance"] == "uniform"
+
+
+def test_answers_fit_the_default_generation_budget_with_the_tiny_tokenizer():
+    from models.tiny import build_tokenizer
+
+    tokenizer = build_tokenizer("student")
+    lengths = [len(tokenizer(format_answer(reference_answer(scene_at(i, a, seed=0))))["input_ids"])
+               for i, a in enumerate(action_plan(200, "uniform", seed=0))]
+    assert 40 < sum(lengths) / len(lengths) < 110 and max(lengths) < 160  # `sopd eval` default: 256 new tokens

@@ -174,14 +174,18 @@ def _part_cosine(encoder, refs, gens, part: str) -> tuple[float, int]:
     return float(cos.sum()), len(pairs)
 
 
-def evaluate(model, processor, records: list[Record], *, max_new_tokens: int = 256, batch_size: int = 8,
-             encoder=None, progress: bool = True) -> EvalResult:
-    """Greedy answers for `records` from `model` (an unwrapped HF model), then `score`."""
+def greedy_texts(model, processor, records: list[Record], *, max_new_tokens: int = 256, batch_size: int = 8,
+                 progress: bool = True, suppress_ids=()) -> list[str]:
+    """The greedy answer of `model` (an unwrapped HF model) to each record's prompt, as text.
+
+    Vision placeholders and `<|im_start|>` are never generated (models/special_tokens.py), nor
+    `suppress_ids` (e.g. ids the teacher's vocabulary lacks).
+    """
     from models.special_tokens import forbidden_answer_ids
 
     tokenizer = tokenizer_of(processor)
     eos_ids, pad_id = _eos_and_pad(model, tokenizer)
-    suppress = tuple(forbidden_answer_ids(tokenizer))
+    suppress = tuple(sorted(set(forbidden_answer_ids(tokenizer)) | set(suppress_ids)))
     was_training = model.training
     model.eval()
     texts: list[str] = []
@@ -202,6 +206,14 @@ def evaluate(model, processor, records: list[Record], *, max_new_tokens: int = 2
         if bar is not None:
             bar.close()
         model.train(was_training)
+    return texts
+
+
+def evaluate(model, processor, records: list[Record], *, max_new_tokens: int = 256, batch_size: int = 8,
+             encoder=None, progress: bool = True) -> EvalResult:
+    """Greedy answers for `records` from `model` (an unwrapped HF model), then `score`."""
+    texts = greedy_texts(model, processor, records, max_new_tokens=max_new_tokens, batch_size=batch_size,
+                         progress=progress)
     return score(records, texts, encoder)
 
 

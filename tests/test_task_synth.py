@@ -157,7 +157,7 @@ def test_sopd_data_synth_cli(tmp_path, capsys):
 
 
 def test_answers_fit_the_default_generation_budget_with_the_tiny_tokenizer():
-    from models.tiny import build_tokenizer
+    from models.tiny_tokenizer import build_tokenizer
 
     tokenizer = build_tokenizer("student")
     lengths = [len(tokenizer(format_answer(reference_answer(scene_at(i, a, seed=0))))["input_ids"])

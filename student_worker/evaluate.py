@@ -217,6 +217,27 @@ def evaluate(model, processor, records: list[Record], *, max_new_tokens: int = 2
     return score(records, texts, encoder)
 
 
+def has_task_references(records: list[Record]) -> bool:
+    """True when some reference is a five-part answer (it has an Action part naming an action):
+    the data the task metrics are meant for."""
+    return any(r.reference is not None and "action" in (p := parse_answer(r.reference)).parts and p.ok for r in records)
+
+
+def task_figures(model, processor, records: list[Record], *, max_new_tokens: int, batch_size: int, encoder=None,
+                 suppress_ids=(), all_reduce=None) -> dict[str, float | int | None]:
+    """For the trainer: greedy answers to `records` (this rank's share), the counts summed over
+    ranks with `all_reduce` (list[float] -> list[float]; None in one process), and the figures
+    as flat `task_*` keys for metrics.jsonl. Every rank must call it (FSDP: in step)."""
+    texts = greedy_texts(model, processor, records, max_new_tokens=max_new_tokens, batch_size=batch_size,
+                         progress=False, suppress_ids=suppress_ids)
+    counts, _ = count(records, texts, encoder)
+    if all_reduce is not None:
+        counts = counts.from_vector(all_reduce(counts.vector()))
+    r = counts.result()
+    return {"task_accuracy": r.accuracy, "task_macro_f1": r.macro_f1, "task_per_cos": r.per_cos,
+            "task_rea_cos": r.rea_cos, "task_unparseable": r.unparseable, "task_n": r.n}
+
+
 def write_outputs(result: EvalResult, out: str | Path) -> None:
     """OUT/eval.json (every figure), answers.jsonl, confusion.txt and confusion.png."""
     out = Path(out)

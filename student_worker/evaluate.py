@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from student_worker.data import Record, load_records
-from student_worker.rollout import StudentPrompt, render_prompt, tokenizer_of
+from student_worker.rollout import SamplingConfig, StudentPrompt, generate, render_prompt, tokenizer_of
 from task import metrics
 from task.answer import ACTIONS, parse_answer
 
@@ -60,30 +60,13 @@ class EvalResult:
                 + f"\nper-action accuracy: {per}")
 
 
-@torch.no_grad()
 def greedy_answers(model, prompts: list[StudentPrompt], max_new_tokens: int, eos_ids, pad_id: int,
                    suppress_ids=()) -> list[list[int]]:
-    """One greedy answer per prompt, cut after its first EOS.
-
-    TODO: switch to the batched, left-padded `student_worker.rollout.generate` (greedy when seeds is
-    None) once it is on main, and delete this helper; until then one `generate` call per prompt.
-    """
-    device = next(model.parameters()).device
-    out = []
-    for prompt in prompts:
-        inputs = {"input_ids": prompt.input_ids[None].to(device)}
-        inputs["attention_mask"] = torch.ones_like(inputs["input_ids"])
-        if prompt.pixel_values is not None:
-            inputs["pixel_values"] = prompt.pixel_values.to(device)
-            inputs["image_grid_thw"] = prompt.image_grid_thw.to(device)
-        if prompt.mm_token_type_ids is not None:
-            inputs["mm_token_type_ids"] = prompt.mm_token_type_ids[None].to(device)
-        ids = model.generate(**inputs, do_sample=False, max_new_tokens=max_new_tokens, eos_token_id=list(eos_ids),
-                             pad_token_id=pad_id, suppress_tokens=list(suppress_ids) or None,
-                             temperature=None, top_p=None, top_k=None)[0, prompt.length :].tolist()
-        eos = set(eos_ids)
-        out.append(next((ids[: i + 1] for i, t in enumerate(ids) if t in eos), ids))
-    return out
+    """One greedy answer per prompt, cut after its first EOS: the rollouts' batched, left-padded
+    `generate` (one call for all prompts) without seeds."""
+    sampling = SamplingConfig(max_new_tokens=max_new_tokens, eos_ids=tuple(eos_ids), pad_id=pad_id,
+                              suppress_ids=tuple(suppress_ids))
+    return [answers[0] for answers in generate(model, prompts, sampling, None)]
 
 
 def _eos_and_pad(model, tokenizer) -> tuple[tuple[int, ...], int]:

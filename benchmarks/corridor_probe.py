@@ -42,6 +42,7 @@ ACTION_RE = re.compile(r"Action:\s*(Move Forward Right|Move Forward Left|Stop)")
 DEFAULT_ROWS = [
     "sft=--method sft --lr 1e-3",
     "sopd (defaults)=--method sopd --lr 1e-3",
+    "sopd without the SFT term (as on unlabelled prompts)=--method sopd --sft-weight 0 --lr 1e-3",
     "sopd --preset paper=--method sopd --preset paper --lr 1e-3",
 ]
 

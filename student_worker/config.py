@@ -5,9 +5,14 @@ Every field is a flag (`lr` -> `--lr`, `max_steps` -> `--max-steps`, booleans as
 checkpoint (`config.yaml`, with the launch command in its header), and `--resume DIR` starts from
 the checkpoint's config, so a resumed run is the same run unless a flag says otherwise.
 
-Defaults are the paper's: lr 1e-5, cosine schedule, warm-up 0.1 of the steps, lambda 2.0,
-tau 1.5, 5 epochs, the `sopd` method (temperature JSD on tokens whose tempered teacher entropy
-exceeds tau).
+Optimisation defaults are the paper's (lr 1e-5, cosine schedule, warm-up 0.1 of the steps,
+lambda 2.0, 5 epochs); the `sopd` method's selection and anchors are this project's, chosen by
+measurement (docs/RESULTS.md): tau is automatic (`student_worker/tau.py`), the positions left out
+count at weight 0.1, and labelled records add an SFT term. `--preset paper` is the paper's exact
+loss (tau 1.5 nats, nothing else counts, no SFT term).
+
+Precedence: defaults < preset < YAML file < flags (< nothing: a resumed run starts from its
+checkpoint's config, under the YAML file and the flags).
 """
 
 from __future__ import annotations
@@ -31,6 +36,16 @@ NORMALIZE = ("selected", "tokens", "sum")
 SCHEDULES = ("cosine", "linear", "constant")
 PARALLEL = ("ddp", "fsdp")
 EVAL_ANSWERS = ("auto", "reference", "sampled")
+ANSWER_FORMATS = ("none", "navigation")
+COLLAPSE_GUARD = ("warn", "stop", "off")
+
+PRESETS: dict[str, dict] = {
+    # The paper's setting exactly: fixed tau on the tempered teacher entropy, only selected
+    # positions count, no SFT term; its optimiser (lr 1e-5, cosine, warm-up 0.1, 5 epochs).
+    "paper": {"method": "sopd", "temperature": 2.0, "tau": "1.5", "unselected_weight": 0.0, "sft_weight": 0.0,
+              "lr": 1e-5, "schedule": "cosine", "warmup": 0.1, "epochs": 5},
+}
+"""Named bundles of config values, applied under the YAML file and the flags (`--preset NAME`)."""
 
 
 DEPRECATED = {
@@ -62,11 +77,16 @@ class TrainConfig:
     eval_answers: str = _f("auto", "held-out answers: reference | sampled (drawn once from the student at the first eval) | auto (sampled for on-policy methods)", choices=EVAL_ANSWERS)
     eval_every: int = _f(0, "evaluate every N optimizer steps (0 = only before the first and after the last step)")
     eval_max_records: int = _f(64, "at most this many held-out records are evaluated")
+    answer_format: str = _f("none", "the task's answer format: navigation (the five-part social-navigation answer) logs action accuracy, macro-F1, Per-cos, Rea-cos and unparseable answers of greedy answers to --eval-data at every evaluation, and lets the collapse guard watch the rollouts' parse rate", choices=ANSWER_FORMATS)
 
     # ---- method ---------------------------------------------------------------------------------
     method: str = _f("sopd", " | ".join(METHODS), choices=tuple(METHODS))
     temperature: float = _f(2.0, "lambda: both distributions are softmax(z / lambda) inside the divergence")
-    tau: float = _f(1.5, "entropy threshold (nats, tempered teacher) for selection=entropy")
+    preset: str | None = _f(None, "start from a named setting: paper (the paper's exact loss and optimiser); YAML and flags override it", choices=tuple(PRESETS), metavar="NAME")
+    tau: str = _f("auto", "entropy threshold for selection=entropy: nats on the tempered teacher, or auto (the split between the teacher's near-deterministic and informative positions, an EMA over micro-batches; logged every step)")
+    unselected_weight: float | None = _f(None, "w: weight of the positions the selection leaves out, counted with the same weight in the normaliser (0 = the paper's loss; default: the method's, 0.1 for sopd)")
+    sft_weight: float | None = _f(None, "on-policy methods: weight of a cross-entropy term on the reference answers of records that have one (unlabelled records never get it; default: the method's, 1.0 for sopd)")
+    collapse_guard: str = _f("warn", "watch the rollouts (repetition, truncation, student NLL): warn when a collapse starts | stop with a checkpoint (exit 4) | off", choices=COLLAPSE_GUARD)
     selection: str = _f("auto", "token selection: auto (the method's own) | all | entropy (H > tau) | quantile (top rho of H)", choices=SELECTIONS)
     rho: float = _f(0.5, "fraction of a batch's positions kept by selection=quantile (highest teacher entropy)")
     beta: float = _f(0.5, "gkd: beta*KL(T||M) + (1-beta)*KL(S||M), M = beta*T + (1-beta)*S")
@@ -131,13 +151,19 @@ class TrainConfig:
             raise ConfigError(f"teacher: required for method {self.method!r} (--teacher ADDRESS[,ADDRESS...] or local:DIR); only sft trains without one")
         for name, spec in _fields().items():
             choices = spec.metadata.get("choices")
-            if choices and getattr(self, name) not in choices:
+            if choices and getattr(self, name) not in choices and not (getattr(self, name) is None and spec.default is None):
                 raise ConfigError(f"{name}: {getattr(self, name)!r} is not one of {' | '.join(choices)}")
         positive = ("temperature", "sample_temperature", "lr", "batch_size", "grad_accum", "samples_per_prompt", "max_new_tokens", "epochs", "teacher_timeout", "teacher_deadline", "teacher_workers", "log_every")
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name}: must be > 0, got {getattr(self, name)}")
-        non_negative = ("tau", "top_k", "weight_decay", "max_grad_norm", "save_every", "keep_last", "eval_every", "eval_max_records", "min_lr_ratio")
+        if self.tau_nats is not None and not self.tau_nats >= 0:
+            raise ConfigError(f"tau: must be >= 0 nats or auto, got {self.tau!r}")
+        for name in ("unselected_weight", "sft_weight"):
+            value = getattr(self, name)
+            if value is not None and not 0 <= value <= (1 if name == "unselected_weight" else 100):
+                raise ConfigError(f"{name}: must be in [0, {1 if name == 'unselected_weight' else 100}], got {value}")
+        non_negative = ("top_k", "weight_decay", "max_grad_norm", "save_every", "keep_last", "eval_every", "eval_max_records", "min_lr_ratio")
         for name in non_negative:
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name}: must be >= 0, got {getattr(self, name)}")
@@ -158,6 +184,28 @@ class TrainConfig:
         if not self.needs_teacher and self.selection not in ("auto", "all"):
             raise ConfigError(f"selection: {self.selection!r} needs teacher entropies; {self.method} has no teacher (use auto)")
         return self
+
+    @property
+    def tau_nats(self) -> float | None:
+        """tau as a number, None for auto; ConfigError when it is neither."""
+        if str(self.tau).strip().lower() == "auto":
+            return None
+        try:
+            return float(self.tau)
+        except ValueError:
+            raise ConfigError(f"tau: {self.tau!r} is neither a number of nats nor auto") from None
+
+    @property
+    def w(self) -> float:
+        """The unselected weight in force: the flag, else the method's."""
+        return self.unselected_weight if self.unselected_weight is not None else METHODS[self.method].unselected_weight
+
+    @property
+    def sft_anchor(self) -> float:
+        """The SFT-term weight in force (on-policy methods only): the flag, else the method's."""
+        if not self.on_policy:
+            return 0.0
+        return self.sft_weight if self.sft_weight is not None else METHODS[self.method].sft_weight
 
     @property
     def needs_teacher(self) -> bool:
@@ -184,7 +232,9 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, data: dict, *, source: str = "config") -> "TrainConfig":
-        return cls(**_coerce_all(data, source))
+        """Keys as in the YAML file; a `preset` key's values go under the others."""
+        data = _coerce_all(data, source)
+        return cls(**{**_preset(data.get("preset"), source), **data})
 
     @classmethod
     def load(cls, path: str | Path) -> "TrainConfig":
@@ -299,11 +349,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def from_args(args: argparse.Namespace, base: TrainConfig | None = None) -> TrainConfig:
     """Build the config: `base` (e.g. a checkpoint's) or defaults, then --config, then flags."""
     data = base.to_dict() if base is not None else {}
-    if getattr(args, "config", None):
-        data.update(_coerce_all(_read_yaml(args.config), str(args.config)))
+    yaml_data = _coerce_all(_read_yaml(args.config), str(args.config)) if getattr(args, "config", None) else {}
     flags = {name: getattr(args, name) for name in [*DEPRECATED, *_fields()] if getattr(args, name, None) is not None}
-    data.update(_coerce_all(flags, "command line"))
+    flags = _coerce_all(flags, "command line")
+    # A preset named now goes under the YAML file and the flags; a resumed run's checkpoint config
+    # already holds the values its preset gave (and the flags that overrode them).
+    preset = flags.get("preset") or yaml_data.get("preset") or (None if base is not None else data.get("preset"))
+    data.update(_preset(preset, "preset"))
+    data.update(yaml_data)
+    data.update(flags)
     return TrainConfig(**data)
+
+
+def _preset(name: str | None, source: str) -> dict:
+    if name is None:
+        return {}
+    if name not in PRESETS:
+        raise ConfigError(f"{source}: preset {name!r} is not one of {' | '.join(PRESETS)}")
+    return _coerce_all(PRESETS[name], f"preset {name}")
 
 
 def launch_command() -> list[str]:

@@ -160,7 +160,13 @@ class DivergenceConfig:
     select: "all" | "entropy" (teacher entropy > tau) | "quantile" (the top rho of the entropies)
     tau: entropy threshold in nats, on the tempered teacher distribution
     rho: fraction of valid positions kept by "quantile"
-    normalize: "selected" (divide by selected tokens) | "tokens" (by valid tokens) | "sum"
+    normalize: "selected" (divide by the weighted count of selected tokens) | "tokens" (by valid
+        tokens) | "sum"
+    unselected_weight: w, the weight of the valid positions the selection leaves out. 0 is the
+        paper's loss (only selected positions count). With w > 0 the loss is
+        (sum_sel D + w sum_rest D) / (n_sel + w n_rest): the rest anchors what the mask leaves
+        free, and the normaliser counts it with the same weight, so the loss keeps its scale when
+        the selected fraction changes.
     chunk_size: positions per chunk; peak extra memory is a few [chunk_size, V] fp32 tensors.
         None = one pass with ordinary autograd (memory O(N V), but double backward works).
     """
@@ -172,6 +178,7 @@ class DivergenceConfig:
     tau: float = 1.5
     rho: float = 0.5
     normalize: NormalizeName = "selected"
+    unselected_weight: float = 0.0
     chunk_size: int | None = 256
 
     def __post_init__(self) -> None:
@@ -189,6 +196,8 @@ class DivergenceConfig:
             raise ValueError(f"rho must be in [0, 1], got {self.rho}")
         if math.isnan(self.tau):
             raise ValueError("tau must be a number (nats), got nan")
+        if not 0.0 <= self.unselected_weight <= 1.0:
+            raise ValueError(f"unselected_weight must be in [0, 1], got {self.unselected_weight}")
         if self.chunk_size is not None and self.chunk_size < 1:
             raise ValueError(f"chunk_size must be >= 1 or None, got {self.chunk_size}")
 
@@ -211,9 +220,12 @@ class DistillationResult:
     loss_sum: [] sum of the selected per-token values (carries the gradient): all-reduce it with the
         counts and call `normalize_loss` once when the normaliser spans ranks or micro-batches
     n_selected / n_tokens: selected / valid positions in this call
+    weighted_count: n_selected + w * (n_tokens - n_selected), the "selected" normaliser (w =
+        ``unselected_weight``; equal to n_selected when w = 0)
     mean_teacher_entropy: over valid positions, None when the entropy is unknown
     mask: [N] bool, the selected positions
-    per_token: [N] detached per-token values (fp32; fp64 for fp64 logits), 0 where not selected
+    per_token: [N] detached per-token values (fp32; fp64 for fp64 logits, unweighted), 0 where not
+        computed (unselected positions when w = 0, padding)
     """
 
     loss: Tensor
@@ -223,6 +235,11 @@ class DistillationResult:
     mean_teacher_entropy: float | None
     mask: Tensor
     per_token: Tensor
+    weighted_count: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not self.weighted_count:
+            self.weighted_count = float(self.n_selected)
 
 
 def select_tokens(config: DivergenceConfig, valid: Tensor, entropy: Tensor | None, *,
@@ -251,7 +268,7 @@ def select_tokens(config: DivergenceConfig, valid: Tensor, entropy: Tensor | Non
 def normalize_loss(loss_sum: Tensor, n_selected: int | Tensor, n_tokens: int | Tensor, mode: NormalizeName) -> Tensor:
     """Divide once: "selected" -> sum / n_selected, "tokens" -> sum / n_tokens, "sum" -> sum.
 
-    Counts of 0 divide by 1, so an empty selection gives a 0 loss that still backpropagates (zero
+    A count of 0 divides by 1, so an empty selection gives a 0 loss that still backpropagates (zero
     gradients, no NaN). Under DDP (which averages gradients over ranks): all-reduce the counts,
     then ``normalize_loss(local_sum, global_count, ...) * world_size``.
     """
@@ -261,8 +278,8 @@ def normalize_loss(loss_sum: Tensor, n_selected: int | Tensor, n_tokens: int | T
         raise ValueError(f"normalize must be 'selected', 'tokens' or 'sum', got {mode!r}")
     count = n_selected if mode == "selected" else n_tokens
     if isinstance(count, Tensor):
-        return loss_sum / count.clamp(min=1).to(loss_sum.dtype)
-    return loss_sum / max(int(count), 1)
+        return loss_sum / torch.where(count > 0, count, torch.ones_like(count)).to(loss_sum.dtype)
+    return loss_sum / (float(count) if count > 0 else 1.0)  # weighted counts are fractional
 
 
 # --------------------------------------------------------------------------------------------------
@@ -435,20 +452,30 @@ def distillation_loss(
     # 2. divergences
     row_fn = _RowFn(config.divergence, config.beta, config.lam)
     loss_sum, per_token = _row_sum(row_fn, student_logits, rows, targets.tensors(), config.chunk_size)
+    n_selected, n_tokens = int(rows.numel()), int(valid.sum())
+    weighted = float(n_selected)
+    if config.unselected_weight > 0:
+        # 2b. the anchor: the positions the mask leaves out, at weight w
+        rest = (valid & ~mask).nonzero().squeeze(1)
+        if rest.numel():
+            rest_sum, rest_tokens = _row_sum(row_fn, student_logits, rest, targets.tensors(), config.chunk_size)
+            loss_sum = loss_sum + config.unselected_weight * rest_sum
+            per_token = per_token + rest_tokens
+        weighted += config.unselected_weight * int(rest.numel())
 
     # 3. normalisation and report
-    n_selected, n_tokens = int(rows.numel()), int(valid.sum())
     mean_entropy = None
     if entropy is not None and n_tokens:
         mean_entropy = float(entropy[valid].to(compute_dtype(entropy.dtype)).mean())
     return DistillationResult(
-        loss=normalize_loss(loss_sum, n_selected, n_tokens, config.normalize),
+        loss=normalize_loss(loss_sum, weighted, n_tokens, config.normalize),
         loss_sum=loss_sum,
         n_selected=n_selected,
         n_tokens=n_tokens,
         mean_teacher_entropy=mean_entropy,
         mask=mask,
         per_token=per_token,
+        weighted_count=weighted,
     )
 
 

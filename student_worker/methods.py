@@ -16,11 +16,16 @@ class Method:
     divergence: a `divergences.DivergenceConfig.divergence` name; None = cross entropy, no teacher
     select: the tokens it trains on by default, "all" | "entropy" (teacher entropy > tau) | "quantile"
     on_policy: answers are the student's own samples (else the dataset's reference answers)
+    unselected_weight: w, the weight of the positions the selection leaves out (0 = none count)
+    sft_weight: the weight of a cross-entropy term on the reference answers of labelled records
+        (on-policy methods; 0 = none)
     """
 
     divergence: str | None
     select: str
     on_policy: bool
+    unselected_weight: float = 0.0
+    sft_weight: float = 0.0
 
     @property
     def needs_teacher(self) -> bool:
@@ -28,7 +33,11 @@ class Method:
 
 
 METHODS: dict[str, Method] = {
-    "sopd": Method("jsd", "entropy", on_policy=True),  # the paper's method
+    # The paper's method, with the two anchors measured on the corridor probe (docs/RESULTS.md): a
+    # selective loss alone lets the unselected positions of a small student's samples drift until
+    # it collapses (w = 0: 0/60); w = 0.1 holds the template, and the SFT term where labels exist
+    # keeps the action tied to the student's own perception words. `--preset paper` turns both off.
+    "sopd": Method("jsd", "entropy", on_policy=True, unselected_weight=0.1, sft_weight=1.0),
     "opd": Method("reverse_kl", "all", on_policy=True),  # standard on-policy distillation
     "gkd": Method("generalized_jsd", "all", on_policy=True),  # set --beta
     "fkl": Method("forward_kl", "all", on_policy=True),

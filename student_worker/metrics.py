@@ -19,8 +19,9 @@ from pathlib import Path
 class StepTotals:
     """Sums over this rank's micro-batches; all-reduced once per step."""
 
-    loss_sum: float = 0.0
+    loss_sum: float = 0.0  # the whole objective (the SFT anchor's CE alone is sft_sum)
     n_selected: float = 0.0
+    n_weighted: float = 0.0  # n_selected + w * the rest: the "selected" normaliser
     n_tokens: float = 0.0
     entropy_sum: float = 0.0
     n_answers: float = 0.0
@@ -28,6 +29,13 @@ class StepTotals:
     n_requests: float = 0.0
     wait_ms: float = 0.0  # time the student sat idle waiting for the teacher
     rollout_ms: float = 0.0
+    sft_sum: float = 0.0  # the SFT anchor: cross entropy summed over reference tokens
+    sft_tokens: float = 0.0
+    anchor_count: float = 0.0  # sft_weight * sft_tokens: the anchor's share of the normaliser
+    rep_sum: float = 0.0  # rollout health, summed over answers (see collapse.py)
+    cut_sum: float = 0.0
+    nll_sum: float = 0.0  # -log q(y) of the sampled tokens, summed
+    parse_sum: float = 0.0  # answers the task parser reads (--answer-format)
 
     def as_list(self) -> list[float]:
         return list(vars(self).values())
@@ -46,6 +54,10 @@ class StepTotals:
             "rollout_ms": self.rollout_ms / world_size,
             "step_ms": elapsed_s * 1e3,
             "tokens_per_s": self.n_tokens / elapsed_s,
+            "sft_loss": self.sft_sum / self.sft_tokens if self.sft_tokens else None,
+            "repetition": self.rep_sum / self.n_answers if self.n_answers else None,
+            "truncated": self.cut_sum / self.n_answers if self.n_answers else None,
+            "student_nll": self.nll_sum / self.n_tokens if self.nll_sum and self.n_tokens else None,
         }
 
 
@@ -54,6 +66,11 @@ CURVES = (
     ("loss", "loss"),
     ("eval_loss", "held-out divergence"),
     ("selected_frac", "selected-token fraction"),
+    ("tau", "tau in use (nats)"),
+    ("sft_loss", "SFT anchor (mean CE)"),
+    ("repetition", "rollouts: repeated 3-grams"),
+    ("task_accuracy", "held-out action accuracy"),
+    ("task_macro_f1", "held-out macro-F1"),
     ("teacher_entropy", "mean teacher entropy (nats)"),
     ("teacher_ms", "teacher latency (ms)"),
     ("tokens_per_s", "answer tokens / s"),
@@ -95,7 +112,8 @@ class MetricsLogger:
         self._fh.write(json.dumps({k: _clean(v) for k, v in record.items()}) + "\n")
         if self._bar is not None and record.get("kind") == "train":
             # postfix first: update() redraws, so the bar shows this step's numbers, not the last
-            self._bar.set_postfix(loss=f"{record['loss']:.4f}", sel=f"{record.get('selected_frac', 1.0):.2f}", refresh=False)
+            extra = {"tau": f"{record['tau']:.3g}"} if record.get("tau") is not None else {}
+            self._bar.set_postfix(loss=f"{record['loss']:.4f}", sel=f"{record.get('selected_frac', 1.0):.2f}", **extra, refresh=False)
             self._bar.update(record["step"] - self._bar.n)
         elif self._bar is not None and record.get("kind") == "eval":
             self._bar.write(f"step {record['step']}: eval_loss {record['eval_loss']:.4f}")

@@ -25,7 +25,7 @@ from __future__ import annotations
 import hashlib
 import io
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -353,3 +353,15 @@ def teacher_messages(record: Record, image_bytes: Sequence[bytes] = ()) -> tuple
                 parts.append(TextPart(text=p["text"]))
         messages.append(Message(role=m["role"], content=parts))
     return messages, blobs
+
+
+@dataclass
+class MicroBatch:
+    """What one micro-batch hands from rollout to loss: prompts, answers, the teacher's futures."""
+
+    prompts: list[StudentPrompt]
+    answers: list[list[list[int]]]
+    futures: list = field(default_factory=list)
+    # the SFT anchor: labelled records' prompts and reference answers (extra rows of the forward)
+    ref_prompts: list[StudentPrompt] = field(default_factory=list)
+    refs: list[list[list[int]]] = field(default_factory=list)

@@ -132,3 +132,15 @@ def lr_factor(step: int, total: int, warmup: float, schedule: str, min_ratio: fl
     progress = (step - n_warm) / max(1, total - n_warm)
     shape = 0.5 * (1 + math.cos(math.pi * progress)) if schedule == "cosine" else 1 - progress
     return min_ratio + (1 - min_ratio) * shape
+
+
+@contextlib.contextmanager
+def unsharded(model):
+    """FSDP2: gather the root's own weights (embeddings, head, vision patch embedding) for
+    generation, which calls some of them outside `model.forward` (e.g. `get_image_features`),
+    where FSDP's hooks do not reach. The blocks still gather themselves as they run."""
+    model.unshard()
+    try:
+        yield
+    finally:
+        model.reshard()

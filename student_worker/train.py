@@ -13,28 +13,29 @@ One optimizer step = `grad_accum` micro-batches; a micro-batch is `batch_size` p
 2. the teacher requests go out (one per prompt, all in flight on a thread pool) ...
 3. ... while the student runs its own forward on prompt + answers;
 4. join the teacher replies (the client retries while the teacher is away; the step waits, it is
-   never skipped); per-token divergence summed over the selected tokens;
+   never skipped); the objective (`objective.py`): the divergence summed over the selected tokens,
+   the positions left out at weight w, the SFT anchor on labelled records' references;
 5. backward of that *sum*; after the last micro-batch the gradients are divided once by the global
-   count of selected tokens (all ranks, all micro-batches), so the step is exactly the step of one
-   process on the global batch. DDP and FSDP average gradients over ranks, which the loss undoes by
-   multiplying by world_size;
-6. clip, AdamW, LR schedule; metrics; checkpoint every `save_every` steps and on SIGTERM.
+   (weighted) count of selected tokens (all ranks, all micro-batches), so the step is exactly the
+   step of one process on the global batch. DDP and FSDP average gradients over ranks, which the
+   loss undoes by multiplying by world_size;
+6. clip, AdamW, LR schedule; metrics (the tau in use, the selected fraction, the rollouts'
+   health); the collapse guard; checkpoint every `save_every` steps and on SIGTERM.
 
 If a teacher stays away longer than `teacher_deadline`, the run stops with a checkpoint of the last
 completed step and exit code 3; `--resume OUT` continues it. SIGTERM (or a first Ctrl-C) finishes
-the current step, writes a checkpoint and exits with code 143.
+the current step, writes a checkpoint and exits with code 143. With `--collapse-guard stop`, a run
+whose rollouts degenerate for several steps in a row stops with a checkpoint and exit code 4.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import signal
 import sys
 import time
 from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -42,14 +43,17 @@ import torch
 
 from protocol.errors import ErrorCode, SopdError
 from models.special_tokens import forbidden_answer_ids
-from student_worker import checkpoint, teacher
+from student_worker import checkpoint, heldout, teacher
 from student_worker import distributed as dist_utils
 from student_worker.config import ConfigError, TrainConfig, from_args, launch_command
+from student_worker.collapse import CollapseGuard, RolloutStats, repetition
 from student_worker.data import DataError, ShardedBatches, load_records, require_references
-from student_worker.divergences import DivergenceConfig, TeacherTargets, distillation_loss, sft_loss
+from student_worker.divergences import TeacherTargets, sft_loss
 from student_worker.methods import METHODS
 from student_worker.metrics import MetricsLogger, NullLogger, StepTotals, plot_curves
+from student_worker.objective import Objective, student_nll_sum
 from student_worker.rollout import (
+    MicroBatch,
     SamplingConfig,
     StudentPrompt,
     answer_logits,
@@ -62,11 +66,10 @@ from student_worker.rollout import (
     teacher_messages,
     tokenizer_of,
 )
-from student_worker.student import build_optimizer, clip_grad_norm, eos_ids, load_student, lr_factor, no_sync, wrap_student
+from student_worker.student import build_optimizer, clip_grad_norm, eos_ids, load_student, lr_factor, no_sync, unsharded, wrap_student
 from student_worker.teacher import AttachError
 
-EXIT_OK, EXIT_USAGE, EXIT_TEACHER, EXIT_SIGNAL = 0, 2, 3, 143
-EVAL_EPOCH = 2**31 - 1  # the rollout-seed "epoch" of held-out samples (training epochs never reach it)
+EXIT_OK, EXIT_USAGE, EXIT_TEACHER, EXIT_COLLAPSE, EXIT_SIGNAL = 0, 2, 3, 4, 143
 
 
 class StepAborted(RuntimeError):
@@ -80,15 +83,6 @@ class StepAborted(RuntimeError):
 # ---------------------------------------------------------------------------------------------
 # The recipe
 # ---------------------------------------------------------------------------------------------
-
-
-@dataclass
-class _Micro:
-    """What one micro-batch hands from rollout to loss."""
-
-    prompts: list[StudentPrompt]
-    answers: list[list[list[int]]]
-    futures: list = field(default_factory=list)
 
 
 class Recipe:
@@ -198,13 +192,11 @@ class Recipe:
         )
 
     def _setup_loss(self) -> None:
-        """The divergence of the method (sft has none: `sft_loss`); the loss is a sum, divided once per step."""
+        """The objective of the method (sft: `sft_loss`; a sum, divided once per step) and the
+        collapse guard over the rollouts of on-policy methods."""
         cfg = self.cfg
-        if not METHODS[cfg.method].needs_teacher:
-            return
-        select = METHODS[cfg.method].select if cfg.selection == "auto" else cfg.selection
-        self.div = DivergenceConfig.for_method(cfg.method, lam=cfg.temperature, tau=cfg.tau, rho=cfg.rho, beta=cfg.beta,
-                                               select=select, normalize="sum")
+        self.objective = Objective(cfg)
+        self.guard = CollapseGuard() if cfg.on_policy and cfg.collapse_guard != "off" else None
 
     def _setup_optimizer(self) -> None:
         self.optimizer, self.scheduler = build_optimizer(self.params, self.cfg, self.total_steps)
@@ -221,6 +213,9 @@ class Recipe:
                                                scheduler=self.scheduler, fsdp=self.fsdp)
         self.step = int(state["step"])
         self.batches.load_state_dict(state["data"])
+        self.objective.load_state_dict(state.get("objective"))
+        if self.guard is not None and state.get("guard"):
+            self.guard.load_state_dict(state["guard"])
         # The lr of the next step, from this run's schedule (a resume may change max_steps;
         # unchanged, this is the very value the scheduler stored).
         for group, base in zip(self.optimizer.param_groups, self.scheduler.base_lrs):
@@ -256,7 +251,7 @@ class Recipe:
         cfg = self.cfg
         try:
             if self.eval_records and self.step == 0:
-                self._evaluate()
+                heldout.evaluate(self)
             while self.step < self.total_steps:
                 position, rng = self.batches.state_dict(), checkpoint.rng_state()
                 try:
@@ -275,12 +270,18 @@ class Recipe:
                     path = self._save()
                     self.log.write(f"stopped by signal after step {self.step}; checkpoint {path}; resume with --resume {self.out}")
                     return EXIT_SIGNAL
+                if stats["collapsed"] and cfg.collapse_guard == "stop":
+                    path = self._save()
+                    self._error(f"stopping: the rollouts have degenerated for {self.guard.patience} steps "
+                                f"({'; '.join(stats['collapse'])}); checkpoint of step {self.step} in {path}. "
+                                "Lower the lr, raise --unselected-weight or --sft-weight, or resume from an earlier checkpoint")
+                    return EXIT_COLLAPSE
                 if cfg.save_every and self.step % cfg.save_every == 0 and self.step < self.total_steps:
                     self._save()
                 if self.eval_records and cfg.eval_every and self.step % cfg.eval_every == 0 and self.step < self.total_steps:
-                    self._evaluate()
+                    heldout.evaluate(self)
             if self.eval_records:
-                self._evaluate()
+                heldout.evaluate(self)
         except StepAborted as e:
             path = self._save()
             if e.teacher_error is None:
@@ -298,6 +299,7 @@ class Recipe:
         cfg, world = self.cfg, self.dist.world_size
         t0 = time.perf_counter()
         totals = StepTotals()
+        self.objective.begin_step()
         for micro in range(cfg.grad_accum):
             last = micro == cfg.grad_accum - 1
             # 1. rollouts (or the reference answers)
@@ -308,10 +310,12 @@ class Recipe:
             # Gradients are reduced across ranks only on the last micro-batch.
             sync = contextlib.nullcontext() if last or not self.dist.is_distributed else no_sync(self.model)
             with sync:
-                # 3. ... while the student computes its own logits
-                batch = build_answer_batch(mb.prompts, mb.answers, self.pad_id, self.device)
+                # 3. ... while the student computes its own logits (rollouts, then the SFT anchor's
+                #    reference rows, in one forward)
+                batch = build_answer_batch(mb.prompts + mb.ref_prompts, mb.answers + mb.refs, self.pad_id, self.device)
                 with self._autocast():
                     logits = answer_logits(self.model, batch)
+                n_roll = sum(len(a) for answers in mb.answers for a in answers)
                 # 4. join the teacher, then the summed per-token divergence
                 try:
                     targets = self._join(mb, totals)
@@ -322,21 +326,33 @@ class Recipe:
                     raise
                 if targets is None:
                     result = sft_loss(logits, batch.targets)
+                    loss_sum = result.loss_sum
                 else:
-                    result = self._distill(logits, targets)
+                    result = self.objective.distill(logits[:n_roll], targets)
+                    loss_sum = result.loss_sum
+                    if mb.refs:
+                        anchor, ce_sum, anchor_count, ce_tokens = self.objective.anchor(logits[n_roll:], batch.targets[n_roll:])
+                        loss_sum = loss_sum + anchor
+                        totals.sft_sum += ce_sum
+                        totals.sft_tokens += ce_tokens
+                        totals.anchor_count += anchor_count
+                    if self.guard is not None:
+                        totals.nll_sum += student_nll_sum(logits[:n_roll], batch.targets[:n_roll])
                 # 5. backward of the sum; world_size undoes DDP/FSDP's average over ranks
-                (result.loss_sum * world).backward()
-            totals.loss_sum += float(result.loss_sum.detach())
+                (loss_sum * world).backward()
+            totals.loss_sum += float(loss_sum.detach())
             totals.n_selected += result.n_selected
+            totals.n_weighted += result.weighted_count
             totals.n_tokens += result.n_tokens
             totals.entropy_sum += (result.mean_teacher_entropy or 0.0) * result.n_tokens
-            totals.n_answers += len(batch.lengths)
-            del logits, result
+            totals.n_answers += sum(len(answers) for answers in mb.answers)
+            del logits, result, loss_sum
 
         # 5b. one all-reduce of every count and sum (and the stop flag), then divide once
         *summed, stop = dist_utils.all_reduce(totals.as_list() + [float(self.stop_requested)])
         g = StepTotals(*summed)
-        count = self._count(g.n_selected, g.n_tokens)
+        count = self._count(g.n_weighted, g.n_tokens, g.anchor_count)
+        self.objective.end_step()
         for p in self.params:
             if p.grad is not None:
                 p.grad.div_(count)
@@ -349,12 +365,31 @@ class Recipe:
         self.optimizer.zero_grad(set_to_none=True)
 
         stats = g.report(count=count, world_size=world, elapsed_s=time.perf_counter() - t0, has_teacher=self.client is not None)
-        return {"epoch": epoch, **stats, "lr": lr, "grad_norm": grad_norm, "stop": stop > 0}
+        stats["tau"] = self.objective.tau
+        # 7. the collapse guard, on the global rollout statistics (every rank decides alike)
+        reasons, collapsed = self._watch(g)
+        return {"epoch": epoch, **stats, "lr": lr, "grad_norm": grad_norm, "collapse": reasons,
+                "collapsed": collapsed, "stop": stop > 0}
 
-    def _count(self, n_selected: float, n_tokens: float) -> float:
-        """The loss normaliser: selected tokens, all answer tokens, or 1 (sft: answer tokens)."""
+    def _watch(self, g: StepTotals) -> tuple[list[str], bool]:
+        if self.guard is None or not g.n_answers:
+            return [], False
+        health = RolloutStats(repetition=g.rep_sum / g.n_answers, truncated=g.cut_sum / g.n_answers,
+                              nll=g.nll_sum / g.n_tokens if g.n_tokens else None,
+                              parse_rate=g.parse_sum / g.n_answers if self.cfg.answer_format != "none" else None)
+        reasons, collapsed = self.guard.check(health)
+        if reasons and self.guard.unhealthy_run == 1:
+            self.log.write(f"warning: step {self.step + 1}: the rollouts look degenerate ({'; '.join(reasons)}); "
+                           "a collapse may be starting")
+        return reasons, collapsed
+
+    def _count(self, n_selected: float, n_tokens: float, anchor_count: float = 0.0) -> float:
+        """The loss normaliser: the (weighted) selected tokens, all answer tokens, or 1 (sft: answer
+        tokens); the SFT anchor's weighted reference tokens are added to it (see objective.py)."""
         mode = self.cfg.normalize if METHODS[self.cfg.method].needs_teacher else "tokens"
-        return max(1.0, {"selected": n_selected, "tokens": n_tokens, "sum": 1.0}[mode])
+        if mode == "sum":
+            return 1.0
+        return max(1.0, (n_selected if mode == "selected" else n_tokens) + anchor_count)
 
     # ---- the pieces of a step ----------------------------------------------------------------
 
@@ -364,20 +399,34 @@ class Recipe:
         records = records if records is not None else self.records
         return render_prompt(records[index], self.processor)
 
-    def _rollout(self, epoch: int, indices: list[int], totals: StepTotals) -> _Micro:
+    def _rollout(self, epoch: int, indices: list[int], totals: StepTotals) -> MicroBatch:
         t0 = time.perf_counter()
         prompts = [self._prompt(i) for i in indices]
         if self.cfg.on_policy:
-            with _unsharded(self.hf) if self.fsdp else contextlib.nullcontext():
+            with unsharded(self.hf) if self.fsdp else contextlib.nullcontext():
                 answers = generate(self.hf, prompts, self.sampling, [rollout_seed(self.cfg.seed, epoch, p.index) for p in prompts])
             if self.suppress:
                 _check_shared(answers, self.suppress)
+            flat = [a for prompt_answers in answers for a in prompt_answers]
+            totals.rep_sum += sum(repetition(a) for a in flat)
+            totals.cut_sum += sum(len(a) >= self.sampling.max_new_tokens and a[-1] not in self.eos_ids for a in flat if a)
+            if self.cfg.answer_format == "navigation":
+                from task.answer import parse_answer
+
+                texts = self.tokenizer.batch_decode(flat, skip_special_tokens=True)
+                totals.parse_sum += sum(parse_answer(text).action is not None for text in texts)
         else:
             answers = [[reference_answer(self.records[i], self.tokenizer, self.eos_ids[0])] for i in indices]
+        mb = MicroBatch(prompts, answers)
+        if self.objective.sft_weight > 0:
+            for p in prompts:
+                if self.records[p.index].reference:
+                    mb.ref_prompts.append(p)
+                    mb.refs.append([reference_answer(self.records[p.index], self.tokenizer, self.eos_ids[0])])
         totals.rollout_ms += (time.perf_counter() - t0) * 1e3
-        return _Micro(prompts, answers)
+        return mb
 
-    def _submit(self, mb: _Micro, records=None) -> None:
+    def _submit(self, mb: MicroBatch, records=None) -> None:
         if self.client is None:
             return
         records = records if records is not None else self.records
@@ -385,7 +434,7 @@ class Recipe:
             messages, images = teacher_messages(records[prompt.index], prompt.image_bytes)
             mb.futures.append(self.pool.submit(teacher.timed_score, self.client, messages, answers, images, self.cfg))
 
-    def _join(self, mb: _Micro, totals: StepTotals | None) -> TeacherTargets | None:
+    def _join(self, mb: MicroBatch, totals: StepTotals | None) -> TeacherTargets | None:
         """Wait for every reply of the micro-batch; all ranks agree before anyone goes on.
 
         While waiting, a stop signal is honoured (the step is abandoned). The client retries a
@@ -420,83 +469,16 @@ class Recipe:
                 raise SopdError(ErrorCode.INTERNAL, f"teacher reply lengths {reply.lengths} do not match the answers {[len(a) for a in answers]}")
         return TeacherTargets.from_replies(replies, full=self.cfg.full_logprobs)
 
-    def _distill(self, logits: torch.Tensor, targets: TeacherTargets):
-        pool = None
-        if self.div.select == "quantile":
-            # The fraction is of the global micro-batch: every rank's entropies (their order does
-            # not matter: ties at the threshold are kept), so DDP selects what one process would.
-            pool = torch.from_numpy(np.concatenate(dist_utils.all_gather_object(targets.entropy.float().numpy())))
-        return distillation_loss(logits, targets, self.div, quantile_pool=pool)
-
     def _autocast(self):
         enabled = self.device.type == "cuda" and self.cfg.autocast_bf16
         return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=enabled)
-
-    # ---- held-out evaluation -----------------------------------------------------------------
-
-    @torch.no_grad()
-    def _evaluate(self) -> float:
-        """The training divergence on fixed held-out sequences (see `_eval_answers`), so values
-        are comparable across steps. Sharded over ranks; the teacher's replies are cached."""
-        cfg, world, rank = self.cfg, self.dist.world_size, self.dist.rank
-        per_rank = len(self.eval_records) // world  # equal shares: FSDP needs every rank in every forward
-        mine = list(range(rank * per_rank, (rank + 1) * per_rank))
-        if self._eval_targets is None:
-            answers = self._eval_answers(mine)
-            self._eval_targets = []
-            for start in range(0, len(mine), cfg.batch_size):
-                chunk = mine[start : start + cfg.batch_size]
-                mb = _Micro([self._prompt(i, self.eval_records) for i in chunk], [answers[i] for i in chunk])
-                self._submit(mb, self.eval_records)
-                self._eval_targets.append((mb, self._join(mb, None)))
-        loss_sum = n_selected = n_tokens = 0.0
-        self.hf.eval()
-        for mb, targets in self._eval_targets:
-            batch = build_answer_batch(mb.prompts, mb.answers, self.pad_id, self.device)
-            with self._autocast():
-                logits = answer_logits(self.model, batch)
-            result = sft_loss(logits, batch.targets) if targets is None else self._distill(logits, targets)
-            loss_sum += float(result.loss_sum)
-            n_selected += result.n_selected
-            n_tokens += result.n_tokens
-        self.hf.train()
-        loss_sum, n_selected, n_tokens = dist_utils.all_reduce([loss_sum, n_selected, n_tokens])
-        value = loss_sum / self._count(n_selected, n_tokens)
-        self.log.log({"kind": "eval", "step": self.step, "eval_loss": value})
-        return value
-
-    def _eval_answers(self, indices: list[int]) -> dict[int, list[list[int]]]:
-        """The held-out answers: the references (sft, kd), or for on-policy methods n samples
-        drawn once from the student as it is at the first evaluation. Samples are kept in
-        OUT/eval_answers.json, so a resumed run scores the very same sequences."""
-        cfg = self.cfg
-        mode = cfg.eval_answers if cfg.eval_answers != "auto" else ("sampled" if cfg.on_policy else "reference")
-        if mode == "reference":
-            return {i: [reference_answer(self.eval_records[i], self.tokenizer, self.eos_ids[0])] for i in indices}
-        path = self.out / "eval_answers.json"
-        if self.ckpt is not None and path.is_file():
-            stored = json.loads(path.read_text())
-            if all(str(i) in stored for i in indices):
-                return {i: stored[str(i)] for i in indices}
-        mine = {}
-        with _unsharded(self.hf) if self.fsdp else contextlib.nullcontext():
-            for start in range(0, len(indices), cfg.batch_size):
-                chunk = indices[start : start + cfg.batch_size]
-                prompts = [self._prompt(i, self.eval_records) for i in chunk]
-                answers = generate(self.hf, prompts, self.sampling, [rollout_seed(cfg.seed, EVAL_EPOCH, i) for i in chunk])
-                mine.update(zip(chunk, answers))
-        everything = {str(i): a for part in dist_utils.all_gather_object(mine) for i, a in part.items()}
-        if self.dist.is_main:
-            tmp = path.with_suffix(".tmp")
-            tmp.write_text(json.dumps(everything))
-            tmp.replace(path)
-        return mine
 
     # ---- checkpoints and errors --------------------------------------------------------------
 
     def _save(self) -> Path:
         state = {"data": self.batches.state_dict(), "total_steps": self.total_steps, "lora": self.cfg.lora,
-                 "method": self.cfg.method}
+                 "method": self.cfg.method, "objective": self.objective.state_dict(),
+                 "guard": self.guard.state_dict() if self.guard is not None else None}
         return checkpoint.save_checkpoint(
             self.out, self.step, model=self.hf, optimizer=self.optimizer, scheduler=self.scheduler,
             trainer_state=state, config=self.cfg, processor=self.processor, fsdp=self.fsdp,
@@ -534,18 +516,6 @@ def _check_shared(answers, suppress: set[int]) -> None:
             bad = [t for t in ans if t in suppress]
             if bad:
                 raise AttachError(f"a sampled answer holds token {bad[0]}, which the teacher does not share")
-
-
-@contextlib.contextmanager
-def _unsharded(model):
-    """FSDP2: gather the root's own weights (embeddings, head, vision patch embedding) for
-    generation, which calls some of them outside `model.forward` (e.g. `get_image_features`),
-    where FSDP's hooks do not reach. The blocks still gather themselves as they run."""
-    model.unshard()
-    try:
-        yield
-    finally:
-        model.reshard()
 
 
 # ---------------------------------------------------------------------------------------------

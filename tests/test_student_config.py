@@ -19,10 +19,45 @@ def _parse(argv: list[str]) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
-def test_defaults_are_the_papers():
+def test_defaults_are_the_papers_optimiser_with_the_measured_sopd_anchors():
     c = TrainConfig(**REQUIRED).validate()
-    assert (c.lr, c.schedule, c.warmup, c.temperature, c.tau, c.epochs, c.method) == (1e-5, "cosine", 0.1, 2.0, 1.5, 5, "sopd")
+    assert (c.lr, c.schedule, c.warmup, c.temperature, c.epochs, c.method) == (1e-5, "cosine", 0.1, 2.0, 5, "sopd")
     assert c.normalize == "selected" and c.on_policy
+    # the selection and anchors chosen on the corridor probe (docs/RESULTS.md)
+    assert (c.tau_nats, c.w, c.sft_anchor, c.collapse_guard) == (None, 0.1, 1.0, "warn")
+    # the baselines stay pure: no anchor unless asked for
+    jsd = TrainConfig(**REQUIRED, method="jsd").validate()
+    assert (jsd.w, jsd.sft_anchor) == (0.0, 0.0)
+    assert TrainConfig(**REQUIRED, method="kd", sft_weight=1.0).sft_anchor == 0.0  # off-policy: no anchor
+
+
+def test_preset_paper_is_the_papers_exact_loss_under_yaml_and_flags(tmp_path):
+    c = from_args(_parse([*_required_flags(), "--preset", "paper"])).validate()
+    assert (c.tau_nats, c.w, c.sft_anchor, c.lr, c.warmup, c.epochs) == (1.5, 0.0, 0.0, 1e-5, 0.1, 5)
+    (tmp_path / "c.yaml").write_text("preset: paper\nlr: 1e-3\n")
+    c = from_args(_parse([*_required_flags(), "--config", str(tmp_path / "c.yaml"), "--tau", "0.7"])).validate()
+    assert (c.tau_nats, c.lr, c.w) == (0.7, 1e-3, 0.0)
+    with pytest.raises(SystemExit):  # argparse names the choices
+        _parse([*_required_flags(), "--preset", "papr"])
+    with pytest.raises(ConfigError, match="preset 'nope'"):
+        TrainConfig.from_dict({**REQUIRED, "preset": "nope"})
+
+
+def test_a_resumed_run_keeps_the_flags_its_preset_was_overridden_with():
+    first = from_args(_parse([*_required_flags(), "--preset", "paper", "--lr", "1e-3"])).validate()
+    again = from_args(_parse([]), base=first).validate()
+    assert (again.lr, again.tau_nats) == (1e-3, 1.5)
+
+
+@pytest.mark.parametrize("tau,error", [("bad", "neither a number"), ("-1", ">= 0")])
+def test_tau_is_nats_or_auto(tau, error):
+    with pytest.raises(ConfigError, match=error):
+        TrainConfig(**REQUIRED, tau=tau).validate()
+    assert TrainConfig(**REQUIRED, tau="AUTO").validate().tau_nats is None
+
+
+def _required_flags() -> list[str]:
+    return ["--model", "m", "--teacher", "http://t:8000", "--data", "d.jsonl", "--out", "o"]
 
 
 def test_yaml_round_trip_with_launch_command(tmp_path):

@@ -8,6 +8,7 @@ batches of 2 prompts x 2 answers, so a step takes ~0.2 s on 2 CPU cores.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import signal
 import threading
@@ -246,8 +247,11 @@ def test_superset_teacher_is_accepted_by_default_and_refused_when_strict(tiny_st
 @pytest.mark.slow
 def test_sopd_reduces_the_heldout_divergence(tiny_student, teacher, data_dir, tmp_path):
     out = tmp_path / "run"
+    # The paper's loss (tau 1.5, no anchors): on random tiny models the SFT anchor pulls towards
+    # random reference text, which is not what this test measures.
     cfg = make_config(tiny_student, teacher.url, data_dir, out, max_steps=30, eval_data=str(data_dir / "heldout.jsonl"),
-                      eval_every=10, top_k=16, full_logprobs=False, save_every=15)
+                      eval_every=10, top_k=16, full_logprobs=False, save_every=15, tau="1.5", unselected_weight=0.0,
+                      sft_weight=0.0)
     assert train(cfg) == 0
     steps = train_records(out)
     assert [r["step"] for r in steps] == list(range(1, 31))
@@ -435,3 +439,38 @@ def test_methods_run_and_resume(tiny_student, teacher, data_dir, tmp_path, overr
         assert all(0.25 <= r["selected_frac"] < 0.5 for r in steps)
     if cfg.lora:
         assert (checkpoint.resolve(out) / "model" / "adapter_config.json").is_file()
+
+
+@pytest.mark.slow
+def test_sopd_defaults_log_tau_anchor_and_rollout_health_and_resume_them(tiny_student, teacher, data_dir, tmp_path):
+    """The default sopd: automatic tau (none before the first step's entropies, then a number),
+    the SFT anchor on the labelled records, the rollouts' health; a resume continues the tau."""
+    out = tmp_path / "run"
+    assert train(make_config(tiny_student, teacher.url, data_dir, out, max_steps=2)) == 0
+    assert train(config_from_args(argparse.Namespace(resume=str(out), max_steps=3, config=None))) == 0
+    steps = train_records(out)
+    assert [r["step"] for r in steps] == [1, 2, 3]
+    assert steps[0]["tau"] is None and all(r["tau"] > 0 for r in steps[1:])
+    assert steps[0]["selected_frac"] > 0.9  # the first step, with no history, counts every position
+    for r in steps:
+        assert r["sft_loss"] > 0 and 0 <= r["repetition"] <= 1 and 0 <= r["truncated"] <= 1 and r["student_nll"] > 0
+        assert r["collapse"] == [] and r["collapsed"] is False
+    state = json.loads((checkpoint.resolve(out) / "trainer_state.json").read_text())
+    assert state["objective"]["auto_tau"]["log_tau"] is not None and len(state["guard"]["history"]) == 3
+
+
+@pytest.mark.slow
+def test_collapse_guard_stops_with_a_checkpoint(tiny_student, teacher, data_dir, tmp_path, monkeypatch, capsys):
+    """A guard whose band nothing fits (every step unhealthy) stops the run with exit 4 and a
+    checkpoint after `patience` steps; the message says what to do."""
+    from student_worker import collapse, train as train_module
+
+    monkeypatch.setattr(train_module, "CollapseGuard", lambda: collapse.CollapseGuard(baseline_steps=1, patience=2,
+                                                                                        max_truncation_rise=-2.0))
+    out = tmp_path / "run"
+    code = train(make_config(tiny_student, teacher.url, data_dir, out, max_steps=6, collapse_guard="stop"))
+    assert code == train_module.EXIT_COLLAPSE
+    steps = train_records(out)
+    assert [r["step"] for r in steps] == [1, 2, 3] and steps[-1]["collapsed"] and not steps[0]["collapse"]
+    assert checkpoint.resolve(out).name == "step_000003"
+    assert "Lower the lr" in capsys.readouterr().err

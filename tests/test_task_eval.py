@@ -67,3 +67,27 @@ def test_sopd_eval_prints_the_python_api_numbers(scenes, tiny_student, sentence_
     assert written == api.answers  # the same greedy texts, so the same figures
     assert (tmp_path / "ev" / "confusion.png").read_bytes()[:4] == b"\x89PNG"
     assert (tmp_path / "ev" / "confusion.txt").read_text().startswith("gold \\ pred")
+
+
+def test_training_logs_the_task_figures_of_sopd_eval(scenes, tiny_student, sentence_encoder, tmp_path):
+    """`--answer-format navigation`: every evaluation row holds the task figures, and the last
+    one equals `sopd eval`'s numbers on the final checkpoint (greedy answers are deterministic)."""
+    from student_worker import checkpoint
+    from student_worker.config import TrainConfig
+    from student_worker.metrics import read_jsonl
+    from student_worker.train import train
+
+    out = tmp_path / "run"
+    cfg = TrainConfig(model=str(tiny_student), data=str(scenes / "train.jsonl"), out=str(out), method="sft",
+                      eval_data=str(scenes / "test.jsonl"), answer_format="navigation", max_steps=2, batch_size=2,
+                      max_new_tokens=8, lr=1e-3, progress=False).validate()
+    assert train(cfg) == 0
+    evals = [r for r in read_jsonl(out / "metrics.jsonl") if r["kind"] == "eval"]
+    assert [r["step"] for r in evals] == [0, 2]
+    final = checkpoint.resolve(out) / "model"
+    api = evaluate(load_model(final), load_processor(final), load_records(scenes / "test.jsonl"), max_new_tokens=8,
+                   batch_size=2, encoder=sentence_encoder, progress=False)
+    last = evals[-1]
+    assert last["task_n"] == api.n == 2
+    assert last["task_accuracy"] == api.accuracy and last["task_unparseable"] == api.unparseable
+    assert last["task_per_cos"] == pytest.approx(api.per_cos, abs=1e-5)

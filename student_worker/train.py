@@ -352,6 +352,7 @@ class Recipe:
         *summed, stop = dist_utils.all_reduce(totals.as_list() + [float(self.stop_requested)])
         g = StepTotals(*summed)
         count = self._count(g.n_weighted, g.n_tokens, g.anchor_count)
+        tau = self.objective.tau  # the one this step selected with; end_step moves it for the next
         self.objective.end_step()
         for p in self.params:
             if p.grad is not None:
@@ -365,7 +366,7 @@ class Recipe:
         self.optimizer.zero_grad(set_to_none=True)
 
         stats = g.report(count=count, world_size=world, elapsed_s=time.perf_counter() - t0, has_teacher=self.client is not None)
-        stats["tau"] = self.objective.tau
+        stats["tau"] = tau
         # 7. the collapse guard, on the global rollout statistics (every rank decides alike)
         reasons, collapsed = self._watch(g)
         return {"epoch": epoch, **stats, "lr": lr, "grad_norm": grad_norm, "collapse": reasons,

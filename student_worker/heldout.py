@@ -62,7 +62,7 @@ def task_figures(recipe, records) -> dict:
     from models.sentence import SentenceEncoder
     from student_worker import evaluate as task_eval
 
-    if getattr(recipe, "_encoder", None) is None:
+    if recipe._encoder is None:
         recipe._encoder = SentenceEncoder()  # loaded once per run, at the first evaluation
     recipe.hf.eval()
     try:

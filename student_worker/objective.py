@@ -28,7 +28,6 @@ import numpy as np
 import torch
 
 from student_worker import distributed as dist_utils
-from student_worker.collapse import sampled_nll
 from student_worker.config import TrainConfig
 from student_worker.divergences import DistillationResult, DivergenceConfig, distillation_loss, sft_loss
 from student_worker.methods import METHODS
@@ -40,7 +39,6 @@ class Objective:
     """The loss of one micro-batch, built once from the config; `state_dict` goes into checkpoints."""
 
     def __init__(self, cfg: TrainConfig):
-        self.cfg = cfg
         method = METHODS[cfg.method]
         self.div: DivergenceConfig | None = None
         self.auto_tau: AutoTau | None = None
@@ -107,8 +105,3 @@ class Objective:
     def load_state_dict(self, state: dict | None) -> None:
         if state and state.get("auto_tau") and self.auto_tau is not None:
             self.auto_tau.load_state_dict(state["auto_tau"])
-
-
-def student_nll_sum(logits: torch.Tensor, targets: torch.Tensor) -> float:
-    """Sum over positions of -log q(y) of the student's own samples (the guard's entropy estimate)."""
-    return float(sampled_nll(logits.detach(), targets).sum())

@@ -46,12 +46,12 @@ from models.special_tokens import forbidden_answer_ids
 from student_worker import checkpoint, heldout, teacher
 from student_worker import distributed as dist_utils
 from student_worker.config import ConfigError, TrainConfig, from_args, launch_command
-from student_worker.collapse import CollapseGuard, RolloutStats, repetition
+from student_worker.collapse import CollapseGuard, RolloutStats, repetition, sampled_nll
 from student_worker.data import DataError, ShardedBatches, load_records, require_references
 from student_worker.divergences import TeacherTargets, sft_loss
 from student_worker.methods import METHODS
 from student_worker.metrics import MetricsLogger, NullLogger, StepTotals, plot_curves
-from student_worker.objective import Objective, student_nll_sum
+from student_worker.objective import Objective
 from student_worker.rollout import (
     MicroBatch,
     SamplingConfig,
@@ -228,6 +228,7 @@ class Recipe:
             self.log = MetricsLogger(self.out / "metrics.jsonl", total_steps=self.total_steps, start_step=self.step,
                                      progress=self.cfg.progress)
         self._eval_targets: list | None = None
+        self._encoder = None  # the Sentence-BERT encoder, loaded at the first task evaluation
         self._install_signal_handlers()
 
     def _install_signal_handlers(self) -> None:
@@ -337,7 +338,7 @@ class Recipe:
                         totals.sft_tokens += ce_tokens
                         totals.anchor_count += anchor_count
                     if self.guard is not None:
-                        totals.nll_sum += student_nll_sum(logits[:n_roll], batch.targets[:n_roll])
+                        totals.nll_sum += float(sampled_nll(logits[:n_roll], batch.targets[:n_roll]).sum())
                 # 5. backward of the sum; world_size undoes DDP/FSDP's average over ranks
                 (loss_sum * world).backward()
             totals.loss_sum += float(loss_sum.detach())

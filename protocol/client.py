@@ -12,6 +12,8 @@
   Connection errors, timeouts, a replica that vanishes mid-request, 5xx and 503 are retried with
   exponential back-off until `RetryPolicy.deadline_s`, then `TeacherUnavailable` is raised. 4xx
   errors are raised at once as `SopdError`.
+- Access: `token=` sends `Authorization: Bearer <token>` on HTTP (protocol/auth.py reads it from a
+  file or the environment); zenoh is guarded by the router's user/password instead.
 - Images: messages refer to images by sha256. The client remembers which replica holds which
   image and sends the bytes only the first time; on IMAGE_NOT_FOUND (evicted, or a restarted
   replica) it re-sends them once.
@@ -31,6 +33,7 @@ from dataclasses import dataclass, field
 import httpx
 
 from protocol import codec
+from protocol.auth import authorization
 from protocol.errors import ErrorCode, ErrorReply, SopdError, TransportFailure
 from protocol.load import load, parse_metrics
 from protocol.schema import (
@@ -350,6 +353,10 @@ def _model_decoder(model):
     return lambda resp: model.model_validate_json(resp.content)
 
 
+def _auth_headers(token: str | None) -> dict[str, str]:
+    return {"authorization": authorization(token)} if token else {}
+
+
 def _zenoh_exchange(b: _Balancer, ep: _Endpoint, path: str, body: bytes | None, json: dict | None, timeout: float) -> _Reply:
     """One try over zenoh: the operation is the path's last segment (score, info, ...)."""
     content_type = b.content_type if body is not None else codec.JSON
@@ -363,13 +370,14 @@ class TeacherClient:
 
     `timeout` bounds each try (a slow batch is not a dead replica: a vanished one is seen through
     zenoh liveliness or a refused connection); `retry.deadline_s` bounds the whole call.
-    `zenoh_config`: a zenoh JSON5 file for zenoh: addresses (default: $ZENOH_CONFIG)."""
+    `zenoh_config`: a zenoh JSON5 file for zenoh: addresses (default: $ZENOH_CONFIG).
+    `token`: the teacher's bearer token, sent on HTTP (`protocol.auth.read_token()` finds one)."""
 
     def __init__(self, endpoints: str | Sequence[str], *, timeout: float = 120.0, retry: RetryPolicy | None = None,
-                 encoding: str = "binary", zenoh_config: str | None = None):
+                 encoding: str = "binary", zenoh_config: str | None = None, token: str | None = None):
         self._b = _Balancer(endpoints, retry, encoding, zenoh_config)
         self._timeout = timeout
-        self._http = httpx.Client(timeout=timeout)
+        self._http = httpx.Client(timeout=timeout, headers=_auth_headers(token))
 
     @property
     def endpoints(self) -> list[str]:
@@ -454,10 +462,10 @@ class AsyncTeacherClient:
     """The asyncio twin of TeacherClient (same balancing, retries and image bookkeeping)."""
 
     def __init__(self, endpoints: str | Sequence[str], *, timeout: float = 120.0, retry: RetryPolicy | None = None,
-                 encoding: str = "binary", zenoh_config: str | None = None):
+                 encoding: str = "binary", zenoh_config: str | None = None, token: str | None = None):
         self._b = _Balancer(endpoints, retry, encoding, zenoh_config)
         self._timeout = timeout
-        self._http = httpx.AsyncClient(timeout=timeout)
+        self._http = httpx.AsyncClient(timeout=timeout, headers=_auth_headers(token))
 
     @property
     def endpoints(self) -> list[str]:

@@ -19,6 +19,7 @@ class ErrorCode(str, Enum):
     INVALID_ANSWER_TOKEN = "invalid_answer_token"  # a token no answer may hold (vision placeholder, <|im_start|>)
     TOO_LONG = "too_long"  # prompt + answer over the maximum sequence length
     PAYLOAD_TOO_LARGE = "payload_too_large"  # body over the server's size limit
+    UNAUTHORIZED = "unauthorized"  # no bearer token, or the wrong one (HTTP with a token set)
     NOT_READY = "not_ready"  # model still loading
     OVERLOADED = "overloaded"  # queue full; retry later
     INTERNAL = "internal_error"
@@ -54,6 +55,8 @@ class SopdError(Exception):
     @property
     def info(self) -> ErrorInfo:
         kind = "server_error" if self.code in (ErrorCode.INTERNAL, ErrorCode.NOT_READY, ErrorCode.OVERLOADED) else "invalid_request_error"
+        if self.code == ErrorCode.UNAUTHORIZED:
+            kind = "authentication_error"
         return ErrorInfo(message=self.message, type=kind, param=self.param, code=self.code)
 
     @classmethod

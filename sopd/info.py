@@ -8,12 +8,14 @@ import argparse
 import json
 import sys
 
+from protocol.auth import read_token
 from protocol.client import RetryPolicy, TeacherClient
+from sopd.query import add_token_flag
 
 
-def survey(teacher: str, timeout: float = 10.0) -> list[dict]:
+def survey(teacher: str, timeout: float = 10.0, token: str | None = None) -> list[dict]:
     """One JSON-ready row per replica (see `TeacherClient.survey`)."""
-    with TeacherClient(teacher, timeout=timeout, retry=RetryPolicy(deadline_s=timeout)) as client:
+    with TeacherClient(teacher, timeout=timeout, retry=RetryPolicy(deadline_s=timeout), token=token) as client:
         rows = client.survey()
     for r in rows:
         info = r.pop("info")
@@ -43,12 +45,13 @@ def add_cli(subparsers) -> None:
     p.add_argument("--teacher", required=True, help="http://HOST:PORT or zenoh:ENDPOINT, comma-separated for several")
     p.add_argument("--json", action="store_true", help="print one JSON list")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds per replica")
+    add_token_flag(p)
     p.set_defaults(func=_main)
 
 
 def _main(args: argparse.Namespace) -> int:
     try:
-        rows = survey(args.teacher, args.timeout)
+        rows = survey(args.teacher, args.timeout, token=read_token(args.teacher_token_file))
     except (OSError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -12,14 +12,16 @@ import math
 import sys
 from pathlib import Path
 
+from protocol.auth import TOKEN_ENV, TOKEN_FILE_ENV, read_token
 from protocol.client import RetryPolicy, TeacherClient
 from protocol.errors import ErrorCode, SopdError
 from protocol.schema import ImagePart, Message, TextPart, sha256_hex
 
 
-def query(teacher: str, prompt: str, answer: str, *, image: Path | None = None, top_k: int = 5, temperature: float = 2.0, system: str | None = None, timeout: float = 10.0) -> dict:
+def query(teacher: str, prompt: str, answer: str, *, image: Path | None = None, top_k: int = 5, temperature: float = 2.0, system: str | None = None, timeout: float = 10.0,
+          token: str | None = None) -> dict:
     """The JSON object `--json` prints (see the README for its fields)."""
-    with TeacherClient(teacher, timeout=timeout, retry=RetryPolicy(deadline_s=timeout)) as client:
+    with TeacherClient(teacher, timeout=timeout, retry=RetryPolicy(deadline_s=timeout), token=token) as client:
         model = client.info().model
         ids = client.tokenize(answer).ids
         if not ids:
@@ -70,12 +72,20 @@ def add_cli(subparsers) -> None:
     p.add_argument("--temperature", type=float, default=2.0)
     p.add_argument("--json", action="store_true", help="print exactly one JSON object")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the teacher, retries included")
+    add_token_flag(p)
     p.set_defaults(func=_main)
+
+
+def add_token_flag(p) -> None:
+    """`--teacher-token-file`, shared by the commands that talk to a teacher over HTTP."""
+    p.add_argument("--teacher-token-file", default=None, metavar="FILE",
+                   help=f"the teacher's bearer token (HTTP); default ${TOKEN_FILE_ENV}, else the token in ${TOKEN_ENV}")
 
 
 def _main(args: argparse.Namespace) -> int:
     try:
-        result = query(args.teacher, args.prompt, args.answer, image=args.image, top_k=args.top_k, temperature=args.temperature, system=args.system, timeout=args.timeout)
+        result = query(args.teacher, args.prompt, args.answer, image=args.image, top_k=args.top_k, temperature=args.temperature, system=args.system, timeout=args.timeout,
+                       token=read_token(args.teacher_token_file))
     except SopdError as e:
         print(f"error: {e.message}" + (f" (param: {e.param})" if e.param else ""), file=sys.stderr)
         return 2

@@ -131,6 +131,7 @@ class TrainConfig:
     teacher_timeout: float = _f(60.0, "seconds one teacher HTTP request may take")
     teacher_deadline: float = _f(300.0, "seconds to keep retrying an unreachable/overloaded teacher before stopping with a checkpoint")
     strict_tokenizer: bool = _f(False, "refuse a teacher tokenizer that is a superset of the student's (by default it is accepted, and the teacher-only ids are never sampled)")
+    teacher_token_file: str | None = _f(None, "file holding the teacher's bearer token (HTTP); default $SOPD_TEACHER_TOKEN_FILE, else the token in $SOPD_TEACHER_TOKEN (the file's path is saved in the config, never the token)", metavar="FILE")
     teacher_workers: int = _f(8, "concurrent teacher requests per rank (one request per prompt)")
 
     # ---- checkpoints and logs -------------------------------------------------------------------

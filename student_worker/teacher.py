@@ -13,6 +13,7 @@ from pathlib import Path
 
 import torch
 
+from protocol.auth import TokenError, read_token
 from protocol.client import RetryPolicy, TeacherClient
 from protocol.fingerprint import compare, fingerprint, tokenizer_vocab
 from protocol.schema import ScoreReply, TeacherInfo
@@ -61,7 +62,11 @@ def connect_teacher(cfg: TrainConfig, device: torch.device):
         from teacher_server.local import LocalTeacher
 
         return LocalTeacher(where, device=str(device), threads=1 if device.type == "cpu" else None)
-    return TeacherClient(where, timeout=cfg.teacher_timeout, retry=RetryPolicy(deadline_s=cfg.teacher_deadline))
+    try:
+        token = read_token(cfg.teacher_token_file)
+    except TokenError as e:
+        raise ConfigError(f"teacher_token_file: {e}") from None
+    return TeacherClient(where, timeout=cfg.teacher_timeout, retry=RetryPolicy(deadline_s=cfg.teacher_deadline), token=token)
 
 
 # ---------------------------------------------------------------------------------------------

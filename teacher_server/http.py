@@ -3,7 +3,8 @@
 `POST /v1/score` takes the binary frame (`application/vnd.sopd.frame`) or JSON by Content-Type
 and answers in the encoding the Accept header asks for (default: the request's). The engine is
 loaded after the socket is bound, so `/healthz` answers at once and `/readyz` turns 200 when the
-model is in memory.
+model is in memory. With a bearer token configured, every other path (`/metrics` and `/docs`
+included) answers 401 without it (`BearerAuth`).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from starlette.concurrency import run_in_threadpool
 
-from protocol import codec
+from protocol import auth, codec
 from protocol.errors import ErrorCode, ErrorReply, SopdError, field_path
 from protocol.schema import (
     DetokenizeReply,
@@ -47,6 +48,7 @@ STATUS = {
     ErrorCode.TOO_LONG: 400,
     ErrorCode.IMAGE_NOT_FOUND: 409,  # the server's state lacks it: re-send the bytes
     ErrorCode.PAYLOAD_TOO_LARGE: 413,
+    ErrorCode.UNAUTHORIZED: 401,
     ErrorCode.UNSUPPORTED_MEDIA_TYPE: 415,
     ErrorCode.NOT_READY: 503,
     ErrorCode.OVERLOADED: 503,
@@ -64,6 +66,7 @@ class ServeConfig:
     max_body_bytes: int = 256 << 20
     max_wait_ms: float = 2.0
     max_queue: int = 1024
+    token: str | None = field(default=None, repr=False)  # bearer token for HTTP (protocol/auth.py); repr=False: never logged
 
 
 class Metrics:
@@ -113,9 +116,39 @@ async def ready_engine(state: State) -> TeacherEngine:
 ReadyEngine = Annotated[TeacherEngine, Depends(ready_engine)]
 
 
-def _error(e: SopdError) -> JSONResponse:
-    headers = {"Retry-After": "1"} if e.code in (ErrorCode.NOT_READY, ErrorCode.OVERLOADED) else None
+def _error(e: SopdError, headers: dict[str, str] | None = None) -> JSONResponse:
+    if e.code in (ErrorCode.NOT_READY, ErrorCode.OVERLOADED):
+        headers = {"Retry-After": "1", **(headers or {})}
     return JSONResponse(ErrorReply(error=e.info).model_dump(mode="json"), status_code=STATUS[e.code], headers=headers)
+
+
+class BearerAuth:
+    """ASGI middleware: 401 + `WWW-Authenticate: Bearer` unless the request carries the token.
+
+    Health and readiness stay open: probes (kubelet, compose, SLURM scripts) carry no secret and
+    reveal nothing. `/metrics` is guarded like the API (queue depth and traffic are the
+    operator's business; Prometheus sends a bearer token with `authorization.credentials_file`).
+    A pure ASGI wrapper, so the score path pays one header lookup, not a BaseHTTPMiddleware hop.
+    """
+
+    OPEN = frozenset({"/healthz", "/readyz"})
+
+    def __init__(self, app, token: str):
+        self.app, self.token = app, token
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http" or scope["path"] in self.OPEN:
+            return await self.app(scope, receive, send)
+        header = next((v for k, v in scope["headers"] if k == b"authorization"), None)
+        why = auth.check(header, self.token)
+        if why is None:
+            return await self.app(scope, receive, send)
+        if why:
+            message, challenge = "the bearer token is wrong", f'Bearer realm="sopd", error="{why}"'
+        else:
+            message, challenge = "this teacher needs a bearer token: send Authorization: Bearer <token>", 'Bearer realm="sopd"'
+        error = SopdError(ErrorCode.UNAUTHORIZED, message + f" (clients: --teacher-token-file or ${auth.TOKEN_ENV})")
+        await _error(error, {"WWW-Authenticate": challenge})(scope, receive, send)
 
 
 def _reply_type(request: Request, request_type: str) -> str:
@@ -320,4 +353,6 @@ def create_app(
     app.add_exception_handler(SopdError, _sopd_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(Exception, _internal)
+    if config.token:
+        app.add_middleware(BearerAuth, token=config.token)
     return app

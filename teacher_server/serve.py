@@ -26,6 +26,7 @@ from pathlib import Path
 import httpx
 import uvicorn
 
+from protocol.auth import TOKEN_ENV, TOKEN_FILE_ENV, TokenError, read_token
 from teacher_server.engine import EngineConfig
 from teacher_server.http import ServeConfig, create_app
 
@@ -162,6 +163,8 @@ def add_cli(subparsers) -> None:
     p.add_argument("--image-cache-mb", type=float, default=2048.0)
     p.add_argument("--share-prompt", default="auto", choices=["auto", "always", "never"],
                    help="compute a prompt once for its n answers (KV cache); auto = when it saves >20%% of tokens")
+    p.add_argument("--token-file", default=None, metavar="FILE",
+                   help=f"require this bearer token on HTTP (all but /healthz, /readyz); default ${TOKEN_FILE_ENV}, else the token in ${TOKEN_ENV}")
     p.add_argument("--log-level", default="info")
     z = p.add_argument_group("zenoh", "serve over zenoh too (protocol/zenoh_transport.py has the keys); any of these turns it on")
     z.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/0.0.0.0:7447 (repeatable)")
@@ -190,7 +193,17 @@ def serve_main(args: argparse.Namespace) -> int:
         image_cache_bytes=int(args.image_cache_mb * 2**20),
         share_prompt=args.share_prompt,
     )
-    config = ServeConfig(engine, host=args.host, port=args.port, max_body_bytes=int(args.max_body_mb * 2**20), max_wait_ms=args.max_wait_ms)
+    try:
+        token = read_token(args.token_file)
+    except TokenError as e:
+        log.error("%s", e)
+        return 2
+    config = ServeConfig(engine, host=args.host, port=args.port, max_body_bytes=int(args.max_body_mb * 2**20), max_wait_ms=args.max_wait_ms,
+                         token=token)
+    if token:
+        log.info("HTTP requires a bearer token (all but /healthz and /readyz)")  # never the token itself
+    elif not args.no_http and args.host not in ("127.0.0.1", "localhost", "::1"):
+        log.warning("serving on %s without a bearer token: anyone who reaches the port can use it (--token-file or $%s)", args.host, TOKEN_ENV)
     zenoh_on = bool(args.zenoh_listen or args.zenoh_connect or args.zenoh_config)
     if args.no_http and not zenoh_on:
         log.error("--no-http needs zenoh: give --zenoh-listen, --zenoh-connect or --zenoh-config")

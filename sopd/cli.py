@@ -16,11 +16,12 @@ def build_parser() -> argparse.ArgumentParser:
     data = groups.add_parser("data", help="convert or synthesise task data").add_subparsers(dest="cmd", required=True)
 
     # Imports stay inside: `sopd teacher query`, `teacher info` and `router` must not pay for torch.
-    from sopd import info, query, router
+    from sopd import cluster, info, query, router
 
     query.add_cli(teacher)
     info.add_cli(teacher)
     router.add_cli(groups)
+    cluster.add_cli(groups)
     if _wants(("data",)):  # torch-free (task/)
         from task import convert, synth
 

@@ -8,9 +8,9 @@ starts what docker-compose.yml and deploy/k8s run on a cluster, on this machine:
 2. N teacher replicas (`sopd teacher serve --zenoh-connect ROUTER`, HTTP on a free port too), and
    waits until all N have announced themselves over zenoh (their liveliness token means "model
    loaded");
-3. M trainers as ONE torchrun job (`python -m torch.distributed.run --nproc-per-node M -m
-   student_worker.train --teacher zenoh:ROUTER`; gloo on the CPU), whose steps it prints from
-   the run's metrics.jsonl.
+3. M trainers as ONE torchrun job (`python -m torch.distributed.run --nproc-per-node M -m sopd.cli
+   student train --teacher zenoh:ROUTER`, the command line the images run; gloo on the CPU), and
+   prints each step from the run's metrics.jsonl.
 
 Every child runs in its own session (process group) with its output prefixed by its name
 (`[teacher-1] ...`). Everything stops when the trainers finish, when any part exits early, and on
@@ -265,7 +265,7 @@ def _run(args, cluster: Cluster, interrupt: _Interrupt, sopd, env, endpoint, tea
     cluster.say("cluster", f"{args.teachers} teacher replicas ready behind zenoh:{endpoint}")
 
     # 3. the trainers: one torchrun job of M local ranks
-    trainer = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={args.students}", "-m", "student_worker.train",
+    trainer = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={args.students}", "-m", "sopd.cli", "student", "train",
                "--teacher", f"zenoh:{endpoint}", "--model", str(student_model), "--data", str(data), "--out", str(out),
                "--max-steps", str(args.steps), "--method", args.method, "--batch-size", "1", "--samples-per-prompt", "2",
                "--max-new-tokens", "16", "--lr", "1e-3", "--no-progress", *shlex.split(args.trainer_args)]

@@ -1,0 +1,79 @@
+#!/bin/bash
+# The sopd topology as one SLURM job: a zenoh router, one teacher replica per GPU on the teacher
+# node(s) (each its own job step), then the students as `srun torchrun` across the student nodes.
+#
+#   sbatch deploy/slurm/sopd.sbatch                         # defaults below; override with --export or env
+#   TEACHER_NODES=2 STUDENT_NODES=4 sbatch --nodes=6 deploy/slurm/sopd.sbatch
+#
+# Needs: sopd installed on every node (`pip install .` into the job's Python, CUDA torch first),
+# a shared file system for DATA, OUT and HF_HOME, and the secrets below (files readable by you
+# only: chmod 600). Nothing secret is written into this script or its output.
+#SBATCH --job-name=sopd
+#SBATCH --nodes=3
+#SBATCH --ntasks-per-node=8
+#SBATCH --gpus-per-node=8
+#SBATCH --cpus-per-task=8
+#SBATCH --time=24:00:00
+#SBATCH --signal=B:TERM@300
+#SBATCH --output=sopd-%j.out
+set -euo pipefail
+
+: "${TEACHER_NODES:=1}"
+: "${STUDENT_NODES:=2}"
+: "${GPUS_PER_NODE:=8}"
+: "${TEACHER_MODEL:=Qwen/Qwen3-VL-8B-Instruct}"
+: "${STUDENT_MODEL:=Qwen/Qwen2.5-VL-3B-Instruct}"
+: "${DATA:=$HOME/sopd/data/train.jsonl}"
+: "${OUT:=$HOME/sopd/runs/$SLURM_JOB_ID}"
+: "${HF_HOME:=$HOME/.cache/huggingface}"
+: "${ZENOH_PORT:=7447}"
+: "${SECRETS:=$HOME/.sopd}"   # users (router), client.json5 (replicas, students), teacher_token
+export HF_HOME TOKENIZERS_PARALLELISM=false
+export ZENOH_CONFIG="$SECRETS/client.json5"           # what every zenoh client (the students) reads
+export SOPD_TEACHER_TOKEN_FILE="$SECRETS/teacher_token"
+
+NODES=$(scontrol show hostnames "$SLURM_JOB_NODELIST")
+ROUTER_HOST=$(echo "$NODES" | head -n 1)
+TEACHER_HOSTS=$(echo "$NODES" | head -n "$TEACHER_NODES")
+STUDENT_HOSTS=$(echo "$NODES" | tail -n +"$((TEACHER_NODES + 1))" | head -n "$STUDENT_NODES")
+STUDENT_HEAD=$(echo "$STUDENT_HOSTS" | head -n 1)
+ROUTER="tcp/$ROUTER_HOST:$ZENOH_PORT"
+N_TEACHERS=$((TEACHER_NODES * GPUS_PER_NODE))
+
+# The router's config with the users file of this job (deploy/zenoh/router.json5 names /run/secrets/zenoh_users).
+ROUTER_CONFIG="$OUT/router.json5"
+mkdir -p "$OUT"
+sed "s#/run/secrets/zenoh_users#$SECRETS/users#" "$SLURM_SUBMIT_DIR/deploy/zenoh/router.json5" > "$ROUTER_CONFIG"
+
+# Stop the service steps when the students end, fail, or the job is cancelled / times out.
+cleanup() { kill -TERM $(jobs -p) 2>/dev/null || true; wait || true; }
+trap cleanup EXIT
+
+# 1. the router: a CPU-only step on the first node, beside a teacher replica
+srun --nodes=1 --ntasks=1 --nodelist="$ROUTER_HOST" --cpus-per-task=2 --gpus=0 --overlap --kill-on-bad-exit=1 \
+    sopd router --listen "tcp/0.0.0.0:$ZENOH_PORT" --config "$ROUTER_CONFIG" &
+
+# 2. the teacher replicas: one job step per GPU (HTTP on 8000 + GPU index, for /metrics and curl)
+for host in $TEACHER_HOSTS; do
+    for gpu in $(seq 0 $((GPUS_PER_NODE - 1))); do
+        srun --nodes=1 --ntasks=1 --nodelist="$host" --gpus=1 --cpus-per-task=8 --exact --kill-on-bad-exit=1 \
+            sopd teacher serve --model "$TEACHER_MODEL" --host 0.0.0.0 --port "$((8000 + gpu))" --dtype bfloat16 \
+            --zenoh-connect "$ROUTER" --zenoh-config "$SECRETS/client.json5" --replica-id "$host-gpu$gpu" \
+            --token-file "$SECRETS/teacher_token" &
+    done
+done
+
+# Wait until every replica has loaded its model and announced itself (liveliness over zenoh).
+until sopd teacher info --teacher "zenoh:$ROUTER" --json --timeout 10 > "$OUT/replicas.json" 2> /dev/null \
+        && python3 -c 'import json, sys; sys.exit(len(json.load(open(sys.argv[1]))) < int(sys.argv[2]))' "$OUT/replicas.json" "$N_TEACHERS"; do
+    sleep 15
+done
+echo "$N_TEACHERS teacher replicas ready behind zenoh:$ROUTER"
+
+# 3. the students: one torchrun per student node, 8 ranks each, rendezvous on the first student node
+srun --nodes="$STUDENT_NODES" --ntasks-per-node=1 --nodelist="$(echo $STUDENT_HOSTS | tr ' ' ,)" --gpus-per-node="$GPUS_PER_NODE" \
+    --cpus-per-task=64 --kill-on-bad-exit=1 \
+    torchrun --nnodes "$STUDENT_NODES" --nproc-per-node "$GPUS_PER_NODE" --rdzv-backend c10d \
+    --rdzv-endpoint "$STUDENT_HEAD:29500" --rdzv-id "$SLURM_JOB_ID" \
+    -m sopd.cli student train --teacher "zenoh:$ROUTER" --model "$STUDENT_MODEL" --data "$DATA" --out "$OUT/train" \
+    --save-every 200 --teacher-deadline 1800

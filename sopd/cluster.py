@@ -191,8 +191,8 @@ def _follow(metrics: Path, pos: int, cluster: Cluster, total: int) -> int:
     for line in done.splitlines():
         r = json.loads(line)
         if r.get("kind") == "train":
-            cluster.say("cluster", f"step {r['step']}/{total}: loss {r['loss']:.4f}, selected {r.get('selected_frac', 1.0):.2f}, "
-                                   f"teacher latency {r.get('teacher_ms', float('nan')):.0f} ms")
+            latency = f", teacher latency {r['teacher_ms']:.0f} ms" if r.get("teacher_ms") is not None else ""
+            cluster.say("cluster", f"step {r['step']}/{total}: loss {r['loss']:.4f}, selected {r.get('selected_frac', 1.0):.2f}{latency}")
     return pos + len(done.encode())
 
 

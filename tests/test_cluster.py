@@ -126,3 +126,21 @@ def test_cluster_up_stops_everything_on_ctrl_c_mid_run(tmp_path):
     steps = [r["step"] for r in read_jsonl(tmp_path / "train" / "metrics.jsonl") if r["kind"] == "train"]
     assert 1 <= len(steps) < 200 and (tmp_path / "train" / f"step_{steps[-1]:06d}").is_dir()
     run.assert_nothing_left()
+
+
+def test_cluster_up_stops_everything_when_a_part_fails(tmp_path):
+    """A replica that cannot load its model exits 1: the launcher stops the router and exits 1,
+    before any trainer starts."""
+    run = Launch(tmp_path, "--teachers", "1", "--students", "1", "--teacher-model", str(tmp_path / "no-such-model"),
+                 "--data", str(tmp_path / "unused.jsonl"), "--student-model", str(tmp_path))
+    try:
+        assert run.finish(timeout=300) == 1, run.output
+    finally:
+        if run.proc.poll() is None:
+            run.proc.kill()
+    assert "teacher-0 exited with code 1 before the run ended" in run.output, run.output
+    started = run.started()
+    assert set(started) == {"router", "teacher-0"}, started  # the trainers never started
+    for pid in started.values():
+        with pytest.raises(ProcessLookupError):
+            os.killpg(pid, 0)

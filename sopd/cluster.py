@@ -62,6 +62,7 @@ class Cluster:
 
     stop_timeout: float = 30.0
     children: list[Child] = field(default_factory=list)
+    descendants: dict = field(default_factory=dict)  # pid -> psutil.Process of every process seen under a part
     _print_lock: threading.Lock = field(default_factory=threading.Lock)
 
     def say(self, name: str, text: str) -> None:
@@ -86,6 +87,18 @@ class Cluster:
             if text.strip():
                 self.say(child.name, text)
 
+    def track(self) -> None:
+        """Remember every process under each part now (torchrun's workers live in sessions of
+        their own, so their group is not the part's: they are stopped by pid)."""
+        import psutil
+
+        for c in self.children:
+            try:
+                for p in psutil.Process(c.proc.pid).children(recursive=True):
+                    self.descendants.setdefault(p.pid, p)
+            except psutil.NoSuchProcess:
+                pass
+
     def failed(self, but: Child | None = None) -> Child | None:
         """The first part (other than `but`) that has exited on its own: a router or replica must
         outlive the run."""
@@ -95,6 +108,7 @@ class Cluster:
         """SIGTERM to each part's leader, latest started first (trainers, then replicas, then the
         router), waiting for each tier; then SIGKILL to every process group still there, and to
         any descendant left over (a torchrun worker lives in a session of its own)."""
+        self.track()
         parts = list(reversed(parts if parts is not None else self.children))
         tiers: dict[str, list[Child]] = {}
         for c in parts:
@@ -112,7 +126,7 @@ class Cluster:
         for c in parts:
             _signal(c.proc.pid, signal.SIGKILL, group=True)  # stragglers of its group, leader included
             c.proc.wait()
-        _kill_descendants()
+        _kill(self.descendants.values())
         for c in parts:
             if c.reader is not None:
                 c.reader.join(timeout=5)
@@ -127,7 +141,7 @@ def _signal(pid: int, sig: int, *, group: bool) -> None:
 
 def _become_subreaper() -> None:
     """Orphans of our children (torchrun's workers, started in sessions of their own) are re-parented
-    to us instead of init, so `_kill_descendants` still finds them. Linux only; elsewhere a no-op."""
+    to us instead of init, so they are reaped here, not left as zombies. Linux only; elsewhere a no-op."""
     if sys.platform.startswith("linux"):
         try:
             ctypes.CDLL(None, use_errno=True).prctl(PR_SET_CHILD_SUBREAPER, 1, 0, 0, 0)
@@ -135,20 +149,21 @@ def _become_subreaper() -> None:
             pass
 
 
-def _kill_descendants() -> None:
+def _kill(procs) -> None:
+    """SIGKILL each process still running (psutil checks it is the same process, not a reused
+    pid), wait for it, and reap the orphans that were re-parented to us."""
     import psutil
 
-    me = psutil.Process()
-    rest = me.children(recursive=True)
-    for p in rest:
+    procs = list(procs)
+    for p in procs:
         try:
             p.kill()
         except psutil.NoSuchProcess:
             pass
-    psutil.wait_procs(rest, timeout=10)
-    for p in me.children():  # reap zombies re-parented to us
+    psutil.wait_procs(procs, timeout=10)
+    for p in procs:
         try:
-            os.waitpid(p.pid, os.WNOHANG)
+            os.waitpid(p.pid, os.WNOHANG)  # a zombie of ours (subreaper), if it is one
         except ChildProcessError:
             pass
 
@@ -198,7 +213,6 @@ def _follow(metrics: Path, pos: int, cluster: Cluster, total: int) -> int:
 
 def up(args: argparse.Namespace) -> int:
     from models.tiny import cached_tiny
-    from protocol.client import TeacherClient
     from protocol.zenoh_transport import free_endpoint
 
     work = Path(args.dir).resolve()
@@ -209,7 +223,6 @@ def up(args: argparse.Namespace) -> int:
     endpoint = args.router or free_endpoint()
     env = {**os.environ, "OMP_NUM_THREADS": str(args.threads), "TOKENIZERS_PARALLELISM": "false", "PYTHONUNBUFFERED": "1"}
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(Path(__file__).resolve().parents[1]), env.get("PYTHONPATH")) if p)
-    sopd = [sys.executable, "-m", "sopd.cli"]
     out = work / "train"
 
     _become_subreaper()
@@ -217,7 +230,7 @@ def up(args: argparse.Namespace) -> int:
     interrupt = _Interrupt(cluster)
     code = EXIT_FAILED
     try:
-        code = _run(args, cluster, interrupt, sopd, env, endpoint, teacher_model, student_model, data, out, TeacherClient)
+        code = _run(args, cluster, interrupt, env, endpoint, (teacher_model, student_model), data, out)
     finally:
         cluster.stop()
         interrupt.restore()
@@ -225,7 +238,13 @@ def up(args: argparse.Namespace) -> int:
     return code
 
 
-def _run(args, cluster: Cluster, interrupt: _Interrupt, sopd, env, endpoint, teacher_model, student_model, data, out, TeacherClient) -> int:
+def _run(args, cluster: Cluster, interrupt: _Interrupt, env: dict[str, str], endpoint: str, models: tuple[Path, Path],
+         data: Path, out: Path) -> int:
+    """Start the parts in order and watch them; returns the exit code (`up` stops everything)."""
+    from protocol.client import TeacherClient
+
+    sopd = [sys.executable, "-m", "sopd.cli"]
+    teacher_model, student_model = models
     students: Child | None = None
 
     def check() -> int | None:
@@ -272,6 +291,7 @@ def _run(args, cluster: Cluster, interrupt: _Interrupt, sopd, env, endpoint, tea
     students = cluster.start("students", trainer, env)
     pos = 0
     while students.alive:
+        cluster.track()
         pos = _follow(out / "metrics.jsonl", pos, cluster, args.steps)
         if (code := check()) is not None:
             return code

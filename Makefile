@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m sopd.demo
+	$(PY) -m sopd.cli demo
 
 test: $(STAMP)
 	$(PY) -m pytest -q

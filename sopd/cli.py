@@ -43,6 +43,10 @@ def build_parser() -> argparse.ArgumentParser:
         from student_worker import evaluate
 
         evaluate.add_cli(groups)
+    if _wants(("demo",)):  # light to register: its stages import torch only when they run
+        from sopd import demo
+
+        demo.add_cli(groups)
     return parser
 
 

@@ -1,146 +1,391 @@
-"""`make demo`: the main job on the embedded default, end to end on this machine.
+"""`sopd demo` (`make demo`): selective on-policy distillation working on the navigation task.
 
-1. build a tiny random Qwen3-VL teacher and Qwen2.5-VL student (offline, cached under runs/demo);
-2. launch the teacher service, `sopd teacher serve`, as its own process on a free loopback port;
-3. query it ad hoc for one answer about a synthetic picture: the per-token table;
-4. write a few corridor scenes as chat records and train the student against the live teacher
-   for a few steps of selective on-policy distillation (in this process, `student_worker.train`);
-   print where the metrics, curves and checkpoint are, and the equivalent `sopd student train`.
+The regime is the one where distillation has something to offer: the teacher knows more than the
+labels the student gets. On a fresh machine, CPU only, with the tiny models of the real
+architectures:
 
-The tiny models are random, so the answers are noise; what the demo shows is the loop running
-end to end (rollouts, teacher scoring over HTTP, the masked divergence, checkpoints, curves).
+1. data: synthetic corridor scenes with rule-derived five-part answers (`sopd data synth`); a
+   labelled pool for the teacher, a small labelled set for the student (like SNEI's few hundred
+   pictures), many unlabelled prompts, a validation split for the curves and a held-out test split;
+2. the teacher (tiny Qwen3-VL) is SFT'd on the labelled pool (`sopd student train --method sft`);
+3. it is served by `sopd teacher serve` on loopback;
+4. the student (tiny Qwen2.5-VL) is warm-started with a short SFT on its small labelled set;
+5. from the warm start, with the same number of updates: SFT only on the labelled set, and SOPD
+   against the live teacher on the labelled and the unlabelled prompts;
+6. `sopd eval` of the teacher, the warm start and both students on the test split: one table,
+   `report.md`, the curves and confusion matrices as PNGs under the run folder.
+
+Every stage is one real command, printed before it runs and cached in the run folder (a finished
+stage with the same command is not redone: a second run reuses data and teacher). `--quick` is
+the same pipeline at smoke-test size (its numbers mean nothing); `--fresh` redoes every stage.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import math
 import shlex
-import shutil
 import sys
+import time
+from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-from PIL import Image, ImageDraw
+from sopd import stages
+
+METRICS = (("accuracy", "Acc"), ("macro_f1", "macro-F1"), ("per_cos", "Per-cos"), ("rea_cos", "Rea-cos"))
 
 
-def scene(path: Path, seed: int = 0) -> Path:
-    """A synthetic corridor picture: floor, walls, a person as a disc; enough for the processors."""
-    rng = np.random.default_rng(seed)
-    img = Image.new("RGB", (224, 224), (200, 200, 190))
-    d = ImageDraw.Draw(img)
-    d.polygon([(0, 224), (80, 100), (144, 100), (224, 224)], fill=(120, 110, 100))
-    x = int(rng.integers(60, 160))
-    d.ellipse([x - 12, 120, x + 12, 168], fill=(30, 60, 160))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    img.save(path)
-    return path
+@dataclass(frozen=True)
+class DemoConfig:
+    """Sizes and budgets of one demo run (chosen by measurement: docs/RESULTS.md, "The demo's regime")."""
+
+    scenes: int = 2500  # labelled scenes synthesised: 80% training pool, 20% the test split
+    validation: int = 100  # taken from the end of the training pool: the curves, never the test split
+    student_labelled: int = 200  # the student's labelled set: the first records of the pool
+    unlabelled: int = 1000  # prompts without answers, for distillation
+    labelled_repeat: int = 5  # the labelled set's copies in the distillation data: about half its prompts
+    image_size: int = 112
+    balance: str = "uniform"  # six actions equally often: accuracy then means what it says
+    teacher_size: str = "xs"
+    student_size: str = "xs"
+    teacher_steps: int = 800
+    teacher_lr: float = 3e-3
+    warm_steps: int = 400  # SFT to its plateau: a weak start's samples are mostly off the task's format
+    warm_lr: float = 3e-3
+    steps: int = 100  # updates after the warm start, the same for SFT-only and SOPD
+    lr: float = 3e-4
+    batch_size: int = 8
+    samples_per_prompt: int = 2
+    max_new_tokens: int = 160  # above the longest reference answer (117 tokens): no cut answers
+    eval_every: int = 25  # the students' curves
+    teacher_eval_every: int = 200
+    eval_records: int = 200  # of the test split
+    curve_records: int = 48  # of the validation split, at each evaluation during training (0 = none)
+    seed: int = 0
 
 
-QUESTIONS = [
-    "Where should the robot go?",
-    "The robot must pass the person. Which way should it go?",
-    "Where should the robot drive to keep its distance?",
-    "Which side of the corridor is free for the robot?",
-]
+QUICK = DemoConfig(scenes=120, validation=8, student_labelled=24, unlabelled=24, labelled_repeat=1, teacher_steps=8,
+                   warm_steps=4, steps=4, batch_size=4, max_new_tokens=48, eval_records=12,
+                   curve_records=0)  # no evaluation during training: the smoke test pays for process starts
 
 
-def _answer(x: int) -> str:
-    """A reference answer from the person's horizontal position (the picture is 224 wide)."""
-    if x < 100:
-        return "Go right: the person is on the left. Keep one metre away."
-    if x > 124:
-        return "Go left: the person is on the right. Keep one metre away."
-    return "Slow down and pass on the left; the person is in the middle."
+def prepare_data(cfg: DemoConfig, root: Path) -> dict[str, Path]:
+    """Synthesise the scenes once, then cut the files every later stage reads."""
+    data = root / "data"
+    stages.run(data / "synth", ["data", "synth", "--out", str(data / "synth"), "--n", str(cfg.scenes),
+                                "--unlabelled", str(cfg.unlabelled), "--size", str(cfg.image_size),
+                                "--balance", cfg.balance, "--seed", str(cfg.seed)], quiet=True)
+    synth = data / "synth"
+    pool = (synth / "train.jsonl").read_text().splitlines()
+    if len(pool) < cfg.validation + cfg.student_labelled:
+        raise ValueError(f"{len(pool)} training scenes cannot hold {cfg.validation} validation and "
+                         f"{cfg.student_labelled} student records: raise --scenes")
+    teacher_pool, validation = pool[: len(pool) - cfg.validation], pool[len(pool) - cfg.validation:]
+    # Paths in records resolve against the file's folder, so every cut lives next to images/.
+    files = {"teacher": synth / "teacher.jsonl", "validation": synth / "validation.jsonl",
+             "student": synth / "student_labelled.jsonl", "test": synth / "test.jsonl",
+             "unlabelled": synth / "unlabelled.jsonl"}
+    files["teacher"].write_text("\n".join(teacher_pool) + "\n")
+    files["validation"].write_text("\n".join(validation) + "\n")
+    files["student"].write_text("\n".join(teacher_pool[: cfg.student_labelled]) + "\n")
+    # The distillation data: the student's labelled records and the unlabelled prompts together.
+    distil = data / "distil"
+    distil.mkdir(exist_ok=True)
+    # The labelled set is repeated so that about half the prompts carry a reference (the SFT term):
+    # measured, a student that meets a labelled prompt in one batch of six drifted off the format.
+    labelled = [_rebase(line, synth, copy) for copy in range(cfg.labelled_repeat)
+                for line in files["student"].read_text().splitlines()]
+    (distil / "student.jsonl").write_text("".join(line + "\n" for line in labelled))
+    unlabelled = [_rebase(line, synth) for line in files["unlabelled"].read_text().splitlines()]
+    (distil / "unlabelled.jsonl").write_text("".join(line + "\n" for line in unlabelled))
+    files["distil"] = distil
+    return files
 
 
-def write_dataset(folder: Path, n: int = 8) -> Path:
-    """n scenes (seeds 0..n-1) and `train.jsonl` with one record per scene; returns the JSONL path."""
-    images = folder / "images"
-    images.mkdir(parents=True, exist_ok=True)
-    lines = []
-    for i in range(n):
-        scene(images / f"scene{i}.png", seed=i)
-        # the person's x, drawn exactly as scene() draws it (first integer of its generator)
-        x = int(np.random.default_rng(i).integers(60, 160))
-        lines.append(json.dumps({
-            "messages": [
-                {"role": "user", "content": [{"type": "image"}, {"type": "text", "text": QUESTIONS[i % len(QUESTIONS)]}]},
-                {"role": "assistant", "content": [{"type": "text", "text": _answer(x)}]},
-            ],
-            "images": [f"images/scene{i}.png"],
-        }))
-    path = folder / "train.jsonl"
-    path.write_text("\n".join(lines) + "\n")
-    return path
+def _rebase(line: str, src: Path, copy: int = 0) -> str:
+    """A record of SRC/*.jsonl as written in a sibling folder (its image paths, a unique id per copy)."""
+    record = json.loads(line)
+    record["images"] = [p if Path(p).is_absolute() else str(Path("..") / src.name / p) for p in record["images"]]
+    if copy:
+        record["id"] = f"{record.get('id', 'record')}-copy{copy}"
+    return json.dumps(record)
 
 
-def run_training(teacher_url: str, student_dir: Path, work_dir: Path, steps: int = 20) -> int:
-    """Train `student_dir` against the teacher at `teacher_url` for `steps` steps; returns the
-    trainer's exit code (0 done)."""
-    from student_worker.config import TrainConfig
-    from student_worker.metrics import read_jsonl
-    from student_worker.train import train
+def _say(msg: str) -> None:
+    print(f"[demo] {msg}", flush=True)
 
-    work_dir = Path(work_dir)
-    data = write_dataset(work_dir / "train-data")
-    out = work_dir / "train"
-    shutil.rmtree(out, ignore_errors=True)  # the demo's own folder: a fresh run each time
-    cfg = TrainConfig(
-        model=str(student_dir), teacher=teacher_url, data=str(data), out=str(out), method="sopd",
-        max_steps=steps, lr=1e-3, batch_size=2, samples_per_prompt=2, max_new_tokens=16,
-        save_every=0, progress=True,
-    )
-    command = ["sopd", "student", "train", "--teacher", teacher_url, "--model", str(student_dir), "--data", str(data),
-               "--out", str(out), "--method", "sopd", "--max-steps", str(steps), "--lr", "1e-3", "--batch-size", "2",
-               "--samples-per-prompt", "2", "--max-new-tokens", "16"]
-    print(f"[demo] training the student for {steps} steps of sopd on {data} (equivalent command):")
-    print("       " + shlex.join(command))
-    code = train(cfg, command)
-    rows = [r for r in read_jsonl(out / "metrics.jsonl") if r["kind"] == "train"]
-    if code != 0 or not rows:
-        print(f"[demo] training stopped with exit code {code}")
-        return code or 1
-    first, last = rows[0], rows[-1]
-    latest = (out / "latest").read_text().strip() if (out / "latest").exists() else "?"
-    print(f"[demo] loss {first['loss']:.4f} (step {first['step']}) -> {last['loss']:.4f} (step {last['step']}); "
-          f"selected fraction {first['selected_frac']:.2f} -> {last['selected_frac']:.2f} (tau {cfg.tau} nats, lambda {cfg.temperature}); "
-          f"gradient norm {first['grad_norm']:.2g} -> {last['grad_norm']:.2g}")
-    print(f"[demo] metrics:    {out / 'metrics.jsonl'}")
-    print(f"[demo] curves:     {out / 'curves.png'}")
-    print(f"[demo] checkpoint: {out / latest} (Hugging Face model in model/; resume with --resume {out})")
+
+def train_stage(cfg: DemoConfig, folder: Path, model: Path, data: Path, flags: list[str], title: str, *,
+                teacher: str | None = None, curves: Path | None = None, eval_every: int | None = None,
+                quiet: bool = False) -> Path:
+    """One `sopd student train` stage with the demo's common flags; returns the trained model.
+    `teacher` is the served teacher's URL (kept out of the cache key: it changes per run);
+    `curves` is the validation file the task figures are logged on, every `eval_every` steps
+    (default the config's)."""
+    args = ["student", "train", "--model", str(model), "--data", str(data), "--out", str(folder), *flags,
+            "--batch-size", str(cfg.batch_size), "--max-new-tokens", str(cfg.max_new_tokens), "--warmup", "0.05",
+            "--seed", str(cfg.seed), "--save-every", "0", "--log-every", "10", "--no-progress"]
+    if curves is not None and cfg.curve_records:
+        args += ["--eval-data", str(curves), "--eval-every", str(eval_every or cfg.eval_every),
+                 "--eval-max-records", str(cfg.curve_records), "--answer-format", "navigation"]
+    key = list(args)
+    if teacher is not None:
+        args += ["--teacher", teacher, "--samples-per-prompt", str(cfg.samples_per_prompt)]
+        key += ["--teacher", "SERVED-TEACHER", "--samples-per-prompt", str(cfg.samples_per_prompt)]
+    if not quiet:
+        state = "cached, not redone" if stages.cached(folder, key) else "running"
+        _say(f"{title} ({state}):\n       {shlex.join(['sopd', *args])}")
+    stages.run(folder, args, key=key, quiet=quiet)
+    return stages.model_of(folder)
+
+
+def prepare_models(cfg: DemoConfig, root: Path, *, quiet: bool = False) -> tuple[dict[str, Path], dict[str, Path]]:
+    """The data, the SFT'd teacher and the student's warm start: (files, models)."""
+    from models.tiny import cached_tiny
+
+    root.mkdir(parents=True, exist_ok=True)
+    teacher_init = cached_tiny("teacher", cfg.teacher_size)
+    student_init = cached_tiny("student", cfg.student_size)
+    files = prepare_data(cfg, root)
+    n = {k: sum(1 for _ in open(v)) for k, v in files.items() if v.is_file()}
+    if not quiet:
+        _say("data: " + ", ".join(f"{k} {c}" for k, c in n.items()) + f" records ({cfg.balance} actions, "
+             f"{cfg.image_size}px) in {files['teacher'].parent}")
+    runs = root / "runs"
+    models = {
+        "teacher": train_stage(cfg, runs / "teacher", teacher_init, files["teacher"],
+                               ["--method", "sft", "--lr", str(cfg.teacher_lr), "--max-steps", str(cfg.teacher_steps)],
+                               f"1/5 teacher SFT: tiny Qwen3-VL ({cfg.teacher_size}) on {n['teacher']} labelled scenes",
+                               curves=files["validation"], eval_every=cfg.teacher_eval_every, quiet=quiet),
+        "warm": train_stage(cfg, runs / "warm", student_init, files["student"],
+                            ["--method", "sft", "--lr", str(cfg.warm_lr), "--max-steps", str(cfg.warm_steps)],
+                            f"2/5 student warm start: tiny Qwen2.5-VL ({cfg.student_size}), SFT on {n['student']} labelled scenes",
+                            quiet=quiet),
+    }
+    return files, models
+
+
+def _query(url: str, files: dict[str, Path]) -> None:
+    """The ad hoc query, on one held-out scene with its reference answer: where the teacher is unsure."""
+    from sopd.query import query
+
+    record = json.loads(files["test"].read_text().splitlines()[0])
+    image = files["test"].parent / record["images"][0]
+    answer = record["messages"][1]["content"]
+    question = record["messages"][0]["content"][1]["text"]
+    _say(f"the teacher's view of one held-out answer (tokens above tau are what SOPD trains on):\n"
+         f"       sopd teacher query --teacher {url} --image {image} --prompt {shlex.quote(question)} "
+         f"--answer {shlex.quote(answer.splitlines()[0][:40] + '...')} --top-k 3")
+    result = query(url, question, answer, image=image, top_k=3, temperature=2.0)
+    tokens = result["tokens"]
+    unsure = sorted(range(len(tokens)), key=lambda i: -tokens[i]["entropy"])[:8]
+    print(f"       {len(tokens)} answer tokens; the {len(unsure)} with the highest tempered entropy:")
+    for i in sorted(unsure):
+        t = tokens[i]
+        alts = "  ".join(f"{txt!r} {math.exp(a['logprob']):.2f}" for txt, a in zip(t["_top_text"], t["top"]))
+        print(f"       #{i:<3} {t['text']!r:<14} entropy {t['entropy']:.3f}  p {math.exp(t['logprob']):.2f}  top: {alts}")
+
+
+def run_demo(cfg: DemoConfig, root: Path) -> dict:
+    """Every stage in order; returns the results that `write_report` turns into report.md."""
+    t0 = time.monotonic()
+    _say(f"run folder {root}; building or reusing the tiny models and the data")
+    files, models = prepare_models(cfg, root)
+    n = {k: sum(1 for _ in open(v)) for k, v in files.items() if v.is_file()}
+    runs = root / "runs"
+    models["sft"] = train_stage(cfg, runs / "sft", models["warm"], files["student"],
+                                ["--method", "sft", "--lr", str(cfg.lr), "--max-steps", str(cfg.steps)],
+                                f"3/5 SFT-only student: {cfg.steps} more steps on the same {n['student']} labelled scenes",
+                                curves=files["validation"])
+
+    from teacher_server.serve import teacher_process
+
+    _say(f"4/5 serving the teacher: sopd teacher serve --model {models['teacher']} --port 0 (loopback)")
+    with teacher_process(models["teacher"], log=root / "teacher-serve.log", timeout=300) as url:
+        _say(f"teacher ready at {url}")
+        _query(url, files)
+        models["sopd"] = train_stage(
+            cfg, runs / "sopd", models["warm"], files["distil"],
+            ["--method", "sopd", "--lr", str(cfg.lr), "--max-steps", str(cfg.steps)],
+            f"4/5 SOPD student: {cfg.steps} steps from the warm start against the live teacher, on "
+            f"{n['student']} labelled (x{cfg.labelled_repeat}) + {n['unlabelled']} unlabelled prompts", teacher=url, curves=files["validation"])
+
+    _say(f"5/5 evaluating on {min(cfg.eval_records, n['test'])} held-out test scenes (greedy answers)")
+    evaluator = stages.Evaluator(files["test"], limit=cfg.eval_records, max_new_tokens=cfg.max_new_tokens)
+    results = {}
+    for name in ("teacher", "warm", "sft", "sopd"):
+        _say(f"  {name}: {shlex.join(['sopd', *evaluator.command(models[name])])}")
+        results[name] = evaluator(root / "eval" / name, models[name])
+    return {"config": dataclasses.asdict(cfg), "results": results, "runs": {k: str(v) for k, v in models.items()},
+            "seconds": round(time.monotonic() - t0), "selected": _selected(runs / "sopd")}
+
+
+def _selected(run_dir: Path) -> float | None:
+    rows = stages.train_rows(run_dir)
+    fracs = [r["selected_frac"] for r in rows if r.get("selected_frac") is not None]
+    return sum(fracs) / len(fracs) if fracs else None
+
+
+NAMES = {"teacher": "teacher (Qwen3-VL, SFT on the labelled pool)", "warm": "student warm start (SFT)",
+         "sft": "student, SFT only (same updates)", "sopd": "student, SOPD (warm start + distillation)"}
+
+
+def table(results: dict[str, dict]) -> str:
+    """The markdown table the demo prints (and its test parses)."""
+    lines = ["| model | " + " | ".join(h for _, h in METRICS) + " | unparseable |",
+             "|---|" + "---:|" * (len(METRICS) + 1)]
+    for name, r in results.items():
+        cells = ["-" if r.get(k) is None else f"{r[k]:.3f}" for k, _ in METRICS]
+        lines.append(f"| {NAMES.get(name, name)} | " + " | ".join(cells) + f" | {r['unparseable']}/{r['n']} |")
+    return "\n".join(lines)
+
+
+def verdict(results: dict[str, dict]) -> list[str]:
+    """The two claims the demo exists to show, checked on the numbers it printed. A difference
+    below two standard errors of a difference of two accuracies on this split is called a tie."""
+    t, w, s, d = (results[k]["accuracy"] for k in ("teacher", "warm", "sft", "sopd"))
+    n = results["sopd"]["n"]
+
+    def resolved(a: float, b: float) -> bool:
+        p = (a + b) / 2
+        return abs(a - b) > 2 * math.sqrt(2 * p * (1 - p) / n) if n else False
+
+    out = [f"teacher vs SFT-only student, Action accuracy: {t:.3f} vs {s:.3f} -> "
+           + ("the teacher knows more than the student's labels teach" if t > s else "NOT shown: the teacher is not ahead")
+           + ("" if resolved(t, s) else f" (within noise on {n} scenes)")]
+    moved = abs(t - d) < abs(t - w)
+    out.append(f"SOPD student from its warm start: {w:.3f} -> {d:.3f} (teacher {t:.3f}) -> "
+               + ("moved towards the teacher" if moved else "did NOT move towards the teacher")
+               + ("" if resolved(w, d) else f" (within noise on {n} scenes)"))
+    if resolved(d, s):
+        tail = "SOPD ahead" if d > s else "SFT-only ahead"
+    else:
+        tail = f"a tie on {n} scenes (the difference is under two standard errors)"
+    out.append(f"SOPD vs SFT-only with the same updates: {d:.3f} vs {s:.3f} -> {tail}")
+    return out
+
+
+def write_report(summary: dict, root: Path) -> Path:
+    """report.md and figures/ (curves, confusion matrices) under the run folder."""
+    import numpy as np
+
+    from task.metrics import save_confusion_png
+
+    figures = root / "figures"
+    figures.mkdir(exist_ok=True)
+    results = summary["results"]
+    for name, r in results.items():
+        save_confusion_png(np.array(r["confusion"]), figures / f"confusion-{name}.png", title=f"{NAMES[name]}")
+    _plot_curves(root / "runs", results, figures / "curves.png")
+    cfg = summary["config"]
+    lines = [
+        "# sopd demo report", "",
+        f"Held-out test split, {results['teacher']['n']} scenes, greedy answers (`sopd eval`). "
+        f"Wall time {summary['seconds']} s on this machine (cached stages are not redone).", "",
+        table(results), "",
+        *[f"- {v}" for v in verdict(results)],
+        f"- SOPD selected {summary['selected']:.1%} of answer tokens per step on average (tau auto)."
+        if summary["selected"] is not None else "- SOPD selected fraction: not logged.", "",
+        "## What ran", "",
+        f"- teacher: {cfg['teacher_steps']} SFT steps at lr {cfg['teacher_lr']} on the labelled pool;",
+        f"- student warm start: {cfg['warm_steps']} SFT steps at lr {cfg['warm_lr']} on {cfg['student_labelled']} labelled scenes;",
+        f"- then {cfg['steps']} steps at lr {cfg['lr']}: SFT only on the same labelled scenes, or SOPD against the "
+        f"served teacher on them and {cfg['unlabelled']} unlabelled prompts ({cfg['samples_per_prompt']} samples each).",
+        "- each stage's exact command is in its `stage.json` and at the top of its log (`runs/*.log`).", "",
+        "## Figures", "",
+        "![curves](figures/curves.png)", "",
+        *[f"![{n}](figures/confusion-{n}.png)" for n in results], "",
+        "Curves are on the validation split (never the test split); the table is on the test split.",
+    ]
+    (root / "report.md").write_text("\n".join(lines) + "\n")
+    (root / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    return root / "report.md"
+
+
+def _plot_curves(runs: Path, results: dict, png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 4, figsize=(18, 3.8))
+    teacher = [(r["step"], r["task_accuracy"]) for r in stages.train_rows(runs / "teacher", "eval")
+               if r.get("task_accuracy") is not None]
+    if teacher:
+        axes[3].plot(*zip(*teacher), marker="o", color="black")
+    axes[3].set(title="teacher SFT: Action accuracy (validation)", xlabel="step", ylim=(0, 1))
+    for name, colour in (("sft", "tab:orange"), ("sopd", "tab:green")):
+        evals = stages.train_rows(runs / name, "eval")
+        pts = [(r["step"], r["task_accuracy"]) for r in evals if r.get("task_accuracy") is not None]
+        if pts:
+            axes[0].plot(*zip(*pts), marker="o", color=colour, label=NAMES[name])
+        train = stages.train_rows(runs / name)
+        axes[1].plot([r["step"] for r in train], [r["loss"] for r in train], color=colour, label=name)
+    for name, style in (("teacher", "--"), ("warm", ":")):
+        axes[0].axhline(results[name]["accuracy"], color="grey", linestyle=style, label=f"{NAMES[name]} (test)")
+    axes[0].set(title="students: Action accuracy (validation)", xlabel="step after the warm start", ylim=(0, 1))
+    axes[0].legend(fontsize=7)
+    axes[1].set(title="training loss", xlabel="step", yscale="log")
+    axes[1].legend(fontsize=8)
+    sopd = stages.train_rows(runs / "sopd")
+    axes[2].plot([r["step"] for r in sopd], [r["selected_frac"] for r in sopd], color="tab:green")
+    axes[2].set(title="SOPD: tokens selected (entropy > tau)", xlabel="step", ylim=(0, 1))
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(png, dpi=100)
+    plt.close(fig)
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    import os
+
+    os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
+    cfg = QUICK if args.quick else DemoConfig()
+    cfg = dataclasses.replace(cfg, seed=args.seed)
+    # Absolute, so a stage's cache key (its command line) is the same from any working directory.
+    root = (args.dir or Path("runs") / ("demo-quick" if args.quick else "demo")).resolve()
+    if args.fresh:
+        import shutil
+
+        shutil.rmtree(root, ignore_errors=True)
+    try:
+        summary = run_demo(cfg, root)
+    except stages.StageError as e:
+        print(f"[demo] error: {e}", file=sys.stderr)
+        return 1
+    report = write_report(summary, root)
+    print()
+    print(table(summary["results"]))
+    print()
+    for line in verdict(summary["results"]):
+        _say(line)
+    _say(f"report: {report}; figures: {root / 'figures'} (curves.png, confusion-*.png); "
+         f"runs and logs: {root / 'runs'}; done in {summary['seconds']} s")
+    if args.quick:
+        _say("--quick is a smoke test: its models are barely trained, so its numbers mean nothing")
     return 0
 
 
+def add_cli(groups) -> argparse.ArgumentParser:
+    """Register `demo` on the top-level `sopd` subparsers."""
+    p = groups.add_parser("demo", help="the end-to-end demo: teacher SFT, SOPD against the served teacher, evaluation",
+                          description=__doc__.split("\n\n")[0])
+    p.add_argument("--dir", type=Path, default=None, help="run folder (default runs/demo, or runs/demo-quick)")
+    p.add_argument("--quick", action="store_true", help="the same pipeline at smoke-test size (under 3 minutes)")
+    p.add_argument("--fresh", action="store_true", help="redo every stage (default: reuse finished ones)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the data and every run (default 0)")
+    p.set_defaults(func=run_cli)
+    return p
+
+
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--dir", type=Path, default=Path("runs/demo"))
-    # xs: the size-s tiny student is so peaked in chat contexts that its gradients vanish (see
-    # the issue notes); xs learns visibly in a few steps.
-    ap.add_argument("--size", default="xs", choices=["xs", "s", "m"])
-    ap.add_argument("--train-steps", type=int, default=20)
-    args = ap.parse_args(argv)
-
-    from models.tiny import build_tiny
-    from sopd.query import _table, query
-    from teacher_server.serve import teacher_process
-
-    models = args.dir / "models"
-    teacher_dir, student_dir = models / f"teacher-{args.size}", models / f"student-{args.size}"
-    for role, out in (("teacher", teacher_dir), ("student", student_dir)):
-        if not (out / "config.json").exists():
-            print(f"[demo] building tiny {role} ({args.size}) in {out}")
-            build_tiny(role, out, size=args.size)
-    image = scene(args.dir / "data" / "scene0.png")
-
-    print(f"[demo] launching the teacher: sopd teacher serve --model {teacher_dir} --port 0")
-    with teacher_process(teacher_dir) as url:
-        print(f"[demo] teacher ready at {url}; the query below is:")
-        print(f"       sopd teacher query --teacher {url} --image {image} --prompt 'Where should the robot go?' --answer 'Move left, keep distance.' --top-k 3")
-        result = query(url, "Where should the robot go?", "Move left, keep distance.", image=image, top_k=3, temperature=2.0)
-        print(_table(result))
-        return run_training(url, student_dir, args.dir, steps=args.train_steps)
+    parser = argparse.ArgumentParser(prog="sopd")
+    add_cli(parser.add_subparsers(dest="group", required=True))
+    return run_cli(parser.parse_args(["demo", *(argv or [])]))
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(main(sys.argv[1:]))

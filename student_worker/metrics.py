@@ -95,8 +95,12 @@ def read_jsonl(path: str | Path) -> list[dict]:
 
 
 class MetricsLogger:
-    def __init__(self, path: str | Path, *, total_steps: int, start_step: int = 0, progress: bool = True):
+    def __init__(self, path: str | Path, *, total_steps: int, start_step: int = 0, progress: bool = True,
+                 lines: bool = True):
+        """progress: a tqdm bar; without one, `lines` prints one plain line per logged row (what a
+        pipe, a SLURM log or `sopd demo` wants: no carriage returns)."""
         self.path = Path(path)
+        self.total_steps, self.lines = total_steps, lines
         self.path.parent.mkdir(parents=True, exist_ok=True)
         kept = [r for r in read_jsonl(self.path) if r.get("step", 0) <= start_step] if start_step else []
         with self.path.open("w") as fh:
@@ -117,6 +121,8 @@ class MetricsLogger:
             self._bar.update(record["step"] - self._bar.n)
         elif self._bar is not None and record.get("kind") == "eval":
             self._bar.write(f"step {record['step']}: eval_loss {record['eval_loss']:.4f}")
+        elif self._bar is None and self.lines:
+            print(progress_line(record, self.total_steps), flush=True)
 
     def write(self, text: str) -> None:
         """A message that does not break the progress bar."""
@@ -129,6 +135,24 @@ class MetricsLogger:
         if self._bar is not None:
             self._bar.close()
         self._fh.close()
+
+
+def progress_line(record: dict, total_steps: int) -> str:
+    """One row of metrics.jsonl as a short line: the step and what moved."""
+    if record.get("kind") == "eval":
+        task = "" if record.get("task_accuracy") is None else (
+            f", held-out Action accuracy {record['task_accuracy']:.3f}, macro-F1 {record['task_macro_f1']:.3f},"
+            f" unparseable {record['task_unparseable']}/{record['task_n']}")
+        loss = "" if record.get("eval_loss") is None else f" eval_loss {record['eval_loss']:.4f}"
+        return f"step {record.get('step')}/{total_steps} eval:{loss}{task}"
+    parts = [f"step {record.get('step')}/{total_steps}"]
+    if record.get("loss") is not None:
+        parts.append(f"loss {record['loss']:.4f}")
+    if record.get("tau") is not None:
+        parts.append(f"selected {record['selected_frac']:.2f}, tau {record['tau']:.3g}")
+    if record.get("step_ms") is not None:
+        parts.append(f"{record['step_ms'] / 1000:.2f} s/step")
+    return ", ".join(parts)
 
 
 class NullLogger:

@@ -1,23 +1,88 @@
-"""`make demo` end to end: tiny models, a `sopd teacher serve` process, the query, a short run."""
+"""`sopd demo --quick` end to end from a clean folder, and the two training facts the demo rests on:
+SFT teaches a tiny Qwen3-VL teacher the task, and distillation runs on prompts without answers."""
 
 import json
+import os
+import re
 import subprocess
 import sys
 
 import pytest
+from student_fixtures import teacher  # noqa: F401 (fixture)
+
+from student_worker.config import TrainConfig
+from student_worker.metrics import read_jsonl
+from student_worker.train import train
+from task.synth import synthesize
+
+NAMES = ("teacher", "warm", "sft", "sopd")
+
+
+def _demo(folder):
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, "-m", "sopd.cli", "demo", "--quick", "--dir", str(folder)],
+                          capture_output=True, text=True, timeout=600, env=env)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return proc.stdout
+
+
+def _table(text: str) -> list[list[str]]:
+    lines = [line for line in text.splitlines() if line.startswith("| ")]
+    assert lines[0].startswith("| model | Acc | macro-F1 | Per-cos | Rea-cos | unparseable |"), lines[:1]
+    return [[c.strip() for c in line.strip("|").split("|")] for line in lines[1:]]
 
 
 @pytest.mark.slow
-def test_demo_runs_end_to_end(tmp_path):
-    proc = subprocess.run(
-        [sys.executable, "-m", "sopd.demo", "--dir", str(tmp_path), "--train-steps", "4"],
-        capture_output=True, text=True, timeout=240,
-    )
-    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
-    assert "top alternatives" in proc.stdout  # the per-token table of the query
-    steps = [json.loads(line) for line in (tmp_path / "train" / "metrics.jsonl").read_text().splitlines()]
-    train = [s for s in steps if s.get("kind") == "train"]
-    assert [s["step"] for s in train] == [1, 2, 3, 4]
-    assert all(0.0 <= s["selected_frac"] <= 1.0 and s["loss"] >= 0.0 for s in train)
-    assert (tmp_path / "train" / "curves.png").stat().st_size > 1000
-    assert (tmp_path / "train" / "step_000004" / "model" / "config.json").exists()
+def test_quick_demo_from_a_clean_folder_then_cached(tmp_path):
+    run = tmp_path / "run"
+    out = _demo(run)
+    rows = _table(out)
+    summary = json.loads((run / "summary.json").read_text())
+    assert len(rows) == 4
+    for row, name in zip(rows, NAMES):
+        r = summary["results"][name]
+        assert [float(c) for c in row[1:5]] == [round(r[k], 3) for k in ("accuracy", "macro_f1", "per_cos", "rea_cos")]
+        assert row[5] == f"{r['unparseable']}/{r['n']}" and r["n"] == summary["config"]["eval_records"]
+        assert json.loads((run / "eval" / name / "eval.json").read_text())["accuracy"] == r["accuracy"]
+        assert (run / "figures" / f"confusion-{name}.png").read_bytes()[:4] == b"\x89PNG"
+    assert (run / "figures" / "curves.png").stat().st_size > 5000
+    report = (run / "report.md").read_text()
+    assert _table(report) == rows and "figures/curves.png" in report
+    # the SOPD student really trained against the served teacher, with the entropy mask
+    sopd = [r for r in read_jsonl(run / "runs" / "sopd" / "metrics.jsonl") if r["kind"] == "train"]
+    assert sopd[-1]["step"] == summary["config"]["steps"] and all(0 < r["selected_frac"] <= 1 for r in sopd)
+    assert "teacher model (qwen3_vl" in (run / "runs" / "sopd.log").read_text()
+    assert "highest tempered entropy" in out and f"report: {run / 'report.md'}" in out
+
+    again = _demo(run)  # a second run reuses every finished stage and prints the same table
+    assert len(re.findall(r"\(cached, not redone\)", again)) == 4
+    assert _table(again) == rows
+
+
+@pytest.fixture(scope="module")
+def scenes(tmp_path_factory):
+    out = tmp_path_factory.mktemp("scenes")
+    synthesize(out, n=40, seed=3, size=64, balance="uniform", unlabelled=6)
+    return out
+
+
+def test_sft_teaches_the_tiny_qwen3_vl_teacher(tiny_teacher, scenes, tmp_path):
+    """Teacher stage 1: its held-out loss on the task falls well below where it started."""
+    cfg = TrainConfig(model=str(tiny_teacher), data=str(scenes / "train.jsonl"), out=str(tmp_path / "t"), method="sft",
+                      eval_data=str(scenes / "test.jsonl"), max_steps=30, batch_size=4, lr=3e-3, warmup=0.05,
+                      save_every=0, progress=False).validate()
+    assert train(cfg) == 0
+    evals = [r["eval_loss"] for r in read_jsonl(tmp_path / "t" / "metrics.jsonl") if r["kind"] == "eval"]
+    assert len(evals) == 2 and evals[1] < 0.25 * evals[0], evals
+
+
+def test_distillation_on_unlabelled_prompts_only(tiny_student, teacher, scenes, tmp_path):
+    """Records without an assistant turn: rollouts, teacher scores and the masked loss, no SFT term."""
+    cfg = TrainConfig(model=str(tiny_student), teacher=teacher.url, data=str(scenes / "unlabelled.jsonl"),
+                      out=str(tmp_path / "s"), method="sopd", max_steps=3, batch_size=2, samples_per_prompt=2,
+                      max_new_tokens=12, lr=1e-3, save_every=0, progress=False).validate()
+    assert train(cfg) == 0
+    rows = [r for r in read_jsonl(tmp_path / "s" / "metrics.jsonl") if r["kind"] == "train"]
+    assert [r["step"] for r in rows] == [1, 2, 3]
+    assert all(r["sft_loss"] is None and r["n_tokens"] > 0 and r["loss"] >= 0 for r in rows)
+    assert any(r["n_selected"] > 0 for r in rows)

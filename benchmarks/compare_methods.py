@@ -1,0 +1,238 @@
+"""The paper's comparison (its Tables 1-3) on the demo's task, from the same teacher and warm start.
+
+Every method the trainer has continues the demo's warm-started student for the same number of
+updates, over several seeds (the seed of the continuation: data order and rollouts), against the
+demo's SFT'd teacher served by one `sopd teacher serve` process. Each run is scored on the held-out
+test split with greedy answers. Rows:
+
+- methods: SFT, off-policy KD (forward KL on the reference answers), OPD (reverse KL), on-policy
+  forward KL, generalised JSD (beta 0.1 / 0.5 / 0.9), SOPD;
+- ablations: temperature JSD without the mask, the mask without JSD (entropy mask + reverse KL),
+  SOPD without its anchors, SOPD with the quantile selection;
+- sweeps: tau 0.5 / 1.0 / 1.5 / 2.0 nats, lambda 1 / 2 / 4.
+
+Methods that need reference answers (SFT, KD) train on the student's labelled set; on-policy
+methods on the labelled set (repeated) and the unlabelled prompts, as in the demo. Every stage is cached
+(`sopd/stages.py`): rerunning the script redoes nothing that finished, so it resumes. The default
+work folder is the demo's, so it reuses the demo's data, teacher and warm start.
+
+    .venv/bin/python benchmarks/compare_methods.py --seeds 0,1,2 --jobs 2 --write docs/RESULTS.md
+
+Prints the tables and writes them (between markers) into --write, a plot next to it, and
+WORK/compare/results.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import re
+import shlex
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from sopd import stages  # noqa: E402
+from sopd.demo import DemoConfig, prepare_models, train_stage  # noqa: E402
+
+ROWS = [
+    ("methods", "SFT", "--method sft"),
+    ("methods", "off-policy KD (forward KL, reference answers)", "--method kd"),
+    ("methods", "OPD (reverse KL)", "--method opd"),
+    ("methods", "forward KL (on-policy)", "--method fkl"),
+    ("methods", "GKD beta 0.1", "--method gkd --beta 0.1"),
+    ("methods", "GKD beta 0.5", "--method gkd --beta 0.5"),
+    ("methods", "GKD beta 0.9", "--method gkd --beta 0.9"),
+    ("methods", "SOPD", "--method sopd"),
+    ("ablations", "temperature JSD, no mask", "--method jsd"),
+    ("ablations", "mask, no JSD (entropy mask + reverse KL)", "--method rkl --selection entropy"),
+    ("ablations", "SOPD without anchors (w 0, no SFT term)", "--method sopd --unselected-weight 0 --sft-weight 0"),
+    ("ablations", "SOPD, quantile selection (rho 0.5)", "--method sopd --selection quantile --rho 0.5"),
+    ("ablations", "SOPD (tau auto, lambda 2)", "--method sopd"),
+    ("tau", "tau 0.5", "--method sopd --tau 0.5"),
+    ("tau", "tau 1.0", "--method sopd --tau 1.0"),
+    ("tau", "tau 1.5", "--method sopd --tau 1.5"),
+    ("tau", "tau 2.0", "--method sopd --tau 2.0"),
+    ("tau", "tau auto", "--method sopd"),
+    ("lambda", "lambda 1", "--method sopd --temperature 1"),
+    ("lambda", "lambda 2", "--method sopd"),
+    ("lambda", "lambda 4", "--method sopd --temperature 4"),
+]
+TITLES = {"methods": "Table 1: methods", "ablations": "Table 2: ablations of SOPD",
+          "tau": "Table 3a: entropy threshold tau (nats, tempered teacher)", "lambda": "Table 3b: temperature lambda"}
+LABELLED_ONLY = ("--method sft", "--method kd")  # methods that train on reference answers only
+BEGIN, END = "<!-- compare_methods:begin -->", "<!-- compare_methods:end -->"
+
+
+def slug(flags: str) -> str:
+    return re.sub(r"[^A-Za-z0-9.]+", "-", flags.replace("--method ", "")).strip("-")
+
+
+def run_row(cfg: DemoConfig, work: Path, files: dict, warm: Path, flags: str, seed: int, url: str) -> Path:
+    folder = work / "compare" / "runs" / f"{slug(flags)}-seed{seed}"
+    on_policy = not flags.startswith(LABELLED_ONLY)
+    teacher = url if flags != "--method sft" else None
+    data = files["distil"] if on_policy else files["student"]
+    run_cfg = dataclasses.replace(cfg, seed=seed)
+    args = shlex.split(flags) + ["--lr", str(cfg.lr), "--max-steps", str(cfg.steps)]
+    t0 = time.monotonic()
+    model = train_stage(run_cfg, folder, warm, data, args, "", teacher=teacher, quiet=True)
+    print(f"  done {flags} seed {seed} ({time.monotonic() - t0:.0f} s)", flush=True)
+    return model
+
+
+def run_facts(folder: Path) -> dict:
+    """What a run's metrics and stage record say: selected fraction, wall time, collapse."""
+    rows = stages.train_rows(folder)
+    record = json.loads((folder / stages.STAGE_FILE).read_text())
+    return {"selected": float(np.mean([r["selected_frac"] for r in rows])) if rows else None,
+            "seconds": record["seconds"], "collapsed": any(r.get("collapsed") for r in rows),
+            "tau": rows[-1].get("tau") if rows else None}
+
+
+def fmt(values: list[float | None], digits: int = 3) -> str:
+    values = [v for v in values if v is not None]
+    if not values:
+        return "-"
+    if len(values) == 1:
+        return f"{values[0]:.{digits}f}"
+    return f"{np.mean(values):.{digits}f} ± {np.std(values, ddof=1):.{digits}f}"
+
+
+def tables(results: dict, reference: dict, seeds: list[int]) -> str:
+    out = []
+    for table, title in TITLES.items():
+        out += [f"### {title}", "",
+                "| method | flags | Acc | macro-F1 | Per-cos | Rea-cos | unparseable | selected | wall s/run |",
+                "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+        for name in ("teacher", "warm"):
+            r = reference[name]
+            out.append(f"| {name_of(name)} | | {r['accuracy']:.3f} | {r['macro_f1']:.3f} | {r['per_cos']:.3f} | "
+                       f"{r['rea_cos']:.3f} | {r['unparseable']}/{r['n']} | | |")
+        for t, name, flags in ROWS:
+            if t != table:
+                continue
+            rs = [results[f"{flags}|{s}"] for s in seeds if f"{flags}|{s}" in results]
+            if not rs:
+                continue
+            unparsed = fmt([r["unparseable"] / r["n"] for r in rs], 2)
+            out.append(f"| {name} | `{flags}` | {fmt([r['accuracy'] for r in rs])} | {fmt([r['macro_f1'] for r in rs])} | "
+                       f"{fmt([r['per_cos'] for r in rs])} | {fmt([r['rea_cos'] for r in rs])} | {unparsed} | "
+                       f"{fmt([r['selected'] for r in rs], 2)} | {np.mean([r['seconds'] for r in rs]):.0f} |")
+        out.append("")
+    return "\n".join(out)
+
+
+def name_of(name: str) -> str:
+    return {"teacher": "teacher (SFT on the labelled pool)", "warm": "student warm start (the start of every row)"}[name]
+
+
+def plot(results: dict, reference: dict, seeds: list[int], png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [(t, n, f) for t, n, f in ROWS if any(f"{f}|{s}" in results for s in seeds) and t in ("methods", "ablations")]
+    seen, labels, means, errs = set(), [], [], []
+    for _, name, flags in rows:
+        if flags in seen:
+            continue
+        seen.add(flags)
+        accs = [results[f"{flags}|{s}"]["accuracy"] for s in seeds if f"{flags}|{s}" in results]
+        labels.append(name)
+        means.append(np.mean(accs))
+        errs.append(np.std(accs, ddof=1) if len(accs) > 1 else 0.0)
+    fig, ax = plt.subplots(figsize=(10, 0.45 * len(labels) + 1.5))
+    y = np.arange(len(labels))
+    ax.barh(y, means, xerr=errs, color="tab:blue", alpha=0.8)
+    ax.set_yticks(y, labels, fontsize=8)
+    ax.invert_yaxis()
+    ax.axvline(reference["teacher"]["accuracy"], color="black", linestyle="--", label="teacher")
+    ax.axvline(reference["warm"]["accuracy"], color="grey", linestyle=":", label="warm start")
+    ax.set_xlabel(f"held-out Action accuracy (mean ± sd over {len(seeds)} seeds)")
+    ax.set_xlim(0, 1)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3, axis="x")
+    fig.tight_layout()
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=100)
+    plt.close(fig)
+
+
+def write_section(path: Path, text: str) -> None:
+    old = path.read_text() if path.exists() else ""
+    block = f"{BEGIN}\n{text}\n{END}"
+    if BEGIN in old and END in old:
+        new = old[: old.index(BEGIN)] + block + old[old.index(END) + len(END):]
+    else:
+        new = old.rstrip() + "\n\n" + block + "\n"
+    path.write_text(new)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--work", type=Path, default=ROOT / "runs" / "demo", help="the demo's run folder (reused)")
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--rows", default=".*", help="regex on the row flags: run only those")
+    ap.add_argument("--steps", type=int, default=None, help="updates per run (default: the demo's)")
+    ap.add_argument("--eval-records", type=int, default=None, help="test records scored (default: the demo's)")
+    ap.add_argument("--jobs", type=int, default=2, help="training runs at once (one thread each)")
+    ap.add_argument("--write", type=Path, default=None, help="markdown file to write the tables into (between markers)")
+    args = ap.parse_args(argv)
+    os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
+    cfg = DemoConfig()
+    cfg = dataclasses.replace(cfg, steps=args.steps or cfg.steps, eval_records=args.eval_records or cfg.eval_records)
+    seeds = [int(s) for s in args.seeds.split(",")]
+    t0 = time.monotonic()
+    print(f"teacher and warm start in {args.work} (cached when the demo ran)", flush=True)
+    args.work = args.work.resolve()  # the demo keys its stages by absolute paths
+    files, models = prepare_models(DemoConfig(), args.work, quiet=True)
+    evaluator = stages.Evaluator(files["test"], limit=cfg.eval_records, max_new_tokens=cfg.max_new_tokens)
+    work = args.work
+    reference = {n: evaluator(work / "compare" / "eval" / n, models[n]) for n in ("teacher", "warm")}
+    pattern = re.compile(args.rows)
+    todo = list(dict.fromkeys(f for _, _, f in ROWS if pattern.search(f)))
+
+    from teacher_server.serve import teacher_process
+
+    with teacher_process(models["teacher"], log=work / "compare" / "teacher-serve.log", timeout=300) as url:
+        with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+            jobs = {(f, s): pool.submit(run_row, cfg, work, files, models["warm"], f, s, url) for f in todo for s in seeds}
+            trained = {key: job.result() for key, job in jobs.items()}
+
+    results_path = work / "compare" / "results.json"
+    results = json.loads(results_path.read_text()) if results_path.exists() else {}
+    for (flags, seed), model in trained.items():
+        folder = work / "compare" / "runs" / f"{slug(flags)}-seed{seed}"
+        r = evaluator(work / "compare" / "eval" / folder.name, model)
+        results[f"{flags}|{seed}"] = {**{k: r[k] for k in ("accuracy", "macro_f1", "per_cos", "rea_cos", "unparseable", "n")},
+                                      **run_facts(folder)}
+    results_path.write_text(json.dumps(results, indent=1) + "\n")
+    text = tables(results, reference, seeds)
+    print(text)
+    if args.write:
+        png = args.write.parent / "figures" / "compare_methods.png"
+        plot(results, reference, seeds, png)
+        header = (f"Produced by `benchmarks/compare_methods.py --seeds {args.seeds} --jobs {args.jobs}"
+                  f"{' --steps ' + str(args.steps) if args.steps else ''}` on {platform.machine()} "
+                  f"({os.cpu_count()} cores, CPU only), {time.strftime('%Y-%m-%d')}: {len(seeds)} seeds, "
+                  f"{cfg.steps} updates per run from the demo's warm start, {reference['teacher']['n']} held-out test "
+                  f"scenes, greedy answers. Mean ± sample sd over seeds.\n\n![comparison](figures/{png.name})\n")
+        write_section(args.write, header + "\n" + text)
+        print(f"-> {args.write} and {png}")
+    print(f"SUMMARY {len(todo)} rows x {len(seeds)} seeds in {time.monotonic() - t0:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import random
+import sys
 from collections import Counter
 from pathlib import Path
 
@@ -197,8 +198,12 @@ def synthesize(out: str | Path, n: int, seed: int = 0, size: int = 112, balance:
 
 
 def _run(args: argparse.Namespace) -> int:
-    summary = synthesize(args.out, args.n, seed=args.seed, size=args.size, balance=args.balance,
-                         unlabelled=args.unlabelled, split=args.split)
+    try:
+        summary = synthesize(args.out, args.n, seed=args.seed, size=args.size, balance=args.balance,
+                             unlabelled=args.unlabelled, split=args.split)
+    except ValueError as e:  # bad sizes or balance: say which, no traceback
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     actions = ", ".join(f"{a} {summary['actions'].get(a, 0)}" for a in ACTIONS)
     print(f"{summary['n']} scenes ({actions}) -> {args.out}/train.jsonl ({summary['train']}), "
           f"test.jsonl ({summary['test']})" + (f", unlabelled.jsonl ({args.unlabelled})" if args.unlabelled else ""))

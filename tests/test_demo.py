@@ -3,13 +3,13 @@ SFT teaches a tiny Qwen3-VL teacher the task, and distillation runs on prompts w
 
 import json
 import os
-import re
 import subprocess
 import sys
 
 import pytest
 from student_fixtures import teacher  # noqa: F401 (fixture)
 
+from sopd import stages
 from student_worker.config import TrainConfig
 from student_worker.metrics import read_jsonl
 from student_worker.train import train
@@ -33,7 +33,7 @@ def _table(text: str) -> list[list[str]]:
 
 
 @pytest.mark.slow
-def test_quick_demo_from_a_clean_folder_then_cached(tmp_path):
+def test_quick_demo_from_a_clean_folder(tmp_path):
     run = tmp_path / "run"
     out = _demo(run)
     rows = _table(out)
@@ -54,9 +54,25 @@ def test_quick_demo_from_a_clean_folder_then_cached(tmp_path):
     assert "teacher model (qwen3_vl" in (run / "runs" / "sopd.log").read_text()
     assert "highest tempered entropy" in out and f"report: {run / 'report.md'}" in out
 
-    again = _demo(run)  # a second run reuses every finished stage and prints the same table
-    assert len(re.findall(r"\(cached, not redone\)", again)) == 4
-    assert _table(again) == rows
+
+
+def test_a_stage_runs_once_per_command_and_reruns_when_it_changes(tmp_path):
+    """The demo's cache: a finished stage with the same command is skipped (its files untouched);
+    a changed command wipes the folder and runs again; a failing command names itself and its log."""
+    folder = tmp_path / "synth"
+    args = ["data", "synth", "--out", str(folder), "--n", "4", "--size", "32"]
+    first = stages.run(folder, args, quiet=True)
+    stamp = (folder / "train.jsonl").stat().st_mtime_ns
+    (folder / "extra").write_text("kept while cached")
+    second = stages.run(folder, args, quiet=True)
+    assert (first["cached"], second["cached"]) == (False, True)
+    assert (folder / "train.jsonl").stat().st_mtime_ns == stamp and (folder / "extra").exists()
+    third = stages.run(folder, [*args[:-1], "40"], quiet=True)
+    assert not third["cached"] and not (folder / "extra").exists()
+    with pytest.raises(stages.StageError, match=r"sopd data synth .*--n 0.*exited with 2") as err:
+        stages.run(tmp_path / "bad", ["data", "synth", "--out", str(tmp_path / "bad"), "--n", "0"], quiet=True)
+    assert "--n must be >= 1" in str(err.value)  # the log's tail travels with the error
+    assert stages.cached(tmp_path / "bad", ["data", "synth"]) is None
 
 
 @pytest.fixture(scope="module")

@@ -552,9 +552,9 @@ def run_cli(args: argparse.Namespace) -> int:
     except (ConfigError, DataError, AttachError, checkpoint.CheckpointError) as e:
         dist_utils.print0(f"error: {e}", file=sys.stderr)
         return EXIT_USAGE
-    except SopdError as e:  # the teacher never answered at start-up
+    except SopdError as e:  # the teacher refused us (a wrong token: usage) or never answered at start-up
         dist_utils.print0(f"error: {e}", file=sys.stderr)
-        return EXIT_TEACHER
+        return EXIT_USAGE if e.code == ErrorCode.UNAUTHORIZED else EXIT_TEACHER
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:

@@ -143,6 +143,11 @@ def test_serve_with_token_file_never_logs_it_and_a_trainer_attaches_with_it(tiny
         with pytest.raises(SopdError) as e:
             train(without)
         assert e.value.code == ErrorCode.UNAUTHORIZED
+        from student_worker.train import main as train_cli  # the command line: a usage error, exit 2
+
+        assert train_cli(["--model", str(tiny_student), "--teacher", url, "--data", str(data_dir / "train.jsonl"),
+                          "--out", str(tmp_path / "cli"), "--max-steps", "1", "--teacher-deadline", "10",
+                          "--no-progress"]) == 2
     text = log.read_text()
     assert "bearer token" in text and TOKEN not in text
     saved = [p.read_text() for p in (tmp_path / "run").rglob("config.yaml")]

@@ -53,7 +53,7 @@ def run(folder: Path, args: list[str], *, key: list[str] | None = None, log: Pat
     # Plain lines only (no weight-loading bars): the output is read line by line and re-indented.
     env = {"OMP_NUM_THREADS": "1", "HF_HUB_DISABLE_PROGRESS_BARS": "1", **os.environ, "PYTHONUNBUFFERED": "1"}
     t0 = time.monotonic()
-    with open(log, "w", encoding="utf-8") as fh:
+    with open(log, "w", encoding="utf-8", buffering=1) as fh:  # line-buffered: the log is live
         fh.write("$ " + shlex.join(["sopd", *args]) + "\n")
         fh.flush()
         proc = subprocess.Popen([sys.executable, "-m", "sopd.cli", *args], env=env, stdout=subprocess.PIPE,

@@ -108,24 +108,29 @@ def fmt(values: list[float | None], digits: int = 3) -> str:
     return f"{np.mean(values):.{digits}f} ± {np.std(values, ddof=1):.{digits}f}"
 
 
-def tables(results: dict, reference: dict, seeds: list[int]) -> str:
+def runs_of(results: dict, flags: str) -> list[dict]:
+    """Every seed's result for one row, whichever invocation ran it (the file accumulates)."""
+    return [v for k, v in sorted(results.items()) if k.rsplit("|", 1)[0] == flags]
+
+
+def tables(results: dict, reference: dict) -> str:
     out = []
     for table, title in TITLES.items():
         out += [f"### {title}", "",
-                "| method | flags | Acc | macro-F1 | Per-cos | Rea-cos | unparseable | selected | wall s/run |",
-                "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+                "| method | flags | seeds | Acc | macro-F1 | Per-cos | Rea-cos | unparseable | selected | wall s/run |",
+                "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
         for name in ("teacher", "warm"):
             r = reference[name]
-            out.append(f"| {name_of(name)} | | {r['accuracy']:.3f} | {r['macro_f1']:.3f} | {r['per_cos']:.3f} | "
+            out.append(f"| {name_of(name)} | | | {r['accuracy']:.3f} | {r['macro_f1']:.3f} | {r['per_cos']:.3f} | "
                        f"{r['rea_cos']:.3f} | {r['unparseable']}/{r['n']} | | |")
         for t, name, flags in ROWS:
             if t != table:
                 continue
-            rs = [results[f"{flags}|{s}"] for s in seeds if f"{flags}|{s}" in results]
+            rs = runs_of(results, flags)
             if not rs:
                 continue
             unparsed = fmt([r["unparseable"] / r["n"] for r in rs], 2)
-            out.append(f"| {name} | `{flags}` | {fmt([r['accuracy'] for r in rs])} | {fmt([r['macro_f1'] for r in rs])} | "
+            out.append(f"| {name} | `{flags}` | {len(rs)} | {fmt([r['accuracy'] for r in rs])} | {fmt([r['macro_f1'] for r in rs])} | "
                        f"{fmt([r['per_cos'] for r in rs])} | {fmt([r['rea_cos'] for r in rs])} | {unparsed} | "
                        f"{fmt([r['selected'] for r in rs], 2)} | {np.mean([r['seconds'] for r in rs]):.0f} |")
         out.append("")
@@ -136,19 +141,19 @@ def name_of(name: str) -> str:
     return {"teacher": "teacher (SFT on the labelled pool)", "warm": "student warm start (the start of every row)"}[name]
 
 
-def plot(results: dict, reference: dict, seeds: list[int], png: Path) -> None:
+def plot(results: dict, reference: dict, png: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = [(t, n, f) for t, n, f in ROWS if any(f"{f}|{s}" in results for s in seeds) and t in ("methods", "ablations")]
+    rows = [(t, n, f) for t, n, f in ROWS if runs_of(results, f) and t in ("methods", "ablations")]
     seen, labels, means, errs = set(), [], [], []
     for _, name, flags in rows:
         if flags in seen:
             continue
         seen.add(flags)
-        accs = [results[f"{flags}|{s}"]["accuracy"] for s in seeds if f"{flags}|{s}" in results]
+        accs = [r["accuracy"] for r in runs_of(results, flags)]
         labels.append(name)
         means.append(np.mean(accs))
         errs.append(np.std(accs, ddof=1) if len(accs) > 1 else 0.0)
@@ -159,7 +164,7 @@ def plot(results: dict, reference: dict, seeds: list[int], png: Path) -> None:
     ax.invert_yaxis()
     ax.axvline(reference["teacher"]["accuracy"], color="black", linestyle="--", label="teacher")
     ax.axvline(reference["warm"]["accuracy"], color="grey", linestyle=":", label="warm start")
-    ax.set_xlabel(f"held-out Action accuracy (mean ± sd over {len(seeds)} seeds)")
+    ax.set_xlabel("held-out Action accuracy (mean ± sd over seeds)")
     ax.set_xlim(0, 1)
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3, axis="x")
@@ -218,14 +223,14 @@ def main(argv: list[str] | None = None) -> int:
         results[f"{flags}|{seed}"] = {**{k: r[k] for k in ("accuracy", "macro_f1", "per_cos", "rea_cos", "unparseable", "n")},
                                       **run_facts(folder)}
     results_path.write_text(json.dumps(results, indent=1) + "\n")
-    text = tables(results, reference, seeds)
+    text = tables(results, reference)
     print(text)
     if args.write:
         png = args.write.parent / "figures" / "compare_methods.png"
-        plot(results, reference, seeds, png)
-        header = (f"Produced by `benchmarks/compare_methods.py --seeds {args.seeds} --jobs {args.jobs}"
-                  f"{' --steps ' + str(args.steps) if args.steps else ''}` on {platform.machine()} "
-                  f"({os.cpu_count()} cores, CPU only), {time.strftime('%Y-%m-%d')}: {len(seeds)} seeds, "
+        plot(results, reference, png)
+        header = (f"Produced by `benchmarks/compare_methods.py` (last call: `{shlex.join(sys.argv[1:])}`) on "
+                  f"{platform.machine()} ({os.cpu_count()} cores, CPU only), {time.strftime('%Y-%m-%d')}: "
+                  f"seeds per row in the table, "
                   f"{cfg.steps} updates per run from the demo's warm start, {reference['teacher']['n']} held-out test "
                   f"scenes, greedy answers. Mean ± sample sd over seeds.\n\n![comparison](figures/{png.name})\n")
         write_section(args.write, header + "\n" + text)

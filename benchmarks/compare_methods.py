@@ -94,7 +94,7 @@ def run_facts(folder: Path) -> dict:
     """What a run's metrics and stage record say: selected fraction, wall time, collapse."""
     rows = stages.train_rows(folder)
     record = json.loads((folder / stages.STAGE_FILE).read_text())
-    return {"selected": float(np.mean([r["selected_frac"] for r in rows])) if rows else None,
+    return {"selected": stages.mean_selected(folder),
             "seconds": record["seconds"], "collapsed": any(r.get("collapsed") for r in rows),
             "tau": rows[-1].get("tau") if rows else None}
 

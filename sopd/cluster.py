@@ -258,29 +258,34 @@ def _run(args, cluster: Cluster, interrupt: _Interrupt, env: dict[str, str], end
             return EXIT_FAILED
         return None
 
+    deadline = time.monotonic() + args.ready_timeout  # one budget for the router and the replicas
+
+    def wait_until(ready, late: str) -> int | None:
+        """Poll `ready()` while every part lives; an exit code when it never comes (`late()` says why)."""
+        while not ready():
+            if (code := check()) is not None:
+                return code
+            if time.monotonic() > deadline:
+                cluster.say("cluster", late())
+                return EXIT_FAILED
+            time.sleep(0.1)
+        return None
+
     # 1. the router, then wait until it accepts connections (replicas connect to it at start-up)
     cluster.start("router", [*sopd, "router", "--listen", endpoint], env)
-    deadline = time.monotonic() + args.ready_timeout
-    while not _port_open(endpoint):
-        if (code := check()) is not None:
-            return code
-        if time.monotonic() > deadline:
-            cluster.say("cluster", f"the router did not listen on {endpoint} within {args.ready_timeout:.0f}s")
-            return EXIT_FAILED
-        time.sleep(0.1)
+    if (code := wait_until(lambda: _port_open(endpoint),
+                           lambda: f"the router did not listen on {endpoint} within {args.ready_timeout:.0f}s")) is not None:
+        return code
 
     # 2. the replicas, all loading side by side; ready = announced over zenoh
     for i in range(args.teachers):
         cluster.start(f"teacher-{i}", [*sopd, "teacher", "serve", "--model", str(teacher_model), "--port", "0", "--zenoh-connect", endpoint,
                                        "--replica-id", f"cluster-{i}", "--log-level", "warning", *shlex.split(args.teacher_args)], env)
     with TeacherClient("zenoh:" + endpoint) as pool:
-        while len(pool.replicas()) < args.teachers:
-            if (code := check()) is not None:
-                return code
-            if time.monotonic() > deadline:
-                cluster.say("cluster", f"{len(pool.replicas())} of {args.teachers} replicas ready after {args.ready_timeout:.0f}s")
-                return EXIT_FAILED
-            time.sleep(0.1)
+        code = wait_until(lambda: len(pool.replicas()) >= args.teachers,
+                          lambda: f"{len(pool.replicas())} of {args.teachers} replicas ready after {args.ready_timeout:.0f}s")
+    if code is not None:
+        return code
     cluster.say("cluster", f"{args.teachers} teacher replicas ready behind zenoh:{endpoint}")
 
     # 3. the trainers: one torchrun job of M local ranks

@@ -219,13 +219,7 @@ def run_demo(cfg: DemoConfig, root: Path) -> dict:
         _say(f"  {name}: {shlex.join(['sopd', *evaluator.command(models[name])])}")
         results[name] = evaluator(root / "eval" / name, models[name])
     return {"config": dataclasses.asdict(cfg), "results": results, "runs": {k: str(v) for k, v in models.items()},
-            "seconds": round(time.monotonic() - t0), "selected": _selected(runs / "sopd")}
-
-
-def _selected(run_dir: Path) -> float | None:
-    rows = stages.train_rows(run_dir)
-    fracs = [r["selected_frac"] for r in rows if r.get("selected_frac") is not None]
-    return sum(fracs) / len(fracs) if fracs else None
+            "seconds": round(time.monotonic() - t0), "selected": stages.mean_selected(runs / "sopd")}
 
 
 NAMES = {"teacher": "teacher (Qwen3-VL, SFT on the labelled pool)", "warm": "student warm start (SFT)",

@@ -84,14 +84,22 @@ def mark_done(folder: Path, key: list[str], seconds: float) -> dict:
 
 def model_of(run_dir: Path) -> Path:
     """The Hugging Face model folder of a training run's newest checkpoint."""
-    run_dir = Path(run_dir)
-    return run_dir / (run_dir / "latest").read_text().strip() / "model"
+    from student_worker.checkpoint import resolve
+
+    return resolve(run_dir) / "model"
 
 
 def train_rows(run_dir: Path, kind: str = "train") -> list[dict]:
     """The `kind` rows ("train" | "eval") of a run's metrics.jsonl."""
-    path = Path(run_dir) / "metrics.jsonl"
-    return [r for r in map(json.loads, path.read_text().splitlines()) if r.get("kind") == kind]
+    from student_worker.metrics import read_jsonl
+
+    return [r for r in read_jsonl(Path(run_dir) / "metrics.jsonl") if r.get("kind") == kind]
+
+
+def mean_selected(run_dir: Path) -> float | None:
+    """The run's selected-token fraction, averaged over its logged steps (None when none logged it)."""
+    fracs = [r["selected_frac"] for r in train_rows(run_dir) if r.get("selected_frac") is not None]
+    return sum(fracs) / len(fracs) if fracs else None
 
 
 class Evaluator:

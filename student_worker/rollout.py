@@ -98,6 +98,16 @@ def rollout_seed(seed: int, epoch: int, index: int) -> int:
     return _mix(seed, epoch, index)
 
 
+def sample_generators(seeds: Sequence[int], n: int, device) -> list[torch.Generator]:
+    """Sample j of the prompt with seed s draws from a generator seeded by (s, j): `generate`'s streams."""
+    return [torch.Generator(device=device).manual_seed(_mix(seed, j)) for seed in seeds for j in range(n)]
+
+
+def teacher_sample_seed(seed: int, j: int) -> int:
+    """The seed of the teacher-side draws for sample j of a prompt (speculative KD's replacements)."""
+    return _mix(seed, j, 1)
+
+
 def _mix(*words: int) -> int:
     return int(np.random.SeedSequence(list(words)).generate_state(2, np.uint64)[0] >> np.uint64(1))
 
@@ -176,7 +186,7 @@ class RowSampler(LogitsProcessor):
 
 @torch.no_grad()
 def generate(model, prompts: Sequence[StudentPrompt], sampling: SamplingConfig, seeds: Sequence[int] | None, *,
-             return_logits: bool = False):
+             return_logits: bool = False, generators: list[torch.Generator] | None = None):
     """Answers for every prompt in ONE `model.generate` call (left-padded, images included).
 
     Returns per prompt a list of answers (token ids, each cut after its first EOS): `sampling.n`
@@ -186,14 +196,18 @@ def generate(model, prompts: Sequence[StudentPrompt], sampling: SamplingConfig, 
     `model` is the unwrapped HF model; it samples in eval mode (no dropout) and the global RNG
     streams are left untouched. return_logits: also the raw logits [len, V] that
     predicted each answer token, in the same nesting (for checks and diagnostics).
+    generators: instead of seeds, one generator per prompt (one sample each), whose streams go on
+    where the last call left them (speculative KD drafts an answer in rounds: `sample_generators`).
     """
     if seeds is not None and len(seeds) != len(prompts):
         raise ValueError(f"generate: {len(seeds)} seeds for {len(prompts)} prompts")
     device = next(model.parameters()).device
     n = sampling.n if seeds is not None else 1
-    generators = None
-    if seeds is not None:
-        generators = [torch.Generator(device=device).manual_seed(_mix(seed, j)) for seed in seeds for j in range(n)]
+    if generators is not None:
+        if seeds is not None or len(generators) != len(prompts):
+            raise ValueError(f"generate: {len(generators)} generators for {len(prompts)} prompts (and no seeds)")
+    elif seeds is not None:
+        generators = sample_generators(seeds, n, device)
     config = GenerationConfig(
         do_sample=False,  # the sampling is RowSampler's
         num_beams=1, max_new_tokens=sampling.max_new_tokens,

@@ -1,12 +1,15 @@
 # The sopd topology on one GPU host: a zenoh router, two teacher replicas (one GPU each) and one
-# student trainer (torchrun on its own GPU), talking over zenoh with user/password auth.
+# student trainer (torchrun on its own GPUs), talking over zenoh with user/password auth.
 #
 #   docker compose build                     # images from deploy/*.Dockerfile (nothing of ours is pulled)
 #   docker compose up                        # needs ./secrets/ (deploy/README.md says how to make it) and ./data/
 #
 # Configuration: environment variables with the defaults shown (${NAME:-default}), e.g.
-#   SOPD_TEACHER_MODEL=/models/my-teacher SOPD_STUDENT_GPUS=2 docker compose up
+#   SOPD_TEACHER_MODEL=/models/my-teacher SOPD_STUDENT_GPUS=2,3 docker compose up
 # Secrets come from ./secrets/ as compose secrets (mounted under /run/secrets/), never from an image.
+# Compose bind-mounts a file secret with the host file's owner and mode (the long form's uid, gid
+# and mode are honoured by swarm only), so the files must be readable by the containers' uid
+# 10001: deploy/README.md makes them 0644 inside a 0700 folder that keeps other host users out.
 name: sopd
 
 x-teacher: &teacher
@@ -17,15 +20,17 @@ x-teacher: &teacher
   depends_on: [router]
   environment:
     SOPD_TEACHER_TOKEN_FILE: /run/secrets/teacher_token   # HTTP needs this bearer token
+    HF_TOKEN_PATH: /run/secrets/hf_token                  # huggingface_hub reads its token here (empty file = anonymous)
   secrets:
     - teacher_token
+    - hf_token
     - source: zenoh_client
       target: zenoh_client.json5                         # zenoh reads a config by its extension
   volumes:
     - models:/cache/huggingface
-    - ${SOPD_LOCAL_MODELS:-./models}:/models:ro
+    - ${SOPD_LOCAL_MODELS:-./weights}:/models:ro         # local weights; ./models is the Python package
   shm_size: 2gb
-  stop_grace_period: 60s                                 # SIGTERM drains the queue before exit
+  stop_grace_period: 60s                                 # SIGTERM: token withdrawn, queue drained, exit 0
   healthcheck:   # healthy = model loaded (/readyz), so the student starts when the replicas can score
     test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=4)"]
     interval: 15s
@@ -41,7 +46,9 @@ services:
     volumes:
       - ./deploy/zenoh/router.json5:/etc/sopd/router.json5:ro
     secrets: [zenoh_users]
-    ports: ["${SOPD_ROUTER_PORT:-7447}:7447"]
+    # Loopback only by default: the services reach it as router:7447 on compose's network; set
+    # SOPD_ROUTER_BIND=0.0.0.0 to let students on other hosts in (with TLS where the network is not trusted).
+    ports: ["${SOPD_ROUTER_BIND:-127.0.0.1}:${SOPD_ROUTER_PORT:-7447}:7447"]
     healthcheck:   # the image's own check is for the teacher's HTTP port; a router has none
       test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 7447), 2)"]
       interval: 10s
@@ -76,7 +83,9 @@ services:
       teacher-0: { condition: service_healthy }
       teacher-1: { condition: service_healthy }
     # The trainer waits (retrying) until a replica has loaded its model and announced itself.
-    command: ["torchrun", "--standalone", "--nproc-per-node", "${SOPD_STUDENT_GPUS:-1}",
+    # `--nproc-per-node gpu`: one rank per GPU the container sees, i.e. per id in SOPD_STUDENT_GPUS,
+    # so the rank count and the reservation below cannot disagree.
+    command: ["torchrun", "--standalone", "--nproc-per-node", "gpu",
               "-m", "sopd.cli", "student", "train", "--teacher", "zenoh:tcp/router:7447",
               "--model", "${SOPD_STUDENT_MODEL:-Qwen/Qwen2.5-VL-3B-Instruct}", "--data", "/data/${SOPD_DATA:-train.jsonl}",
               "--out", "/checkpoints/${SOPD_RUN:-sopd}", "--method", "${SOPD_METHOD:-sopd}", "--save-every", "${SOPD_SAVE_EVERY:-200}",
@@ -84,21 +93,28 @@ services:
     environment:
       ZENOH_CONFIG: /run/secrets/zenoh_client.json5
       SOPD_TEACHER_TOKEN_FILE: /run/secrets/teacher_token   # for http:// teacher addresses
+      HF_TOKEN_PATH: /run/secrets/hf_token
     secrets:
       - teacher_token
+      - hf_token
       - source: zenoh_client
         target: zenoh_client.json5
     volumes:
       - models:/cache/huggingface
-      - ${SOPD_LOCAL_MODELS:-./models}:/models:ro
+      - ${SOPD_LOCAL_MODELS:-./weights}:/models:ro
       - ${SOPD_DATA_DIR:-./data}:/data:ro
       - checkpoints:/checkpoints
     shm_size: 8gb                                         # torch DataLoader / NCCL shared memory
-    stop_grace_period: 120s                               # SIGTERM: finish the step, write a checkpoint
+    # SIGTERM reaches torchrun (through init), which forwards it to the ranks and SIGKILLs them 30 s
+    # later (torch 2.8's fixed shutdown timeout): the SIGTERM checkpoint must fit in those 30 s, and
+    # a longer grace period here would not lengthen it. The --save-every checkpoints are the safe ones.
+    stop_grace_period: 45s
     deploy:
       resources:
         reservations:
-          devices: [{ driver: nvidia, device_ids: ["${SOPD_STUDENT_GPU:-2}"], capabilities: [gpu] }]
+          # one id or a comma-separated list ("2,3"): Docker hands device_ids to the NVIDIA runtime
+          # joined by commas (NVIDIA_VISIBLE_DEVICES), so one element "2,3" is the same as two
+          devices: [{ driver: nvidia, device_ids: ["${SOPD_STUDENT_GPUS:-2}"], capabilities: [gpu] }]
 
 volumes:
   models: {}        # the Hugging Face cache (HF_HOME): weights downloaded once, shared by the services
@@ -106,5 +122,6 @@ volumes:
 
 secrets:
   teacher_token: { file: ./secrets/teacher_token }
+  hf_token: { file: ./secrets/hf_token }            # a Hugging Face token for gated/private models; may be empty
   zenoh_users: { file: ./secrets/zenoh_users }
   zenoh_client: { file: ./secrets/zenoh_client.json5 }

@@ -8,8 +8,10 @@
 # Configured through environment variables (below). The zenoh client config (it holds the zenoh
 # password) and the teacher's bearer token are mounted secret files, never part of the image.
 
-# PyTorch's own runtime image: torch 2.5.1 built for CUDA 12.4 with cuDNN 9 and NCCL, Python 3.11 (pinned by tag).
-FROM pytorch/pytorch:2.5.1-cuda12.4-cudnn9-runtime
+# PyTorch's own runtime image (pinned by tag): torch 2.8.0 for CUDA 12.8 with cuDNN 9 and NCCL. The code needs
+# torch >= 2.6 (FSDP2's `fully_shard` in torch.distributed.fsdp; transformers 5 asks the same), pyproject's
+# floor; tests/test_deploy_files.py checks that this tag, that floor and the code agree.
+FROM pytorch/pytorch:2.8.0-cuda12.8-cudnn9-runtime
 
 RUN useradd --uid 10001 --create-home --shell /usr/sbin/nologin sopd \
     && mkdir -p /cache/huggingface /data /checkpoints \
@@ -43,6 +45,8 @@ ENV HF_HOME=/cache/huggingface \
 VOLUME ["/cache/huggingface"]
 USER sopd
 
-# One torchrun per node. A trainer stopped with SIGTERM finishes its step, writes a checkpoint and
-# exits 143; rerun with `--resume $SOPD_OUT` (in SOPD_TRAIN_ARGS) to continue.
+# One torchrun per node. torchrun forwards SIGTERM to the ranks and SIGKILLs them 30 s later (torch
+# 2.8's fixed shutdown timeout): a rank finishes its step and writes a checkpoint if that fits, then
+# exits 143; the --save-every checkpoints are the ones to count on. Rerun with `--resume $SOPD_OUT`
+# (in SOPD_TRAIN_ARGS) to continue.
 CMD ["sh", "-c", "exec torchrun --nnodes \"$SOPD_NNODES\" --nproc-per-node \"$SOPD_NPROC_PER_NODE\" --node-rank \"$SOPD_NODE_RANK\" --master-addr \"$SOPD_MASTER_ADDR\" --master-port \"$SOPD_MASTER_PORT\" -m sopd.cli student train --teacher \"$SOPD_TEACHER\" --model \"$SOPD_STUDENT_MODEL\" --data \"$SOPD_DATA\" --out \"$SOPD_OUT\" $SOPD_TRAIN_ARGS"]

@@ -9,8 +9,10 @@
 # Configured through environment variables (below); the bearer token and the zenoh password come
 # from mounted secret files at run time, never from the image.
 
-# PyTorch's own runtime image: torch 2.5.1 built for CUDA 12.4 with cuDNN 9, Python 3.11 (pinned by tag).
-FROM pytorch/pytorch:2.5.1-cuda12.4-cudnn9-runtime
+# PyTorch's own runtime image (pinned by tag): torch 2.8.0 for CUDA 12.8 with cuDNN 9. The code needs
+# torch >= 2.6 (FSDP2's `fully_shard` in torch.distributed.fsdp; transformers 5 asks the same), pyproject's
+# floor; tests/test_deploy_files.py checks that this tag, that floor and the code agree.
+FROM pytorch/pytorch:2.8.0-cuda12.8-cudnn9-runtime
 
 # An unprivileged user with a fixed uid, so mounted volumes and Kubernetes' runAsUser agree.
 RUN useradd --uid 10001 --create-home --shell /usr/sbin/nologin sopd \

@@ -21,7 +21,7 @@ import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 DEPLOY = REPO / "deploy"
-K8S = sorted((DEPLOY / "k8s").glob("*.yaml"))
+K8S = sorted(p for p in (DEPLOY / "k8s").glob("*.yaml") if p.name != "kustomization.yaml")  # Kubernetes objects
 DOCKERFILES = sorted(DEPLOY.glob("*.Dockerfile"))
 SECRETISH = re.compile(r"(^|_)(TOKEN|PASSWORD|PASSWD|SECRET|API_KEY|PRIVATE_KEY|CREDENTIALS?)(_|$)", re.I)
 
@@ -30,7 +30,7 @@ SECRETISH = re.compile(r"(^|_)(TOKEN|PASSWORD|PASSWD|SECRET|API_KEY|PRIVATE_KEY|
 RUNTIME = {
     "HOME": "/home/alice", "SLURM_JOB_ID": "4242", "SLURM_JOB_NODELIST": "gpu[001-003]", "SLURM_SUBMIT_DIR": "/home/alice/sopd",
     "NODES": "gpu001 gpu002 gpu003", "ROUTER_HOST": "gpu001", "TEACHER_HOSTS": "gpu001", "STUDENT_HOSTS": "gpu002 gpu003",
-    "STUDENT_HEAD": "gpu002", "host": "gpu001", "gpu": "3",
+    "STUDENT_HEAD": "gpu002", "host": "gpu001", "gpu": "3", "SECONDS": "0",
 }
 FIELD_REFS = {"metadata.name": "sopd-teacher-7d9f8-x2x4q", "metadata.annotations['batch.kubernetes.io/job-completion-index']": "1"}
 
@@ -216,12 +216,13 @@ def test_dockerfiles_are_pinned_non_root_secret_free_and_their_commands_parse(pa
 # ---------------------------------------------------------------------------------------------
 
 
-def compose_expand(value: str) -> str:
-    """compose's interpolation: every variable must carry a default (${NAME:-default})."""
+def compose_expand(value: str, env: dict[str, str] | None = None) -> str:
+    """compose's interpolation: every variable must carry a default (${NAME:-default}); `env` is
+    the shell's environment (its values win over the defaults)."""
 
     def sub(m: re.Match) -> str:
         assert m.group(2) == "-", f"{m.group(0)}: give every compose variable a default, ${{NAME:-default}}"
-        return m.group(3)
+        return (env or {}).get(m.group(1)) or m.group(3)
 
     return re.sub(r"\$\{(\w+):?(-)?([^}]*)\}", sub, value)
 
@@ -301,7 +302,7 @@ def test_kubernetes_manifests_parse_and_their_commands_parse(monkeypatch):
             env = container_env(c, configmaps)
             for argv in exec_form(c["command"] + c.get("args", []), env, lambda s, env=env: k8s_expand(s, env)):
                 parsed[d["metadata"]["name"]] = (check_command(argv, monkeypatch), c)
-    assert secrets_used == {"sopd-teacher-token", "sopd-zenoh"}
+    assert secrets_used == {"sopd-teacher-token", "sopd-zenoh", "sopd-hf-token"}
     (sub, args), teacher = parsed["sopd-teacher"]
     assert sub == "teacher serve" and args.token_file and args.zenoh_connect == ["tcp/sopd-router:7447"]
     assert teacher["resources"]["limits"]["nvidia.com/gpu"] == 1

@@ -6,13 +6,17 @@ metadata:
   name: sopd-router
   labels: { app.kubernetes.io/name: sopd-router, app.kubernetes.io/part-of: sopd }
 spec:
-  replicas: 1
+  replicas: 1                                   # one router: replicas and students meet on it
+  # Recreate, not RollingUpdate: a rolling update would run a second router behind the same Service
+  # for a while, and clients connected to different routers would not see each other.
+  strategy: { type: Recreate }
   selector: { matchLabels: { app.kubernetes.io/name: sopd-router } }
   template:
     metadata:
       labels: { app.kubernetes.io/name: sopd-router, app.kubernetes.io/part-of: sopd }
     spec:
-      securityContext: { runAsNonRoot: true, runAsUser: 10001, runAsGroup: 10001 }
+      # the "restricted" Pod Security Standard: non-root, RuntimeDefault seccomp, no escalation, no capabilities
+      securityContext: { runAsNonRoot: true, runAsUser: 10001, runAsGroup: 10001, seccompProfile: { type: RuntimeDefault } }
       containers:
         - name: router
           image: sopd-teacher:0.1.0

@@ -21,14 +21,24 @@ spec:
   completions: 2                                # = NNODES below
   parallelism: 2
   backoffLimit: 0                               # a failed rank fails the job; resume with --resume (checkpoints)
+  # Created suspended (kustomization.yaml creates it with the rest): start it once the sopd-data
+  # claim is filled and the replicas are ready, with
+  #   kubectl patch job sopd-student --type=merge -p '{"spec":{"suspend":false}}'
+  suspend: true
   template:
     metadata:
       labels: { app.kubernetes.io/name: sopd-student, app.kubernetes.io/part-of: sopd }
     spec:
       subdomain: sopd-student
       restartPolicy: Never
-      terminationGracePeriodSeconds: 300        # SIGTERM: finish the step, write a checkpoint (exit 143)
-      securityContext: { runAsNonRoot: true, runAsUser: 10001, runAsGroup: 10001, fsGroup: 10001 }
+      # SIGTERM goes to torchrun, which forwards it to the ranks and SIGKILLs them 30 s later (torch
+      # 2.8's fixed shutdown timeout): a rank finishes its step and checkpoints if that fits (exit
+      # 143). A longer grace period would not lengthen those 30 s; --save-every is what to count on.
+      terminationGracePeriodSeconds: 60
+      # the "restricted" Pod Security Standard: non-root, RuntimeDefault seccomp, no escalation, no capabilities
+      securityContext: { runAsNonRoot: true, runAsUser: 10001, runAsGroup: 10001, fsGroup: 10001, seccompProfile: { type: RuntimeDefault } }
+      nodeSelector: { nvidia.com/gpu.present: "true" }   # as in teacher.yaml: change to your GPU nodes' label and taint
+      tolerations: [{ key: nvidia.com/gpu, operator: Exists, effect: NoSchedule }]
       containers:
         - name: trainer
           image: sopd-student:0.1.0
@@ -54,6 +64,7 @@ spec:
             - { name: checkpoints, mountPath: /checkpoints }
             - { name: data, mountPath: /data, readOnly: true }
             - { name: token, mountPath: /run/secrets/sopd, readOnly: true }
+            - { name: hf-token, mountPath: /run/secrets/hf, readOnly: true }
             - { name: zenoh, mountPath: /etc/sopd/zenoh, readOnly: true }
             - { name: shm, mountPath: /dev/shm }
       volumes:
@@ -65,6 +76,8 @@ spec:
           persistentVolumeClaim: { claimName: sopd-data, readOnly: true }   # your training data (JSONL + images)
         - name: token
           secret: { secretName: sopd-teacher-token, items: [{ key: token, path: token }] }
+        - name: hf-token                      # optional: the pod starts without it (anonymous downloads)
+          secret: { secretName: sopd-hf-token, optional: true, items: [{ key: token, path: token }] }
         - name: zenoh
           secret: { secretName: sopd-zenoh, items: [{ key: client.json5, path: client.json5 }] }
         - name: shm

@@ -9,13 +9,24 @@ metadata:
 spec:
   replicas: 2                                   # add replicas when teacher latency grows (docs/DEPLOY.md)
   selector: { matchLabels: { app.kubernetes.io/name: sopd-teacher } }
-  strategy: { type: RollingUpdate, rollingUpdate: { maxUnavailable: 0, maxSurge: 1 } }
+  # One replica at a time is stopped, then its new pod takes the freed GPU: a surge pod (maxSurge 1)
+  # would need a spare GPU and stay Pending on a full pool, and the rollout with it. Students keep
+  # scoring on the other replicas (a stopped replica withdraws its token before it drains).
+  strategy: { type: RollingUpdate, rollingUpdate: { maxSurge: 0, maxUnavailable: 1 } }
+  # A new pod is "progressing" until /readyz: on a cold cache that includes downloading ~17 GB of
+  # weights (about 30 min at 10 MB/s); the default 600 s would mark the rollout failed meanwhile.
+  progressDeadlineSeconds: 3600
   template:
     metadata:
       labels: { app.kubernetes.io/name: sopd-teacher, app.kubernetes.io/part-of: sopd }
     spec:
       terminationGracePeriodSeconds: 60         # SIGTERM: token withdrawn, queue drained, then exit 0
-      securityContext: { runAsNonRoot: true, runAsUser: 10001, runAsGroup: 10001, fsGroup: 10001 }
+      # the "restricted" Pod Security Standard: non-root, RuntimeDefault seccomp, no escalation, no capabilities
+      securityContext: { runAsNonRoot: true, runAsUser: 10001, runAsGroup: 10001, fsGroup: 10001, seccompProfile: { type: RuntimeDefault } }
+      # GPU nodes: the label the NVIDIA GPU operator / feature discovery sets, and the taint GPU node
+      # pools commonly carry; change both to your cluster's.
+      nodeSelector: { nvidia.com/gpu.present: "true" }
+      tolerations: [{ key: nvidia.com/gpu, operator: Exists, effect: NoSchedule }]
       containers:
         - name: teacher
           image: sopd-teacher:0.1.0
@@ -39,6 +50,7 @@ spec:
           volumeMounts:
             - { name: hf-cache, mountPath: /cache/huggingface }
             - { name: token, mountPath: /run/secrets/sopd, readOnly: true }
+            - { name: hf-token, mountPath: /run/secrets/hf, readOnly: true }
             - { name: zenoh, mountPath: /etc/sopd/zenoh, readOnly: true }
             - { name: shm, mountPath: /dev/shm }
       volumes:
@@ -46,6 +58,8 @@ spec:
           persistentVolumeClaim: { claimName: sopd-hf-cache }
         - name: token
           secret: { secretName: sopd-teacher-token, items: [{ key: token, path: token }] }
+        - name: hf-token                      # optional: the pod starts without it (anonymous downloads)
+          secret: { secretName: sopd-hf-token, optional: true, items: [{ key: token, path: token }] }
         - name: zenoh
           secret: { secretName: sopd-zenoh, items: [{ key: client.json5, path: client.json5 }] }
         - name: shm
@@ -59,3 +73,14 @@ metadata:
 spec:
   selector: { app.kubernetes.io/name: sopd-teacher }
   ports: [{ name: http, port: 8000, targetPort: http }]
+---
+# Voluntary disruptions (node drains, cluster upgrades) take at most one replica at a time, so the
+# pool keeps scoring; the rolling update above is bounded the same way.
+apiVersion: policy/v1
+kind: PodDisruptionBudget
+metadata:
+  name: sopd-teacher
+  labels: { app.kubernetes.io/name: sopd-teacher, app.kubernetes.io/part-of: sopd }
+spec:
+  maxUnavailable: 1
+  selector: { matchLabels: { app.kubernetes.io/name: sopd-teacher } }

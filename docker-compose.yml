@@ -34,7 +34,7 @@ x-teacher: &teacher
   healthcheck:   # healthy = model loaded (/readyz), so the student starts when the replicas can score
     test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=4)"]
     interval: 15s
-    start_period: 900s
+    start_period: 3600s                                  # a probe that passes ends it early; a first download of ~17 GB may take ~30 min
 
 services:
   router:

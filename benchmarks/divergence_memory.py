@@ -51,20 +51,20 @@ def _peak_kib(reset_ok: bool) -> int:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
 
 
-def _make_targets(variant: str, n: int, vocab: int, k: int, lam: float, gen_chunk: int = 64):
+def _make_targets(variant: str, n: int, vocab: int, k: int, temperature: float, gen_chunk: int = 64):
     """Teacher targets. The loss's cost does not depend on the values, so top-k targets are synthetic
     (unique ids per row, a random (k + 1)-bin distribution); full log-probs are built a few rows at
     a time, so building them never needs more memory than they keep."""
     import torch
 
-    from student_worker.divergences import TeacherTargets
+    from student_worker.loss import TeacherTargets
 
     g = torch.Generator().manual_seed(1)
     if variant.startswith("full"):
         logprobs = torch.empty(n, vocab)
         for block in logprobs.split(gen_chunk):
-            block.copy_(torch.log_softmax(4 * torch.randn(block.shape, generator=g) / lam, -1))
-        return TeacherTargets(logprobs=logprobs, temperature=lam)
+            block.copy_(torch.log_softmax(4 * torch.randn(block.shape, generator=g) / temperature, -1))
+        return TeacherTargets(logprobs=logprobs, temperature=temperature)
     base = torch.randperm(vocab, generator=g)[:k]
     shift = torch.randint(0, vocab, (n, 1), generator=g)
     bins = torch.log_softmax(2 * torch.randn(n, k + 1, generator=g), -1)
@@ -73,7 +73,7 @@ def _make_targets(variant: str, n: int, vocab: int, k: int, lam: float, gen_chun
         topk_logprobs=bins[:, :k].half(),
         tail_logprob=bins[:, k].contiguous(),
         entropy=5 * torch.rand(n, generator=g),
-        temperature=lam,
+        temperature=temperature,
     )
 
 
@@ -81,20 +81,21 @@ def run_variant(args: argparse.Namespace) -> dict:
     """One measurement, in this (fresh) process."""
     import torch
 
-    from student_worker.divergences import DivergenceConfig, distillation_loss
+    from student_worker.loss import DivergenceConfig, distillation_loss, normalizer
 
     torch.manual_seed(0)
     n, vocab, k = args.positions, args.vocab, args.k[0]
     logits = torch.randn(n, vocab, requires_grad=True)  # written now, so resident before the baseline
     rss_inputs = _rss_kib()
-    targets = _make_targets(args.variant, n, vocab, k, args.lam)
+    targets = _make_targets(args.variant, n, vocab, k, args.temperature)
     rss_targets = _rss_kib()
     chunk = None if args.variant == "full-naive" else args.chunk_size
-    config = DivergenceConfig(divergence="jsd", select="all", lam=args.lam, chunk_size=chunk)
+    config = DivergenceConfig(divergence="jsd", select="all", temperature=args.temperature, chunk_size=chunk)
     reset_ok = _reset_peak()
     start = time.perf_counter()
     result = distillation_loss(logits, targets, config)
-    result.loss.backward()
+    loss = result.loss_sum / normalizer("selected", result.weighted_count, result.n_tokens)
+    loss.backward()
     seconds = time.perf_counter() - start
     peak = _peak_kib(reset_ok)
     grad_kib = logits.grad.numel() * logits.grad.element_size() // 1024
@@ -102,7 +103,7 @@ def run_variant(args: argparse.Namespace) -> dict:
         "variant": args.variant,
         "k": k,
         "chunk_size": chunk,
-        "loss": result.loss.item(),
+        "loss": loss.item(),
         "seconds": seconds,
         "targets_mib": (rss_targets - rss_inputs) / 1024,
         "peak_mib": (peak - rss_inputs - grad_kib) / 1024,
@@ -113,7 +114,7 @@ def run_variant(args: argparse.Namespace) -> dict:
 
 def _spawn(args: argparse.Namespace, variant: str, k: int | None) -> dict:
     cmd = [sys.executable, str(Path(__file__).resolve()), "--variant", variant, "--positions", str(args.positions),
-           "--vocab", str(args.vocab), "--chunk-size", str(args.chunk_size), "--lam", str(args.lam)]
+           "--vocab", str(args.vocab), "--chunk-size", str(args.chunk_size), "--temperature", str(args.temperature)]
     if k is not None:
         cmd += ["--k", str(k)]
     env = {**os.environ, "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
@@ -129,7 +130,7 @@ def main() -> None:
     parser.add_argument("--vocab", type=int, default=151_936, help="V vocabulary size (default: Qwen's 151,936)")
     parser.add_argument("--k", type=int, nargs="+", default=[20, 64, 256], help="top-k sizes (default 20 64 256)")
     parser.add_argument("--chunk-size", type=int, default=256, help="positions per chunk (default 256)")
-    parser.add_argument("--lam", type=float, default=2.0, help="temperature (default 2.0)")
+    parser.add_argument("--temperature", type=float, default=2.0, help="the divergence's temperature, lambda (default 2.0)")
     parser.add_argument("--skip-naive", action="store_true", help="skip the naive path (~11 [N, V] fp32 buffers)")
     parser.add_argument("--full-chunked", action="store_true", help="also run full-vocabulary targets, chunked")
     parser.add_argument("--variant", help=argparse.SUPPRESS)  # internal: run one variant and print JSON

@@ -40,9 +40,9 @@ def build_parser() -> argparse.ArgumentParser:
 
         train.add_cli(student)
     if _wants(("eval",)):
-        from student_worker import evaluate
+        from student_worker import task_eval
 
-        evaluate.add_cli(groups)
+        task_eval.add_cli(groups)
     if _wants(("demo",)):  # light to register: its stages import torch only when they run
         from sopd import demo
 

@@ -124,7 +124,7 @@ class Evaluator:
             from models.loading import load_model, load_processor
             from models.sentence import SentenceEncoder
             from student_worker.data import load_records
-            from student_worker.evaluate import evaluate, write_outputs
+            from student_worker.task_eval import evaluate, write_outputs
 
             t0 = time.monotonic()
             if self._records is None:

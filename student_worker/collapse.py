@@ -58,14 +58,35 @@ class RolloutStats:
     def of(cls, answers: Sequence[Sequence[int]], max_new_tokens: int, eos_ids: Sequence[int],
            nll: float | None = None, texts: Sequence[str] | None = None,
            parser: Callable[[str], bool] | None = None) -> RolloutStats:
-        eos = set(eos_ids)
-        n = max(1, len(answers))
-        rep = sum(repetition(list(a)) for a in answers) / n
-        cut = sum(len(a) >= max_new_tokens and (not a or a[-1] not in eos) for a in answers) / n
-        parse = None
-        if parser is not None and texts is not None:
-            parse = sum(bool(parser(t)) for t in texts) / max(1, len(texts))
-        return cls(repetition=rep, truncated=cut, nll=nll, parse_rate=parse)
+        """The statistics of one set of answers (see `rollout_sums`)."""
+        rep, cut, parsed = rollout_sums(answers, max_new_tokens, eos_ids, texts=texts, parser=parser)
+        return cls.from_sums(len(answers), repetition=rep, truncated=cut, nll=nll, parsed=parsed)
+
+    @classmethod
+    def from_sums(cls, n_answers: float, *, repetition: float, truncated: float, nll: float | None = None,
+                  parsed: float | None = None) -> RolloutStats:
+        """The means of `rollout_sums` over ``n_answers`` answers (summed over micro-batches and
+        ranks first, as the trainer does)."""
+        n = max(1.0, n_answers)
+        return cls(repetition=repetition / n, truncated=truncated / n, nll=nll,
+                   parse_rate=parsed / n if parsed is not None else None)
+
+
+def rollout_sums(answers: Sequence[Sequence[int]], max_new_tokens: int, eos_ids: Sequence[int], *,
+                 texts: Sequence[str] | None = None,
+                 parser: Callable[[str], bool] | None = None) -> tuple[float, float, float | None]:
+    """The per-answer rules, summed over ``answers``: (repetition, truncated, parsed).
+
+    truncated: an answer that hit max_new_tokens without ending in EOS; parsed: the ``texts``
+    (the answers decoded) that ``parser`` reads, None without a parser.
+    """
+    eos = set(eos_ids)
+    rep = sum(repetition(list(a)) for a in answers)
+    cut = sum(len(a) >= max_new_tokens and (not a or a[-1] not in eos) for a in answers)
+    parsed = None
+    if parser is not None and texts is not None:
+        parsed = sum(bool(parser(t)) for t in texts)
+    return float(rep), float(cut), parsed
 
 
 @dataclass

@@ -7,12 +7,13 @@ the checkpoint's config, so a resumed run is the same run unless a flag says oth
 
 Optimisation defaults are the paper's (lr 1e-5, cosine schedule, warm-up 0.1 of the steps,
 lambda 2.0, 5 epochs); the `sopd` method's selection and anchors are this project's, chosen by
-measurement (docs/RESULTS.md): tau is automatic (`student_worker/tau.py`), the positions left out
+measurement (docs/RESULTS.md): tau is automatic (`student_worker/loss/tau.py`), the positions left out
 count at weight 0.1, and labelled records add an SFT term. `--preset paper` is the paper's exact
 loss (tau 1.5 nats, nothing else counts, no SFT term).
 
-Precedence: defaults < preset < YAML file < flags (< nothing: a resumed run starts from its
-checkpoint's config, under the YAML file and the flags).
+Precedence, lowest first (`from_args`): defaults < the checkpoint's config (on `--resume`) < a
+preset named in the YAML file or the flags < the YAML file < the flags. A resumed run's
+checkpoint config already holds what its own preset gave, so only a preset named again applies.
 """
 
 from __future__ import annotations
@@ -29,10 +30,11 @@ from pathlib import Path
 
 import yaml
 
-from student_worker.methods import METHODS
+from student_worker.loss.methods import METHODS
+from student_worker.loss.objective import NORMALIZE
+from student_worker.loss.selection import SELECTIONS as RULES
 
-SELECTIONS = ("auto", "all", "entropy", "quantile")
-NORMALIZE = ("selected", "tokens", "sum")
+SELECTIONS = ("auto", *RULES)  # auto: the method's own rule
 SCHEDULES = ("cosine", "linear", "constant")
 PARALLEL = ("ddp", "fsdp")
 EVAL_ANSWERS = ("auto", "reference", "sampled")
@@ -197,13 +199,13 @@ class TrainConfig:
             raise ConfigError(f"tau: {self.tau!r} is neither a number of nats nor auto") from None
 
     @property
-    def w(self) -> float:
-        """The unselected weight in force: the flag, else the method's."""
+    def effective_unselected_weight(self) -> float:
+        """w, the unselected weight in force: `unselected_weight` when given, else the method's."""
         return self.unselected_weight if self.unselected_weight is not None else METHODS[self.method].unselected_weight
 
     @property
-    def sft_anchor(self) -> float:
-        """The SFT-term weight in force (on-policy methods only): the flag, else the method's."""
+    def effective_sft_weight(self) -> float:
+        """The SFT-term weight in force (on-policy methods only): `sft_weight` when given, else the method's."""
         if not self.on_policy:
             return 0.0
         return self.sft_weight if self.sft_weight is not None else METHODS[self.method].sft_weight
@@ -348,14 +350,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def from_args(args: argparse.Namespace, base: TrainConfig | None = None) -> TrainConfig:
-    """Build the config: `base` (e.g. a checkpoint's) or defaults, then --config, then flags."""
+    """Build the config: `base` (a checkpoint's) or defaults, then a named preset, then --config, then flags."""
     data = base.to_dict() if base is not None else {}
     yaml_data = _coerce_all(_read_yaml(args.config), str(args.config)) if getattr(args, "config", None) else {}
     flags = {name: getattr(args, name) for name in [*DEPRECATED, *_fields()] if getattr(args, name, None) is not None}
     flags = _coerce_all(flags, "command line")
     # A preset named now goes under the YAML file and the flags; a resumed run's checkpoint config
     # already holds the values its preset gave (and the flags that overrode them).
-    preset = flags.get("preset") or yaml_data.get("preset") or (None if base is not None else data.get("preset"))
+    preset = flags.get("preset") or yaml_data.get("preset")
     data.update(_preset(preset, "preset"))
     data.update(yaml_data)
     data.update(flags)

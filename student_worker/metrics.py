@@ -21,7 +21,7 @@ class StepTotals:
 
     loss_sum: float = 0.0  # the whole objective (the SFT anchor's CE alone is sft_sum)
     n_selected: float = 0.0
-    n_weighted: float = 0.0  # n_selected + w * the rest: the "selected" normaliser
+    weighted_count: float = 0.0  # n_selected + w * the rest: what the "selected" normaliser counts
     n_tokens: float = 0.0
     entropy_sum: float = 0.0
     n_answers: float = 0.0

@@ -71,8 +71,10 @@ def wrap_student(model, cfg: TrainConfig, dist: DistInfo, *, fsdp: bool, has_tex
     return DDP(model, device_ids=ids, find_unused_parameters=unused)
 
 
-def eos_ids(model, tokenizer) -> tuple[int, ...]:
-    """The generation config's EOS ids (Qwen: <|im_end|>, <|endoftext|>), the tokenizer's first."""
+def eos_and_pad(model, tokenizer) -> tuple[tuple[int, ...], int]:
+    """(EOS ids, pad id) of the student's generation: the generation config's EOS ids (Qwen:
+    <|im_end|>, <|endoftext|>) with the tokenizer's first; the tokenizer's pad, else the first EOS.
+    Rollouts, held-out answers and `sopd eval` all take them from here."""
     ids = getattr(model.generation_config, "eos_token_id", None)
     ids = [ids] if isinstance(ids, int) else list(ids or [])
     first = tokenizer.eos_token_id
@@ -80,7 +82,8 @@ def eos_ids(model, tokenizer) -> tuple[int, ...]:
         ids = [first] + [i for i in ids if i != first]
     if not ids:
         raise ConfigError("model: neither the generation config nor the tokenizer names an EOS token")
-    return tuple(ids)
+    pad = tokenizer.pad_token_id
+    return tuple(ids), int(pad if pad is not None else ids[0])
 
 
 def no_sync(model):

@@ -1,23 +1,40 @@
 """The trainer's teacher: parse `--teacher`, connect, check that it can score this student, score.
 
-`attach` is what the recipe calls at set-up; `timed_score` is one request of a step. The teacher is
-either a `protocol.client.TeacherClient` (HTTP or zenoh addresses) or, for `local:DIR`, a
+`attach` is what the recipe calls at set-up; `TeacherScorer` sends a micro-batch's requests and
+joins their replies (`timed_score` is one request). The teacher is either a
+`protocol.client.TeacherClient` (HTTP or zenoh addresses) or, for `local:DIR`, a
 `teacher_server.local.LocalTeacher` (the engine in this process) with the same interface.
+
+How a failed join ends the step (`StepAborted.reason`), and so the run's exit code:
+
+- "unreachable": no replica answered before `teacher_deadline` (`TeacherUnavailable`): exit 3,
+  resume once the teacher is back;
+- "refused": the teacher answered with an error it will give again (a 4xx: `invalid_answer_token`,
+  `too_long`, `unauthorized`, a bad request), or replies that do not match the answers sent: exit
+  2, a usage or version mismatch to fix before resuming;
+- "signal": a stop signal arrived while waiting: exit 143.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
+from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
 from protocol.auth import TokenError, read_token
-from protocol.client import RetryPolicy, TeacherClient
+from protocol.client import RetryPolicy, TeacherClient, TeacherUnavailable
+from protocol.errors import ErrorCode, SopdError
 from protocol.fingerprint import compare, fingerprint, tokenizer_vocab
 from protocol.schema import ScoreReply, TeacherInfo
+from student_worker import distributed as dist_utils
 from student_worker.config import ConfigError, TrainConfig
+from student_worker.loss import TeacherTargets
+from student_worker.metrics import StepTotals
+from student_worker.rollout import MicroBatch, teacher_messages
 
 LOCAL_TEACHER = "local:"
 SHOWN_EXTRA_IDS = 8  # a warning names at most this many teacher-only ids
@@ -25,6 +42,15 @@ SHOWN_EXTRA_IDS = 8  # a warning names at most this many teacher-only ids
 
 class AttachError(RuntimeError):
     """The teacher cannot score this student's answers (tokenizer, vocabulary, modality, limits)."""
+
+
+class StepAborted(RuntimeError):
+    """The step could not complete on some rank; `reason` is "unreachable", "refused" or "signal"
+    (see the module docstring), `message` what to show for the first two."""
+
+    def __init__(self, reason: str, message: str | None = None):
+        super().__init__(message or reason)
+        self.reason, self.message = reason, message
 
 
 # ---------------------------------------------------------------------------------------------
@@ -161,3 +187,70 @@ def timed_score(client, messages, answers, images, cfg: TrainConfig) -> tuple[Sc
                          # fp32 when the exact loss is asked for; fp16 (6 bytes an entry) otherwise
                          logprobs_dtype="float32" if cfg.full_logprobs else "float16")
     return reply, (time.perf_counter() - t0) * 1e3
+
+
+class TeacherScorer:
+    """A micro-batch's teacher requests: `submit` sends one per prompt on a thread pool, `join`
+    waits for them and returns the targets. Every rank joins in step: all agree before anyone
+    goes on, so a failure on one rank aborts the step on all.
+
+    stopping: returns True once a stop signal arrived (the wait gives up, "signal").
+    """
+
+    def __init__(self, client, cfg: TrainConfig, stopping: Callable[[], bool]):
+        self.client, self.cfg, self.stopping = client, cfg, stopping
+        self.pool = ThreadPoolExecutor(max_workers=cfg.teacher_workers, thread_name_prefix="teacher")
+
+    def submit(self, mb: MicroBatch, records) -> None:
+        """One request per prompt of `mb` (`records`: the list its prompts index), in flight."""
+        for prompt, answers in zip(mb.prompts, mb.answers):
+            messages, images = teacher_messages(records[prompt.index], prompt.image_bytes)
+            mb.futures.append(self.pool.submit(timed_score, self.client, messages, answers, images, self.cfg))
+
+    def join(self, mb: MicroBatch, totals: StepTotals | None = None) -> TeacherTargets:
+        """Wait for every reply of the micro-batch -> its targets, in answer order.
+
+        The client retries a missing teacher by itself until `teacher_deadline`. Raises
+        StepAborted on every rank when any rank's teacher was unreachable or refused, or a stop
+        signal came first; any other exception is a bug and is raised as it is.
+        """
+        t0 = time.perf_counter()
+        pending, error = set(mb.futures), None
+        while pending and error is None and not self.stopping():
+            done, pending = wait(pending, timeout=0.2, return_when=FIRST_EXCEPTION)
+            error = next((f.exception() for f in done if f.exception() is not None), None)
+        if error is None and not pending:
+            error = _length_mismatch(mb)
+        unreachable = isinstance(error, TeacherUnavailable)
+        # [unreachable, refused, stopped], the worst of every rank
+        flags = dist_utils.all_reduce([float(unreachable), float(error is not None and not unreachable),
+                                       float(bool(pending) and error is None)], op="max")
+        if any(flags):
+            for f in mb.futures:
+                f.cancel()
+            if error is not None and not isinstance(error, SopdError):
+                raise error  # a bug, not a teacher fault: show the traceback
+            if flags[0] or flags[1]:
+                message = f"teacher error: {error}" if error is not None else "the teacher failed on another rank"
+                raise StepAborted("unreachable" if flags[0] else "refused", message)
+            raise StepAborted("signal")
+        if totals is not None:
+            totals.wait_ms += (time.perf_counter() - t0) * 1e3
+            for f in mb.futures:
+                totals.teacher_ms += f.result()[1]
+                totals.n_requests += 1
+        return TeacherTargets.from_replies([f.result()[0] for f in mb.futures], full=self.cfg.full_logprobs)
+
+    def close(self) -> None:
+        """Cancel what is queued; the client's close ends retry loops still running on the pool."""
+        self.pool.shutdown(wait=False, cancel_futures=True)
+        self.client.close()
+
+
+def _length_mismatch(mb: MicroBatch) -> SopdError | None:
+    """A reply whose lengths differ from the answers sent: a protocol mismatch, not an outage."""
+    for f, answers in zip(mb.futures, mb.answers):
+        sent = [len(a) for a in answers]
+        if f.result()[0].lengths != sent:
+            return SopdError(ErrorCode.INVALID_REQUEST, f"teacher reply lengths {f.result()[0].lengths} do not match the answers {sent}")
+    return None

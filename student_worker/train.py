@@ -13,19 +13,16 @@ One optimizer step = `grad_accum` micro-batches; a micro-batch is `batch_size` p
 2. the teacher requests go out (one per prompt, all in flight on a thread pool) ...
 3. ... while the student runs its own forward on prompt + answers;
 4. join the teacher replies (the client retries while the teacher is away; the step waits, it is
-   never skipped); the objective (`objective.py`): the divergence summed over the selected tokens,
-   the positions left out at weight w, the SFT anchor on labelled records' references;
-5. backward of that *sum*; after the last micro-batch the gradients are divided once by the global
-   (weighted) count of selected tokens (all ranks, all micro-batches), so the step is exactly the
-   step of one process on the global batch. DDP and FSDP average gradients over ranks, which the
+   never skipped); the objective (`loss/objective.py`): the divergence summed over the selected
+   tokens, the positions left out at weight w, the SFT anchor on labelled records' references;
+5. backward of that *sum*; after the last micro-batch the gradients are divided once by the
+   normaliser (`loss.normalizer`) of the global counts (all ranks, all micro-batches), so the step
+   is exactly the step of one process on the global batch. DDP and FSDP average gradients over ranks, which the
    loss undoes by multiplying by world_size;
 6. clip, AdamW, LR schedule; metrics (the tau in use, the selected fraction, the rollouts'
    health); the collapse guard; checkpoint every `save_every` steps and on SIGTERM.
 
-If a teacher stays away longer than `teacher_deadline`, the run stops with a checkpoint of the last
-completed step and exit code 3; `--resume OUT` continues it. SIGTERM (or a first Ctrl-C) finishes
-the current step, writes a checkpoint and exits with code 143. With `--collapse-guard stop`, a run
-whose rollouts degenerate for several steps in a row stops with a checkpoint and exit code 4.
+Exit codes (also in `--help`): see `EXIT_CODES`.
 """
 
 from __future__ import annotations
@@ -35,27 +32,25 @@ import contextlib
 import signal
 import sys
 import time
-from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from protocol.errors import ErrorCode, SopdError
+from protocol.client import TeacherUnavailable
+from protocol.errors import SopdError
 from models.special_tokens import forbidden_answer_ids
-from student_worker import checkpoint, heldout, teacher
+from student_worker import checkpoint, teacher
 from student_worker import distributed as dist_utils
 from student_worker.config import ConfigError, TrainConfig, from_args, launch_command
-from student_worker.collapse import CollapseGuard, RolloutStats, repetition, sampled_nll
+from student_worker.collapse import CollapseGuard, RolloutStats, rollout_sums, sampled_nll
 from student_worker.data import DataError, ShardedBatches, load_records, require_references
-from student_worker.divergences import TeacherTargets, sft_loss
-from student_worker.methods import METHODS
+from student_worker.heldout import HeldOut
+from student_worker.loss import METHODS, Objective, sft_loss
 from student_worker.metrics import MetricsLogger, NullLogger, StepTotals, plot_curves
-from student_worker.objective import Objective
 from student_worker.rollout import (
     MicroBatch,
     SamplingConfig,
-    StudentPrompt,
     answer_logits,
     build_answer_batch,
     generate,
@@ -63,21 +58,26 @@ from student_worker.rollout import (
     reference_answer,
     render_prompt,
     rollout_seed,
-    teacher_messages,
     tokenizer_of,
 )
-from student_worker.student import build_optimizer, clip_grad_norm, eos_ids, load_student, lr_factor, no_sync, unsharded, wrap_student
-from student_worker.teacher import AttachError
+from student_worker.student import build_optimizer, clip_grad_norm, eos_and_pad, load_student, lr_factor, no_sync, unsharded, wrap_student
+from student_worker.teacher import AttachError, StepAborted, TeacherScorer
 
 EXIT_OK, EXIT_USAGE, EXIT_TEACHER, EXIT_COLLAPSE, EXIT_SIGNAL = 0, 2, 3, 4, 143
 
-
-class StepAborted(RuntimeError):
-    """The step could not complete on some rank: teacher past its deadline, or a stop signal."""
-
-    def __init__(self, reason: str, teacher_error: str | None = None):
-        super().__init__(reason)
-        self.reason, self.teacher_error = reason, teacher_error
+EXIT_CODES = f"""exit codes:
+  {EXIT_OK}    done: every step ran; the last checkpoint is in OUT
+  {EXIT_USAGE}    usage: a wrong flag, config, data file or checkpoint; a teacher that cannot score this
+       student (tokenizer, vocabulary, limits); or a teacher that refused a request (a 4xx:
+       invalid_answer_token, too_long, unauthorized, a bad request) or sent replies that do not
+       match the answers. Mid-run, a checkpoint of the last completed step is written first and
+       the teacher's message is shown: fix the cause, then --resume OUT
+  {EXIT_TEACHER}    teacher unreachable: no replica answered within --teacher-deadline seconds; mid-run,
+       a checkpoint of the last completed step is written: --resume OUT once the teacher is back
+  {EXIT_COLLAPSE}    --collapse-guard stop: the rollouts degenerated for several steps in a row; a
+       checkpoint is written
+  {EXIT_SIGNAL}  SIGTERM or a first Ctrl-C: the current step finished and a checkpoint is written"""
+"""The `--help` epilog of `sopd student train`: every exit code and what to do about it."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -94,8 +94,7 @@ class Recipe:
         self.out = Path(cfg.out)
         self.dist = dist_utils.info()
         self.stop_requested = False
-        self.client = None  # a TeacherClient, or a LocalTeacher (same interface); see teacher.connect_teacher
-        self.pool: ThreadPoolExecutor | None = None
+        self.scorer: TeacherScorer | None = None  # None: a method without a teacher (sft)
         self.log = NullLogger()
         self._old_handlers: dict = {}
 
@@ -114,7 +113,7 @@ class Recipe:
         6. the loss;
         7. optimizer and LR schedule;
         8. the resumed state, when resuming;
-        9. the metrics log and the signal handlers.
+        9. the held-out evaluation, the metrics log and the signal handlers.
         """
         self._setup_distributed()
         self._setup_data()
@@ -161,19 +160,19 @@ class Recipe:
         self.student_rows = model_info(self.cfg.model)["vocab_size"]
 
     def _attach_teacher(self) -> None:
-        """The teacher and the pool that keeps one request per prompt in flight; sets the ids the
+        """The teacher's scorer, which keeps one request per prompt in flight; sets the ids the
         student must never sample (none for methods without a teacher)."""
         cfg = self.cfg
         self.suppress: set[int] = set()
         if not METHODS[cfg.method].needs_teacher:
             return
-        self.client, info, attachment = teacher.attach(cfg, self.device, self.tokenizer, student_rows=self.student_rows,
-                                                       needs_images=self.needs_images)
+        client, info, attachment = teacher.attach(cfg, self.device, self.tokenizer, student_rows=self.student_rows,
+                                                  needs_images=self.needs_images)
         if attachment.warning:
             dist_utils.print0(attachment.warning)
         self.suppress = set(attachment.suppress)
-        self.pool = ThreadPoolExecutor(max_workers=cfg.teacher_workers, thread_name_prefix="teacher")
-        dist_utils.print0(f"teacher {info.model} ({info.model_type}, {info.device}) at {', '.join(self.client.endpoints)}")
+        self.scorer = TeacherScorer(client, cfg, stopping=lambda: self.stop_requested)
+        dist_utils.print0(f"teacher {info.model} ({info.model_type}, {info.device}) at {', '.join(client.endpoints)}")
 
     def _setup_student(self) -> None:
         cfg = self.cfg
@@ -183,8 +182,7 @@ class Recipe:
         n_train = sum(p.numel() for p in self.params)
         dist_utils.print0(f"student {cfg.model}: {n_train:,} trainable parameters; {self.dist.world_size} rank(s) on {self.device}"
                           + (" (FSDP)" if self.fsdp else ""))
-        self.eos_ids = eos_ids(self.hf, self.tokenizer)
-        self.pad_id = self.tokenizer.pad_token_id if self.tokenizer.pad_token_id is not None else self.eos_ids[0]
+        self.eos_ids, self.pad_id = eos_and_pad(self.hf, self.tokenizer)
         self.sampling = SamplingConfig(
             n=cfg.samples_per_prompt, temperature=cfg.sample_temperature, top_p=cfg.top_p,
             max_new_tokens=cfg.max_new_tokens, eos_ids=self.eos_ids, pad_id=self.pad_id,
@@ -227,8 +225,12 @@ class Recipe:
             self.out.mkdir(parents=True, exist_ok=True)
             self.log = MetricsLogger(self.out / "metrics.jsonl", total_steps=self.total_steps, start_step=self.step,
                                      progress=self.cfg.progress)
-        self._eval_targets: list | None = None
-        self._encoder = None  # the Sentence-BERT encoder, loaded at the first task evaluation
+        self.heldout = None
+        if self.eval_records:
+            self.heldout = HeldOut(self.eval_records, cfg=self.cfg, dist=self.dist, hf=self.hf, model=self.model,
+                                   processor=self.processor, sampling=self.sampling, device=self.device, fsdp=self.fsdp,
+                                   autocast=self.autocast, scorer=self.scorer, objective=self.objective, out=self.out,
+                                   resumed=self.ckpt is not None)
         self._install_signal_handlers()
 
     def _install_signal_handlers(self) -> None:
@@ -251,8 +253,8 @@ class Recipe:
     def train(self) -> int:
         cfg = self.cfg
         try:
-            if self.eval_records and self.step == 0:
-                heldout.evaluate(self)
+            if self.heldout is not None and self.step == 0:
+                self.log.log(self.heldout.measure(self.step))
             while self.step < self.total_steps:
                 position, rng = self.batches.state_dict(), checkpoint.rng_state()
                 try:
@@ -279,18 +281,22 @@ class Recipe:
                     return EXIT_COLLAPSE
                 if cfg.save_every and self.step % cfg.save_every == 0 and self.step < self.total_steps:
                     self._save()
-                if self.eval_records and cfg.eval_every and self.step % cfg.eval_every == 0 and self.step < self.total_steps:
-                    heldout.evaluate(self)
-            if self.eval_records:
-                heldout.evaluate(self)
+                if self.heldout is not None and cfg.eval_every and self.step % cfg.eval_every == 0 and self.step < self.total_steps:
+                    self.log.log(self.heldout.measure(self.step))
+            if self.heldout is not None:
+                self.log.log(self.heldout.measure(self.step))
         except StepAborted as e:
             path = self._save()
-            if e.teacher_error is None:
+            if e.reason == "signal":
                 self.log.write(f"stopped by signal before step {self.step + 1}; checkpoint {path}; resume with --resume {self.out}")
                 return EXIT_SIGNAL
-            self._error(f"stopping: {e.teacher_error}\ncheckpoint of step {self.step} written to {path}; "
-                        f"resume with --resume {self.out} once the teacher is back")
-            return EXIT_TEACHER
+            if e.reason == "unreachable":
+                self._error(f"stopping: {e.message}\ncheckpoint of step {self.step} written to {path}; "
+                            f"resume with --resume {self.out} once the teacher is back")
+                return EXIT_TEACHER
+            self._error(f"stopping: the teacher refused this run's requests: {e.message}\ncheckpoint of step {self.step} "
+                        f"written to {path}; fix the cause (flags, data, token, versions), then resume with --resume {self.out}")
+            return EXIT_USAGE
         path = self._save()
         self.log.write(f"done: {self.step} steps; checkpoint {path}")
         return EXIT_OK
@@ -307,19 +313,20 @@ class Recipe:
             epoch, indices = self.batches.next()
             mb = self._rollout(epoch, indices, totals)
             # 2. teacher requests in flight ...
-            self._submit(mb)
+            if self.scorer is not None:
+                self.scorer.submit(mb, self.records)
             # Gradients are reduced across ranks only on the last micro-batch.
             sync = contextlib.nullcontext() if last or not self.dist.is_distributed else no_sync(self.model)
             with sync:
                 # 3. ... while the student computes its own logits (rollouts, then the SFT anchor's
                 #    reference rows, in one forward)
                 batch = build_answer_batch(mb.prompts + mb.ref_prompts, mb.answers + mb.refs, self.pad_id, self.device)
-                with self._autocast():
+                with self.autocast():
                     logits = answer_logits(self.model, batch)
                 n_roll = sum(len(a) for answers in mb.answers for a in answers)
                 # 4. join the teacher, then the summed per-token divergence
                 try:
-                    targets = self._join(mb, totals)
+                    targets = self.scorer.join(mb, totals) if self.scorer is not None else None
                 except StepAborted:
                     # Every rank aborts together: close the forward with a zero backward, so
                     # DDP/FSDP are not left waiting for gradients when the checkpoint is written.
@@ -343,7 +350,7 @@ class Recipe:
                 (loss_sum * world).backward()
             totals.loss_sum += float(loss_sum.detach())
             totals.n_selected += result.n_selected
-            totals.n_weighted += result.weighted_count
+            totals.weighted_count += result.weighted_count
             totals.n_tokens += result.n_tokens
             totals.entropy_sum += (result.mean_teacher_entropy or 0.0) * result.n_tokens
             totals.n_answers += sum(len(answers) for answers in mb.answers)
@@ -352,7 +359,7 @@ class Recipe:
         # 5b. one all-reduce of every count and sum (and the stop flag), then divide once
         *summed, stop = dist_utils.all_reduce(totals.as_list() + [float(self.stop_requested)])
         g = StepTotals(*summed)
-        count = self._count(g.n_weighted, g.n_tokens, g.anchor_count)
+        count = self.objective.count(g.weighted_count, g.n_tokens, g.anchor_count)
         tau = self.objective.tau  # the one this step selected with; end_step moves it for the next
         self.objective.end_step()
         for p in self.params:
@@ -366,7 +373,7 @@ class Recipe:
         self.scheduler.step()
         self.optimizer.zero_grad(set_to_none=True)
 
-        stats = g.report(count=count, world_size=world, elapsed_s=time.perf_counter() - t0, has_teacher=self.client is not None)
+        stats = g.report(count=count, world_size=world, elapsed_s=time.perf_counter() - t0, has_teacher=self.scorer is not None)
         stats["tau"] = tau
         # 7. the collapse guard, on the global rollout statistics (every rank decides alike)
         reasons, collapsed = self._watch(g)
@@ -376,47 +383,38 @@ class Recipe:
     def _watch(self, g: StepTotals) -> tuple[list[str], bool]:
         if self.guard is None or not g.n_answers:
             return [], False
-        health = RolloutStats(repetition=g.rep_sum / g.n_answers, truncated=g.cut_sum / g.n_answers,
-                              nll=g.nll_sum / g.n_tokens if g.n_tokens else None,
-                              parse_rate=g.parse_sum / g.n_answers if self.cfg.answer_format != "none" else None)
+        health = RolloutStats.from_sums(g.n_answers, repetition=g.rep_sum, truncated=g.cut_sum,
+                                        nll=g.nll_sum / g.n_tokens if g.n_tokens else None,
+                                        parsed=g.parse_sum if self.cfg.answer_format != "none" else None)
         reasons, collapsed = self.guard.check(health)
         if reasons and self.guard.unhealthy_run == 1:
             self.log.write(f"warning: step {self.step + 1}: the rollouts look degenerate ({'; '.join(reasons)}); "
                            "a collapse may be starting")
         return reasons, collapsed
 
-    def _count(self, n_selected: float, n_tokens: float, anchor_count: float = 0.0) -> float:
-        """The loss normaliser: the (weighted) selected tokens, all answer tokens, or 1 (sft: answer
-        tokens); the SFT anchor's weighted reference tokens are added to it (see objective.py)."""
-        mode = self.cfg.normalize if METHODS[self.cfg.method].needs_teacher else "tokens"
-        if mode == "sum":
-            return 1.0
-        return max(1.0, (n_selected if mode == "selected" else n_tokens) + anchor_count)
-
     # ---- the pieces of a step ----------------------------------------------------------------
-
-    def _prompt(self, index: int, records=None) -> StudentPrompt:
-        """The student's rendering of a record (not cached: pixel values of a large dataset would
-        not fit in memory, and decoding a few images per step costs little next to sampling)."""
-        records = records if records is not None else self.records
-        return render_prompt(records[index], self.processor)
 
     def _rollout(self, epoch: int, indices: list[int], totals: StepTotals) -> MicroBatch:
         t0 = time.perf_counter()
-        prompts = [self._prompt(i) for i in indices]
+        # Rendered each time, not cached: pixel values of a large dataset would not fit in memory,
+        # and decoding a few images per step costs little next to sampling.
+        prompts = [render_prompt(self.records[i], self.processor) for i in indices]
         if self.cfg.on_policy:
             with unsharded(self.hf) if self.fsdp else contextlib.nullcontext():
                 answers = generate(self.hf, prompts, self.sampling, [rollout_seed(self.cfg.seed, epoch, p.index) for p in prompts])
             if self.suppress:
                 _check_shared(answers, self.suppress)
             flat = [a for prompt_answers in answers for a in prompt_answers]
-            totals.rep_sum += sum(repetition(a) for a in flat)
-            totals.cut_sum += sum(len(a) >= self.sampling.max_new_tokens and a[-1] not in self.eos_ids for a in flat if a)
+            texts = parser = None
             if self.cfg.answer_format == "navigation":
                 from task.answer import parse_answer
 
                 texts = self.tokenizer.batch_decode(flat, skip_special_tokens=True)
-                totals.parse_sum += sum(parse_answer(text).action is not None for text in texts)
+                parser = lambda text: parse_answer(text).action is not None  # noqa: E731
+            rep, cut, parsed = rollout_sums(flat, self.sampling.max_new_tokens, self.eos_ids, texts=texts, parser=parser)
+            totals.rep_sum += rep
+            totals.cut_sum += cut
+            totals.parse_sum += parsed or 0
         else:
             answers = [[reference_answer(self.records[i], self.tokenizer, self.eos_ids[0])] for i in indices]
         mb = MicroBatch(prompts, answers)
@@ -428,50 +426,8 @@ class Recipe:
         totals.rollout_ms += (time.perf_counter() - t0) * 1e3
         return mb
 
-    def _submit(self, mb: MicroBatch, records=None) -> None:
-        if self.client is None:
-            return
-        records = records if records is not None else self.records
-        for prompt, answers in zip(mb.prompts, mb.answers):
-            messages, images = teacher_messages(records[prompt.index], prompt.image_bytes)
-            mb.futures.append(self.pool.submit(teacher.timed_score, self.client, messages, answers, images, self.cfg))
-
-    def _join(self, mb: MicroBatch, totals: StepTotals | None) -> TeacherTargets | None:
-        """Wait for every reply of the micro-batch; all ranks agree before anyone goes on.
-
-        While waiting, a stop signal is honoured (the step is abandoned). The client retries a
-        missing teacher by itself until `teacher_deadline`; past that its error ends the run.
-        """
-        if self.client is None:
-            return None
-        t0 = time.perf_counter()
-        pending, error = set(mb.futures), None
-        while pending and error is None and not self.stop_requested:
-            done, pending = wait(pending, timeout=0.2, return_when=FIRST_EXCEPTION)
-            error = next((f.exception() for f in done if f.exception() is not None), None)
-        failed = [float(error is not None), float(bool(pending) and error is None)]
-        failed = dist_utils.all_reduce(failed, op="max")
-        if failed[0] or failed[1]:
-            for f in mb.futures:
-                f.cancel()
-            if error is not None and not isinstance(error, SopdError):
-                raise error  # a bug, not a teacher fault: show the traceback
-            message = None
-            if failed[0]:
-                message = f"teacher error: {error}" if error is not None else "the teacher failed on another rank"
-            raise StepAborted("teacher" if failed[0] else "signal", teacher_error=message)
-        if totals is not None:
-            totals.wait_ms += (time.perf_counter() - t0) * 1e3
-            for f in mb.futures:
-                totals.teacher_ms += f.result()[1]
-                totals.n_requests += 1
-        replies = [f.result()[0] for f in mb.futures]
-        for reply, answers in zip(replies, mb.answers):
-            if reply.lengths != [len(a) for a in answers]:
-                raise SopdError(ErrorCode.INTERNAL, f"teacher reply lengths {reply.lengths} do not match the answers {[len(a) for a in answers]}")
-        return TeacherTargets.from_replies(replies, full=self.cfg.full_logprobs)
-
-    def _autocast(self):
+    def autocast(self):
+        """The context of every student forward: bf16 autocast on GPU (`autocast_bf16`), else none."""
         enabled = self.device.type == "cuda" and self.cfg.autocast_bf16
         return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=enabled)
 
@@ -497,10 +453,8 @@ class Recipe:
     def cleanup(self) -> None:
         for sig, old in self._old_handlers.items():
             signal.signal(sig, old)
-        if self.pool is not None:
-            self.pool.shutdown(wait=False, cancel_futures=True)
-        if self.client is not None:
-            self.client.close()  # also ends retry loops still running on the pool's threads
+        if self.scorer is not None:
+            self.scorer.close()
         self.log.close()
         if self.dist.is_main and (self.out / "metrics.jsonl").exists():
             plot_curves(self.out / "metrics.jsonl", self.out / "curves.png")
@@ -536,7 +490,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
 
 
 def train(cfg: TrainConfig, command: list[str] | None = None) -> int:
-    """Run one training job; returns the exit code (0 done, 3 teacher gone, 143 stopped by signal)."""
+    """Run one training job; returns the exit code (`EXIT_CODES`)."""
     recipe = Recipe(cfg.validate(), command)
     try:
         recipe.setup()
@@ -552,9 +506,12 @@ def run_cli(args: argparse.Namespace) -> int:
     except (ConfigError, DataError, AttachError, checkpoint.CheckpointError) as e:
         dist_utils.print0(f"error: {e}", file=sys.stderr)
         return EXIT_USAGE
-    except SopdError as e:  # the teacher refused us (a wrong token: usage) or never answered at start-up
+    except TeacherUnavailable as e:  # no teacher answered at start-up within --teacher-deadline
         dist_utils.print0(f"error: {e}", file=sys.stderr)
-        return EXIT_USAGE if e.code == ErrorCode.UNAUTHORIZED else EXIT_TEACHER
+        return EXIT_TEACHER
+    except SopdError as e:  # the teacher refused us at start-up (a wrong token, a bad request)
+        dist_utils.print0(f"error: {e}", file=sys.stderr)
+        return EXIT_USAGE
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -567,14 +524,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
 def add_cli(subparsers) -> argparse.ArgumentParser:
     """Register `train` on the `sopd student` subparsers; the handler is `args.func(args)`."""
     parser = subparsers.add_parser("train", help="distil the teacher into a student (SOPD and baselines)",
-                                   description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+                                   description=__doc__.split("\n\n")[0], epilog=EXIT_CODES,
+                                   formatter_class=argparse.RawDescriptionHelpFormatter)
     add_arguments(parser)
     parser.set_defaults(func=run_cli)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m student_worker.train", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m student_worker.train", description=__doc__, epilog=EXIT_CODES,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     add_arguments(parser)
     return run_cli(parser.parse_args(argv))

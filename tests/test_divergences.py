@@ -11,7 +11,7 @@ import math
 import pytest
 import torch
 
-from student_worker.divergences import (
+from student_worker.loss import (
     DistillationResult,
     DivergenceConfig,
     TeacherTargets,
@@ -20,7 +20,7 @@ from student_worker.divergences import (
     forward_kl,
     generalized_jsd,
     jsd,
-    normalize_loss,
+    normalizer,
     reverse_kl,
     select_all,
     select_entropy_above,
@@ -32,6 +32,11 @@ from student_worker.divergences import (
 )
 
 DIVERGENCES = ["jsd", "generalized_jsd", "forward_kl", "reverse_kl"]
+
+
+def _mean(result, mode="selected"):
+    """One call's loss, divided as the trainer divides a step's sum (`loss.normalizer`)."""
+    return result.loss_sum / normalizer(mode, result.weighted_count, result.n_tokens)
 NEG_INF = float("-inf")
 
 
@@ -158,7 +163,7 @@ def test_temperature_is_applied_to_student_logits():
     lam = 2.0
     targets = TeacherTargets(logprobs=_logs(teacher).unsqueeze(0))
     z = torch.tensor([logits], dtype=torch.float64)
-    got = divergence_per_position(z, targets, DivergenceConfig(select="all", lam=lam))
+    got = divergence_per_position(z, targets, DivergenceConfig(select="all", temperature=lam))
     assert got.item() == pytest.approx(_gjsd(teacher, _softmax(logits, lam), 0.5), abs=1e-12)
 
 
@@ -262,7 +267,7 @@ def test_gradcheck_of_the_unchunked_loss_with_a_mask(name):
     targets = TeacherTargets(logprobs=teacher)
     cfg = DivergenceConfig(divergence=name, select="quantile", rho=0.5, chunk_size=None)
     z = z_s.clone().requires_grad_(True)
-    assert torch.autograd.gradcheck(lambda x: distillation_loss(x, targets, cfg).loss, (z,))
+    assert torch.autograd.gradcheck(lambda x: _mean(distillation_loss(x, targets, cfg)), (z,))
 
 
 def test_gradient_matches_closed_form_for_forward_kl():
@@ -270,8 +275,8 @@ def test_gradient_matches_closed_form_for_forward_kl():
     p, logits, lam = [0.2, 0.5, 0.3], [0.1, -1.0, 2.0], 2.0
     z = torch.tensor([logits], dtype=torch.float64, requires_grad=True)
     targets = TeacherTargets(logprobs=_logs(p).unsqueeze(0))
-    result = distillation_loss(z, targets, divergence="forward_kl", select="all", lam=lam)
-    result.loss.backward()
+    result = distillation_loss(z, targets, divergence="forward_kl", select="all", temperature=lam)
+    _mean(result).backward()
     q = _softmax(logits, lam)
     assert z.grad[0].tolist() == pytest.approx([(qi - pi) / lam for pi, qi in zip(p, q)], abs=1e-12)
 
@@ -296,7 +301,7 @@ def test_entropy_mask_through_the_loss():
     assert result.n_selected == sum(h > tau for h in expected_h) == 6
     assert result.mean_teacher_entropy == pytest.approx(sum(expected_h) / 12, rel=1e-9)
     per_token = divergence_per_position(z_s, TeacherTargets(logprobs=teacher), DivergenceConfig(select="all"))
-    assert result.loss.item() == pytest.approx(per_token[result.mask].mean().item(), rel=1e-12)
+    assert _mean(result).item() == pytest.approx(per_token[result.mask].mean().item(), rel=1e-12)
 
 
 def test_entropy_from_the_wire_is_used_for_topk():
@@ -374,23 +379,23 @@ def test_normalize_modes_and_padding():
     targets = TeacherTargets(logprobs=teacher, entropy=torch.tensor([2.0, 0.1, 2.0, 0.1, 2.0, 0.1, 9.0, 9.0]))
     per_token = divergence_per_position(z_s, targets, DivergenceConfig(select="all")).tolist()
     selected_sum = per_token[0] + per_token[2] + per_token[4]
-    results = {m: distillation_loss(z_s, targets, normalize=m, valid=valid) for m in ("selected", "tokens", "sum")}
-    for r in results.values():
-        assert (r.n_selected, r.n_tokens) == (3, 6)  # padded positions are neither selected nor counted
-        assert r.loss_sum.item() == pytest.approx(selected_sum, rel=1e-12)
-    assert results["selected"].loss.item() == pytest.approx(selected_sum / 3, rel=1e-12)
-    assert results["tokens"].loss.item() == pytest.approx(selected_sum / 6, rel=1e-12)
-    assert results["sum"].loss.item() == pytest.approx(selected_sum, rel=1e-12)
-    assert results["selected"].mean_teacher_entropy == pytest.approx((2.0 + 0.1) / 2)
+    r = distillation_loss(z_s, targets, valid=valid)
+    assert (r.n_selected, r.n_tokens) == (3, 6)  # padded positions are neither selected nor counted
+    assert r.loss_sum.item() == pytest.approx(selected_sum, rel=1e-12)
+    assert _mean(r, "selected").item() == pytest.approx(selected_sum / 3, rel=1e-12)
+    assert _mean(r, "tokens").item() == pytest.approx(selected_sum / 6, rel=1e-12)
+    assert _mean(r, "sum").item() == pytest.approx(selected_sum, rel=1e-12)
+    assert r.mean_teacher_entropy == pytest.approx((2.0 + 0.1) / 2)
 
 
-def test_normalize_loss_divides_once_and_guards_zero():
-    s = torch.tensor(6.0, requires_grad=True)
-    assert normalize_loss(s, 3, 12, "selected").item() == 2.0
-    assert normalize_loss(s, torch.tensor(3), torch.tensor(12), "tokens").item() == 0.5
-    assert normalize_loss(s, 0, 0, "selected").item() == 6.0  # divides by 1, not 0
+def test_normalizer_counts_once_and_guards_zero():
+    assert normalizer("selected", 3, 12) == 3.0
+    assert normalizer("tokens", 3, 12) == 12.0
+    assert normalizer("selected", 2.5, 12, anchor_count=4.0) == 6.5  # the SFT anchor's tokens count too
+    assert normalizer("sum", 3, 12, anchor_count=4.0) == 1.0
+    assert normalizer("selected", 0, 0) == 1.0  # divides by 1, not 0
     with pytest.raises(ValueError):
-        normalize_loss(s, 1, 1, "mean")
+        normalizer("mean", 1, 1)
 
 
 def test_split_batch_sums_then_divides_once_like_one_batch():
@@ -400,17 +405,17 @@ def test_split_batch_sums_then_divides_once_like_one_batch():
     targets = TeacherTargets(logprobs=teacher, entropy=entropy)
     z = z_s.clone().requires_grad_(True)
     whole = distillation_loss(z, targets, chunk_size=3)
-    whole.loss.backward()
+    _mean(whole).backward()
     z_parts = z_s.clone().requires_grad_(True)
     parts = [
         distillation_loss(z_parts[rows], targets.index_select(torch.arange(*rows.indices(10))), chunk_size=3)
         for rows in (slice(0, 4), slice(4, 10))
     ]
     n_sel = sum(p.n_selected for p in parts)
-    total = normalize_loss(sum(p.loss_sum for p in parts), n_sel, sum(p.n_tokens for p in parts), "selected")
+    total = sum(p.loss_sum for p in parts) / normalizer("selected", n_sel, sum(p.n_tokens for p in parts))
     total.backward()
     assert n_sel == whole.n_selected == 5
-    torch.testing.assert_close(total, whole.loss)
+    torch.testing.assert_close(total, _mean(whole))
     torch.testing.assert_close(z_parts.grad, z.grad)
 
 
@@ -423,8 +428,8 @@ def test_empty_selection_gives_zero_loss_and_zero_grads(chunk_size, form):
     z = z_s.clone().requires_grad_(True)
     result = distillation_loss(z, targets, select="entropy", tau=1.5, chunk_size=chunk_size)
     assert result.n_selected == 0 and result.n_tokens == 5
-    assert result.loss.item() == 0.0 and result.loss.requires_grad
-    result.loss.backward()
+    assert _mean(result).item() == 0.0 and _mean(result).requires_grad
+    _mean(result).backward()
     assert z.grad is not None and torch.equal(z.grad, torch.zeros_like(z))
 
 
@@ -440,14 +445,14 @@ def test_neg_inf_teacher_entries_are_zero_mass(chunk_size):
     for name, expected in [("jsd", _gjsd(p, q, 0.5)), ("forward_kl", _kl(p, q)), ("generalized_jsd", _gjsd(p, q, 0.7))]:
         z = torch.tensor([logits], dtype=torch.float64, requires_grad=True)
         result = distillation_loss(z, targets, divergence=name, beta=0.7, select="all", chunk_size=chunk_size)
-        assert result.loss.item() == pytest.approx(expected, abs=1e-12), name
-        result.loss.backward()
+        assert _mean(result).item() == pytest.approx(expected, abs=1e-12), name
+        _mean(result).backward()
         assert torch.isfinite(z.grad).all(), name
     # reverse KL is +inf in exact arithmetic here; the floor keeps it finite and large
     z = torch.tensor([logits], dtype=torch.float64, requires_grad=True)
     rkl = distillation_loss(z, targets, divergence="reverse_kl", select="all", chunk_size=chunk_size)
-    rkl.loss.backward()
-    assert math.isfinite(rkl.loss.item()) and rkl.loss.item() > 100
+    _mean(rkl).backward()
+    assert math.isfinite(_mean(rkl).item()) and _mean(rkl).item() > 100
     assert torch.isfinite(z.grad).all()
 
 
@@ -465,8 +470,8 @@ def test_empty_teacher_tail_with_k_below_vocab():
     for name, expected in [("jsd", _gjsd(pb, qb, 0.5)), ("forward_kl", _kl(pb, qb))]:
         z = torch.tensor([logits], dtype=torch.float64, requires_grad=True)
         result = distillation_loss(z, targets, divergence=name, select="all")
-        assert result.loss.item() == pytest.approx(expected, abs=1e-12)
-        result.loss.backward()
+        assert _mean(result).item() == pytest.approx(expected, abs=1e-12)
+        _mean(result).backward()
         assert torch.isfinite(z.grad).all()
 
 
@@ -501,10 +506,10 @@ def test_chunked_equals_unchunked(name, form, chunk_size, layout):
     z_b = z_s.clone().requires_grad_(True)
     plain = distillation_loss(z_a, targets, cfg, chunk_size=None)
     chunked = distillation_loss(z_b, targets, cfg, chunk_size=chunk_size)
-    plain.loss.backward()
-    chunked.loss.backward()
+    _mean(plain).backward()
+    _mean(chunked).backward()
     assert chunked.n_selected == plain.n_selected == 6
-    torch.testing.assert_close(chunked.loss, plain.loss, rtol=1e-12, atol=1e-14)
+    torch.testing.assert_close(_mean(chunked), _mean(plain), rtol=1e-12, atol=1e-14)
     torch.testing.assert_close(chunked.per_token, plain.per_token, rtol=1e-12, atol=1e-14)
     torch.testing.assert_close(z_b.grad, z_a.grad, rtol=1e-12, atol=1e-14)
     assert (z_b.grad[~chunked.mask] == 0).all()
@@ -514,9 +519,9 @@ def test_chunked_graph_backpropagates_once_with_a_clear_error():
     z_s, teacher = _random_case()
     z = z_s.clone().requires_grad_(True)
     result = distillation_loss(z, TeacherTargets(logprobs=teacher), select="all", chunk_size=2)
-    result.loss.backward(retain_graph=True)
+    _mean(result).backward(retain_graph=True)
     with pytest.raises(RuntimeError, match="backpropagated once"):
-        result.loss.backward()
+        _mean(result).backward()
 
 
 @pytest.mark.parametrize("chunk_size", [None, 2])
@@ -526,9 +531,9 @@ def test_no_grad_path_returns_values_without_a_graph(chunk_size):
     z = z_s.clone().requires_grad_(True)
     with torch.no_grad():
         result = distillation_loss(z, targets, select="all", chunk_size=chunk_size)
-    assert not result.loss.requires_grad and result.n_selected == 6
+    assert not _mean(result).requires_grad and result.n_selected == 6
     reference = distillation_loss(z_s, targets, select="all", chunk_size=None)
-    torch.testing.assert_close(result.loss, reference.loss)
+    torch.testing.assert_close(_mean(result), _mean(reference))
     torch.testing.assert_close(result.per_token, reference.per_token)
 
 
@@ -540,15 +545,15 @@ def test_bf16_logits_give_fp32_loss_close_to_fp32(form):
     z16 = z_s.to(torch.bfloat16).requires_grad_(True)
     r32 = distillation_loss(z32, targets, select="all", chunk_size=5)
     r16 = distillation_loss(z16, targets, select="all", chunk_size=5)
-    assert r16.loss.dtype == torch.float32 and r16.per_token.dtype == torch.float32
-    torch.testing.assert_close(r16.loss, r32.loss, rtol=2e-2, atol=1e-3)
-    r32.loss.backward()
-    r16.loss.backward()
+    assert _mean(r16).dtype == torch.float32 and r16.per_token.dtype == torch.float32
+    torch.testing.assert_close(_mean(r16), _mean(r32), rtol=2e-2, atol=1e-3)
+    _mean(r32).backward()
+    _mean(r16).backward()
     assert z16.grad.dtype == torch.bfloat16
     torch.testing.assert_close(z16.grad.float(), z32.grad, rtol=5e-2, atol=5e-4)
     # upcast first: the bf16 path equals the fp32 path on the same (bf16-rounded) values
     r_same = distillation_loss(z16.detach().float(), targets, select="all", chunk_size=5)
-    torch.testing.assert_close(r16.loss, r_same.loss, rtol=1e-6, atol=1e-7)
+    torch.testing.assert_close(_mean(r16), _mean(r_same), rtol=1e-6, atol=1e-7)
 
 
 # ---------------------------------------------------------------- config, targets, sft
@@ -574,11 +579,10 @@ def test_for_method_mapping():
     [
         {"divergence": "kl"},
         {"beta": 1.5},
-        {"lam": 0.0},
+        {"temperature": 0.0},
         {"rho": -0.1},
         {"chunk_size": 0},
         {"select": "x"},
-        {"normalize": "mean"},
     ],
 )
 def test_config_validation(kwargs):
@@ -589,7 +593,7 @@ def test_config_validation(kwargs):
 def test_mismatches_fail_fast():
     z_s, teacher = _random_case(n=4, vocab=6)
     with pytest.raises(ValueError, match="temperature"):
-        distillation_loss(z_s, TeacherTargets(logprobs=teacher, temperature=1.0), lam=2.0, select="all")
+        distillation_loss(z_s, TeacherTargets(logprobs=teacher, temperature=1.0), temperature=2.0, select="all")
     with pytest.raises(ValueError, match="V=6"):
         distillation_loss(z_s[:, :5], TeacherTargets(logprobs=teacher), select="all")
     with pytest.raises(ValueError, match="positions"):
@@ -628,8 +632,8 @@ def test_sft_loss_is_cross_entropy_over_valid_tokens(chunk_size):
     nll = [-math.log(_softmax(row)[t]) for row, t in zip(logits, [1, 2, None, 0]) if t is not None]
     assert isinstance(result, DistillationResult)
     assert (result.n_selected, result.n_tokens) == (3, 3)
-    assert result.loss.item() == pytest.approx(sum(nll) / 3, abs=1e-12)
-    result.loss.backward()
+    assert _mean(result).item() == pytest.approx(sum(nll) / 3, abs=1e-12)
+    _mean(result).backward()
     assert (z.grad[2] == 0).all()
     p = _softmax(logits[0])
     assert z.grad[0].tolist() == pytest.approx([(p[j] - (j == 1)) / 3 for j in range(3)], abs=1e-12)

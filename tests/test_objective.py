@@ -8,9 +8,7 @@ import pytest
 import torch
 
 from student_worker.config import TrainConfig
-from student_worker.divergences import DivergenceConfig, distillation_loss, jsd, tempered_logprobs
-from student_worker.objective import Objective
-from student_worker.targets import TeacherTargets
+from student_worker.loss import DivergenceConfig, Objective, TeacherTargets, distillation_loss, jsd, normalizer, tempered_logprobs
 
 REQUIRED = dict(model="m", teacher="http://t:8000", data="d.jsonl", out="o")
 
@@ -20,6 +18,11 @@ def _case(n=12, vocab=7, seed=0, lam=2.0):
     z = (3 * torch.randn(n, vocab, generator=g, dtype=torch.float64)).requires_grad_()
     teacher = torch.log_softmax(3 * torch.randn(n, vocab, generator=g, dtype=torch.float64) / lam, -1)
     return z, TeacherTargets(logprobs=teacher)
+
+
+def _mean(result):
+    """One call's loss, divided as the trainer divides a step's sum (`loss.normalizer`)."""
+    return result.loss_sum / normalizer("selected", result.weighted_count, result.n_tokens)
 
 
 def _by_hand(z, teacher, tau, w, lam=2.0):
@@ -35,10 +38,10 @@ def test_w_zero_is_the_papers_loss_exactly(chunk):
     z, t = _case()
     paper = distillation_loss(z, t, DivergenceConfig(tau=1.0, chunk_size=chunk))
     w0 = distillation_loss(z, t, DivergenceConfig(tau=1.0, chunk_size=chunk, unselected_weight=0.0))
-    assert torch.equal(paper.loss, w0.loss) and torch.equal(paper.loss_sum, w0.loss_sum)
+    assert torch.equal(_mean(paper), _mean(w0)) and torch.equal(paper.loss_sum, w0.loss_sum)
     assert w0.weighted_count == paper.n_selected
     # and the paper's loss is the mean JSD over the selected positions
-    assert float(w0.loss.detach()) == pytest.approx(float(_by_hand(z, t.logprobs, 1.0, 0.0).detach()), rel=1e-12)
+    assert float(_mean(w0).detach()) == pytest.approx(float(_by_hand(z, t.logprobs, 1.0, 0.0).detach()), rel=1e-12)
 
 
 @pytest.mark.parametrize("chunk", [None, 4])
@@ -46,9 +49,9 @@ def test_w_weights_the_rest_and_its_count(chunk):
     z, t = _case(seed=1)
     r = distillation_loss(z, t, DivergenceConfig(tau=1.0, unselected_weight=0.25, chunk_size=chunk))
     want = _by_hand(z, t.logprobs, 1.0, 0.25)
-    assert float(r.loss) == pytest.approx(float(want), rel=1e-12)
+    assert float(_mean(r)) == pytest.approx(float(want), rel=1e-12)
     assert r.weighted_count == pytest.approx(r.n_selected + 0.25 * (r.n_tokens - r.n_selected))
-    (g,) = torch.autograd.grad(r.loss, z)
+    (g,) = torch.autograd.grad(_mean(r), z)
     (g_want,) = torch.autograd.grad(want, z)
     torch.testing.assert_close(g, g_want)
     assert (g.abs().sum(-1) > 0).all()  # every position gets a gradient: nothing is left free
@@ -64,10 +67,10 @@ def test_normalisation_keeps_the_scale_when_the_selected_fraction_changes():
     # the entropy used for selection by building targets that carry their own entropy
     entropy = torch.linspace(0.1, 2.0, n, dtype=torch.float64)
     t = TeacherTargets(logprobs=teacher, entropy=entropy)
-    losses = [float(distillation_loss(z, t, DivergenceConfig(tau=tau, unselected_weight=0.1)).loss)
+    losses = [float(_mean(distillation_loss(z, t, DivergenceConfig(tau=tau, unselected_weight=0.1))))
               for tau in (0.0, 0.5, 1.0, 1.9, 5.0)]
     assert max(losses) == pytest.approx(min(losses), rel=1e-12)
-    assert float(distillation_loss(z, t, DivergenceConfig(tau=5.0)).loss) == 0.0
+    assert float(_mean(distillation_loss(z, t, DivergenceConfig(tau=5.0)))) == 0.0
 
 
 def test_objective_defaults_and_the_paper_preset():

@@ -8,7 +8,7 @@ import pytest
 
 from student_worker.config import ConfigError, TrainConfig, add_arguments, from_args
 from student_worker.teacher import parse_teacher_address
-from student_worker.train import lr_factor
+from student_worker.student import lr_factor
 
 REQUIRED = dict(model="m", teacher="http://t:8000", data="d.jsonl", out="o")
 
@@ -24,19 +24,19 @@ def test_defaults_are_the_papers_optimiser_with_the_measured_sopd_anchors():
     assert (c.lr, c.schedule, c.warmup, c.temperature, c.epochs, c.method) == (1e-5, "cosine", 0.1, 2.0, 5, "sopd")
     assert c.normalize == "selected" and c.on_policy
     # the selection and anchors chosen on the corridor probe (docs/RESULTS.md)
-    assert (c.tau_nats, c.w, c.sft_anchor, c.collapse_guard) == (None, 0.1, 1.0, "warn")
+    assert (c.tau_nats, c.effective_unselected_weight, c.effective_sft_weight, c.collapse_guard) == (None, 0.1, 1.0, "warn")
     # the baselines stay pure: no anchor unless asked for
     jsd = TrainConfig(**REQUIRED, method="jsd").validate()
-    assert (jsd.w, jsd.sft_anchor) == (0.0, 0.0)
-    assert TrainConfig(**REQUIRED, method="kd", sft_weight=1.0).sft_anchor == 0.0  # off-policy: no anchor
+    assert (jsd.effective_unselected_weight, jsd.effective_sft_weight) == (0.0, 0.0)
+    assert TrainConfig(**REQUIRED, method="kd", sft_weight=1.0).effective_sft_weight == 0.0  # off-policy: no anchor
 
 
 def test_preset_paper_is_the_papers_exact_loss_under_yaml_and_flags(tmp_path):
     c = from_args(_parse([*_required_flags(), "--preset", "paper"])).validate()
-    assert (c.tau_nats, c.w, c.sft_anchor, c.lr, c.warmup, c.epochs) == (1.5, 0.0, 0.0, 1e-5, 0.1, 5)
+    assert (c.tau_nats, c.effective_unselected_weight, c.effective_sft_weight, c.lr, c.warmup, c.epochs) == (1.5, 0.0, 0.0, 1e-5, 0.1, 5)
     (tmp_path / "c.yaml").write_text("preset: paper\nlr: 1e-3\n")
     c = from_args(_parse([*_required_flags(), "--config", str(tmp_path / "c.yaml"), "--tau", "0.7"])).validate()
-    assert (c.tau_nats, c.lr, c.w) == (0.7, 1e-3, 0.0)
+    assert (c.tau_nats, c.lr, c.effective_unselected_weight) == (0.7, 1e-3, 0.0)
     with pytest.raises(SystemExit):  # argparse names the choices
         _parse([*_required_flags(), "--preset", "papr"])
     with pytest.raises(ConfigError, match="preset 'nope'"):

@@ -43,8 +43,10 @@ from student_worker.rollout import (
 )
 from student_worker.teacher import AttachError, attach_check
 from student_worker.train import (
+    EXIT_CODES,
     EXIT_SIGNAL,
     EXIT_TEACHER,
+    EXIT_USAGE,
     add_cli,
     config_from_args,
     run_cli,
@@ -412,6 +414,46 @@ def test_teacher_gone_past_the_deadline_stops_with_a_checkpoint(tiny_student, ti
     for _ in range(k):
         batches.next()
     assert state["data"] == batches.state_dict()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("how", ["refused", "lengths"])
+def test_a_teacher_refusal_stops_with_a_checkpoint_and_exit_2(tiny_student, teacher, data_dir, tmp_path, monkeypatch,
+                                                              capsys, how):
+    """Not an outage: a 4xx (here the server's own 422 invalid_answer_token) or replies that do not
+    match the answers sent stop the run at once with exit 2, a checkpoint of the last completed
+    step and the teacher's message; only a teacher past its deadline exits 3 (the test above)."""
+    from models.special_tokens import forbidden_answer_ids
+    from student_worker import teacher as teacher_module
+
+    bad_id = min(forbidden_answer_ids(load_processor(tiny_student).tokenizer))
+    real, calls = teacher_module.timed_score, []
+
+    def after_two_steps(client, messages, answers, images, cfg):
+        calls.append(1)
+        if len(calls) > 4:  # two prompts a step: steps 1 and 2 are scored as usual
+            answers = [[bad_id, *a[1:]] for a in answers] if how == "refused" else answers[:-1]
+        return real(client, messages, answers, images, cfg)
+
+    monkeypatch.setattr(teacher_module, "timed_score", after_two_steps)
+    out = tmp_path / "run"
+    assert train(make_config(tiny_student, teacher.url, data_dir, out, max_steps=6)) == EXIT_USAGE
+    err = capsys.readouterr().err
+    assert ("invalid_answer_token" if how == "refused" else "do not match the answers") in err
+    assert "--resume" in err and "once the teacher is back" not in err
+    assert [r["step"] for r in train_records(out)] == [1, 2]
+    assert checkpoint.read_trainer_state(checkpoint.resolve(out))["step"] == 2
+
+
+def test_every_exit_code_is_in_the_help(capsys):
+    parser = argparse.ArgumentParser()
+    add_cli(parser.add_subparsers())
+    with pytest.raises(SystemExit):
+        parser.parse_args(["train", "--help"])
+    shown = capsys.readouterr().out
+    for code in (0, EXIT_USAGE, EXIT_TEACHER, 4, EXIT_SIGNAL):
+        assert f"\n  {code} " in shown, code
+    assert EXIT_CODES.splitlines()[1] in shown  # the epilog as written (RawDescriptionHelpFormatter)
 
 
 @pytest.mark.slow

@@ -8,7 +8,7 @@ import pytest
 
 from models.loading import load_model, load_processor
 from student_worker.data import load_records
-from student_worker.evaluate import count, evaluate, score
+from student_worker.task_eval import count, evaluate, score
 from task.synth import synthesize
 
 

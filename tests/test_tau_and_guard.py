@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from student_worker.collapse import CollapseGuard, RolloutStats, repetition, sampled_nll
-from student_worker.tau import AutoTau, split_threshold
+from student_worker.loss import AutoTau, split_threshold
 
 
 def _mixture(n: int, informative: float, seed: int = 0, template_at: float = 0.01, informative_at: float = 0.5):

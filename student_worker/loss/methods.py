@@ -1,7 +1,7 @@
 """The training methods, defined once: which divergence, which tokens, whose answers.
 
 `config.py` takes its `--method` choices from this table and `divergences.DivergenceConfig.for_method`
-its divergence and selection, so a new method is one row here (no torch, so the config stays light).
+its divergence and selection, so a new method is one row here (no torch in this module).
 """
 
 from __future__ import annotations

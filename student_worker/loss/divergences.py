@@ -1,23 +1,24 @@
-"""The divergences and the chunked, masked, normalised distillation loss (pure torch).
+"""The divergences and the chunked, masked distillation loss: sums and counts (pure torch).
 
 Shapes: ``N`` answer positions (all answers of a batch concatenated), ``V`` vocabulary, ``k`` top-k.
 Position ``i`` is the distribution that predicts answer token ``i``.
 
-The teacher arrives already tempered, ``log_softmax(z_t / lam)``, as `targets.TeacherTargets`: the
+The teacher arrives already tempered, ``log_softmax(z_t / temperature)``, as `targets.TeacherTargets`: the
 full ``[N, V]`` log-probs, or top-k ids and log-probs plus the log of the remaining tail mass. The
-student's raw logits are tempered here with the same ``lam`` and upcast to fp32 (fp64 stays fp64,
+student's raw logits are tempered here with the same ``temperature`` (the paper's lambda) and upcast to fp32 (fp64 stays fp64,
 so gradcheck works). On the top-k form every divergence is computed on ``k + 1`` bins (the k
 teacher tokens + one tail bin): a lower bound of the full-vocabulary value (grouping bins never
 increases a divergence), exact when the tail is empty.
 
-Entry points:
+Entry points (the loss package's `__init__` exports them):
 
-- `distillation_loss(student_logits, targets, config)`: selection -> chunked divergence -> sum and
-  counts -> normalised loss, returned as a `DistillationResult`.
+- `distillation_loss(student_logits, targets, config)`: selection (`selection.select_tokens`) ->
+  chunked divergence -> the sum and the counts, as a `DistillationResult`. It never divides: the
+  one normaliser is `objective.normalizer`, applied once per step over every rank and micro-batch.
 - `sft_loss(student_logits, target_ids)`: plain cross entropy with the same result type.
-- the building blocks (`forward_kl`, `reverse_kl`, `generalized_jsd`, `jsd`, `normalize_loss`) for
-  tests, metrics and other callers; the targets, bins and selections live in `targets.py` and are
-  re-exported here, so a caller of the loss imports from one place.
+- `divergence_per_position`: the per-token divergence, unchunked (the reference for the chunked
+  path); the divergences themselves (`forward_kl`, `reverse_kl`, `generalized_jsd`, `jsd`) and
+  their table `DIVERGENCES`: a new divergence is one function and one row there.
 
 Conventions that hold everywhere here:
 
@@ -44,51 +45,18 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from models.distributions import compute_dtype, tempered_logprobs
-from student_worker.methods import METHODS
-from student_worker.targets import (
-    LOG_FLOOR,
+from student_worker.loss.methods import METHODS
+from student_worker.loss.selection import SELECTIONS, select_tokens, valid_or_all
+from student_worker.loss.targets import (
     TeacherTargets,
     entropy_of,
     floor_logprobs,
     renormalize_logprobs,
-    select_all,
-    select_entropy_above,
-    select_quantile,
-    tail_logprob_from_topk,
     teacher_bins,
-    teacher_entropy,
     topk_bins,
-    valid_or_all,
 )
 
-__all__ = [
-    "LOG_FLOOR",
-    "DistillationResult",
-    "DivergenceConfig",
-    "TeacherTargets",
-    "distillation_loss",
-    "divergence_per_position",
-    "forward_kl",
-    "generalized_jsd",
-    "jsd",
-    "normalize_loss",
-    "renormalize_logprobs",
-    "reverse_kl",
-    "select_all",
-    "select_entropy_above",
-    "select_quantile",
-    "select_tokens",
-    "sft_loss",
-    "tail_logprob_from_topk",
-    "teacher_bins",
-    "teacher_entropy",
-    "tempered_logprobs",
-    "topk_bins",
-]
-
 DivergenceName = Literal["jsd", "generalized_jsd", "forward_kl", "reverse_kl"]
-SelectName = Literal["all", "entropy", "quantile"]
-NormalizeName = Literal["selected", "tokens", "sum"]
 
 
 # --------------------------------------------------------------------------------------------------
@@ -141,7 +109,8 @@ def jsd(student_logprobs: Tensor, teacher_logprobs: Tensor) -> Tensor:
     return generalized_jsd(student_logprobs, teacher_logprobs, 0.5)
 
 
-_DIVERGENCES: dict[str, Callable[[Tensor, Tensor, float], Tensor]] = {
+DIVERGENCES: dict[str, Callable[[Tensor, Tensor, float], Tensor]] = {
+    # name -> (student_logprobs [N, B], teacher_logprobs [N, B], beta) -> [N]
     "jsd": lambda s, t, beta: jsd(s, t),
     "generalized_jsd": generalized_jsd,
     "forward_kl": lambda s, t, beta: forward_kl(s, t),
@@ -155,43 +124,38 @@ class DivergenceConfig:
 
     divergence: "jsd" | "generalized_jsd" | "forward_kl" | "reverse_kl"
     beta: generalized_jsd weight, 0 = forward KL ... 1 = reverse KL (see `generalized_jsd`)
-    lam: temperature applied to the student logits; must equal the teacher's (checked when the
-        targets carry their temperature)
+    temperature: lambda, applied to the student logits; must equal the teacher's (checked when
+        the targets carry their temperature)
     select: "all" | "entropy" (teacher entropy > tau) | "quantile" (the top rho of the entropies)
     tau: entropy threshold in nats, on the tempered teacher distribution
     rho: fraction of valid positions kept by "quantile"
-    normalize: "selected" (divide by the weighted count of selected tokens) | "tokens" (by valid
-        tokens) | "sum"
     unselected_weight: w, the weight of the valid positions the selection leaves out. 0 is the
         paper's loss (only selected positions count). With w > 0 the loss is
         (sum_sel D + w sum_rest D) / (n_sel + w n_rest): the rest anchors what the mask leaves
-        free, and the normaliser counts it with the same weight, so the loss keeps its scale when
-        the selected fraction changes.
+        free, and the normaliser (`objective.normalizer`, fed `weighted_count`) counts it with
+        the same weight, so the loss keeps its scale when the selected fraction changes.
     chunk_size: positions per chunk; peak extra memory is a few [chunk_size, V] fp32 tensors.
         None = one pass with ordinary autograd (memory O(N V), but double backward works).
     """
 
     divergence: DivergenceName = "jsd"
     beta: float = 0.5
-    lam: float = 2.0
-    select: SelectName = "entropy"
+    temperature: float = 2.0
+    select: str = "entropy"
     tau: float = 1.5
     rho: float = 0.5
-    normalize: NormalizeName = "selected"
     unselected_weight: float = 0.0
     chunk_size: int | None = 256
 
     def __post_init__(self) -> None:
-        if self.divergence not in _DIVERGENCES:
-            raise ValueError(f"divergence must be one of {sorted(_DIVERGENCES)}, got {self.divergence!r}")
-        if self.select not in ("all", "entropy", "quantile"):
-            raise ValueError(f"select must be 'all', 'entropy' or 'quantile', got {self.select!r}")
-        if self.normalize not in ("selected", "tokens", "sum"):
-            raise ValueError(f"normalize must be 'selected', 'tokens' or 'sum', got {self.normalize!r}")
+        if self.divergence not in DIVERGENCES:
+            raise ValueError(f"divergence must be one of {sorted(DIVERGENCES)}, got {self.divergence!r}")
+        if self.select not in SELECTIONS:
+            raise ValueError(f"select must be one of {', '.join(SELECTIONS)}, got {self.select!r}")
         if not 0.0 <= self.beta <= 1.0:
             raise ValueError(f"beta must be in [0, 1], got {self.beta}")
-        if not (self.lam > 0.0 and math.isfinite(self.lam)):
-            raise ValueError(f"lam (temperature) must be a positive number, got {self.lam}")
+        if not (self.temperature > 0.0 and math.isfinite(self.temperature)):
+            raise ValueError(f"temperature must be a positive number, got {self.temperature}")
         if not 0.0 <= self.rho <= 1.0:
             raise ValueError(f"rho must be in [0, 1], got {self.rho}")
         if math.isnan(self.tau):
@@ -216,19 +180,18 @@ class DivergenceConfig:
 class DistillationResult:
     """What one loss call returns.
 
-    loss: [] normalised per ``normalize`` (carries the gradient)
-    loss_sum: [] sum of the selected per-token values (carries the gradient): all-reduce it with the
-        counts and call `normalize_loss` once when the normaliser spans ranks or micro-batches
+    loss_sum: [] sum of the selected per-token values, the rest at weight w (carries the
+        gradient): the caller divides once by `objective.normalizer` of the counts, summed over
+        every call of the step (ranks, micro-batches)
     n_selected / n_tokens: selected / valid positions in this call
-    weighted_count: n_selected + w * (n_tokens - n_selected), the "selected" normaliser (w =
-        ``unselected_weight``; equal to n_selected when w = 0)
+    weighted_count: n_selected + w * (n_tokens - n_selected), what the "selected" normaliser
+        counts (w = ``unselected_weight``; equal to n_selected when w = 0)
     mean_teacher_entropy: over valid positions, None when the entropy is unknown
     mask: [N] bool, the selected positions
     per_token: [N] detached per-token values (fp32; fp64 for fp64 logits, unweighted), 0 where not
         computed (unselected positions when w = 0, padding)
     """
 
-    loss: Tensor
     loss_sum: Tensor
     n_selected: int
     n_tokens: int
@@ -242,46 +205,6 @@ class DistillationResult:
             self.weighted_count = float(self.n_selected)
 
 
-def select_tokens(config: DivergenceConfig, valid: Tensor, entropy: Tensor | None, *,
-                  quantile_pool: Tensor | None = None) -> Tensor:
-    """Dispatch on ``config.select``: valid [N] bool, entropy [N] or None -> [N] bool.
-
-    quantile_pool: for "quantile", the entropies the fraction is taken over (see `select_quantile`).
-    """
-    if config.select == "all":
-        return select_all(valid.shape[0], valid)
-    if entropy is None:
-        raise ValueError(
-            f"select={config.select!r} needs the teacher entropy: ask the teacher for it "
-            "(TeacherTargets.entropy) or send full logprobs; or use select='all'"
-        )
-    if config.select == "entropy":
-        return select_entropy_above(entropy, config.tau, valid)
-    return select_quantile(entropy, config.rho, valid, pool=quantile_pool)
-
-
-# --------------------------------------------------------------------------------------------------
-# Normalisation
-# --------------------------------------------------------------------------------------------------
-
-
-def normalize_loss(loss_sum: Tensor, n_selected: int | Tensor, n_tokens: int | Tensor, mode: NormalizeName) -> Tensor:
-    """Divide once: "selected" -> sum / n_selected, "tokens" -> sum / n_tokens, "sum" -> sum.
-
-    A count of 0 divides by 1, so an empty selection gives a 0 loss that still backpropagates (zero
-    gradients, no NaN). Under DDP (which averages gradients over ranks): all-reduce the counts,
-    then ``normalize_loss(local_sum, global_count, ...) * world_size``.
-    """
-    if mode == "sum":
-        return loss_sum
-    if mode not in ("selected", "tokens"):
-        raise ValueError(f"normalize must be 'selected', 'tokens' or 'sum', got {mode!r}")
-    count = n_selected if mode == "selected" else n_tokens
-    if isinstance(count, Tensor):
-        return loss_sum / torch.where(count > 0, count, torch.ones_like(count)).to(loss_sum.dtype)
-    return loss_sum / (float(count) if count > 0 else 1.0)  # weighted counts are fractional
-
-
 # --------------------------------------------------------------------------------------------------
 # Per-position divergence and the chunked row-sum
 # --------------------------------------------------------------------------------------------------
@@ -293,16 +216,16 @@ class _RowFn:
 
     divergence: str
     beta: float
-    lam: float
+    temperature: float
 
     def __call__(self, z: Tensor, *teacher: Tensor) -> Tensor:
-        student = tempered_logprobs(z, self.lam)
+        student = tempered_logprobs(z, self.temperature)
         if len(teacher) == 3:  # top-k form: (ids, logprobs, tail)
             ids, topk_lp, tail = teacher
             student, target = topk_bins(student, ids), teacher_bins(topk_lp, tail, student.dtype)
         else:
             target = renormalize_logprobs(teacher[0], student.dtype)
-        return _DIVERGENCES[self.divergence](student, target, self.beta)
+        return DIVERGENCES[self.divergence](student, target, self.beta)
 
 
 def divergence_per_position(student_logits: Tensor, targets: TeacherTargets, config: DivergenceConfig) -> Tensor:
@@ -310,7 +233,7 @@ def divergence_per_position(student_logits: Tensor, targets: TeacherTargets, con
 
     Ordinary autograd over the whole batch: the reference for the chunked path, and fine for small V.
     """
-    return _RowFn(config.divergence, config.beta, config.lam)(student_logits, *targets.tensors())
+    return _RowFn(config.divergence, config.beta, config.temperature)(student_logits, *targets.tensors())
 
 
 def _chunk_loop(
@@ -415,9 +338,9 @@ def distillation_loss(
     quantile_pool: Tensor | None = None,
     **overrides: Any,
 ) -> DistillationResult:
-    """The masked, normalised distillation loss of one batch.
+    """The masked distillation loss of one batch: its sum and its counts (`DistillationResult`).
 
-    student_logits [N, V] raw (any float dtype; tempered by ``config.lam`` and upcast here),
+    student_logits [N, V] raw (any float dtype; tempered by ``config.temperature`` and upcast here),
     targets: the teacher at the same N positions, valid [N] bool (False = padding, never counted).
     quantile_pool [M]: for select="quantile", the entropies its fraction is taken over (the trainer
     passes every rank's, so the fraction is of the global batch); default this batch's own.
@@ -425,16 +348,16 @@ def distillation_loss(
 
     1. select positions (on the teacher only, so unselected rows are never computed);
     2. per-token divergence of the selected rows, ``config.chunk_size`` rows at a time;
-    3. loss_sum and counts, normalised once.
+    3. loss_sum and the counts (the caller divides once, by `objective.normalizer`).
     """
     config = dataclasses.replace(config or DivergenceConfig(), **overrides)
     n, vocab = student_logits.shape
     if targets.num_positions != n:
         raise ValueError(f"targets cover {targets.num_positions} positions but the logits have {n}")
-    if targets.temperature is not None and not math.isclose(targets.temperature, config.lam, rel_tol=1e-6):
+    if targets.temperature is not None and not math.isclose(targets.temperature, config.temperature, rel_tol=1e-6):
         raise ValueError(
-            f"the teacher tempered at {targets.temperature} but lam={config.lam}: request the same "
-            "temperature from the teacher, or set lam to it"
+            f"the teacher tempered at {targets.temperature} but the loss at temperature={config.temperature}: "
+            "request the same temperature from the teacher, or set the loss's to it"
         )
     if targets.is_topk:
         if n and int(targets.topk_ids.max()) >= vocab:
@@ -446,11 +369,11 @@ def distillation_loss(
 
     # 1. selection
     entropy = entropy_of(targets, config.chunk_size)
-    mask = select_tokens(config, valid, entropy, quantile_pool=quantile_pool)
+    mask = select_tokens(config.select, valid, entropy, tau=config.tau, rho=config.rho, quantile_pool=quantile_pool)
     rows = mask.nonzero().squeeze(1)  # host sync: the chunk loop needs the count anyway
 
     # 2. divergences
-    row_fn = _RowFn(config.divergence, config.beta, config.lam)
+    row_fn = _RowFn(config.divergence, config.beta, config.temperature)
     loss_sum, per_token = _row_sum(row_fn, student_logits, rows, targets.tensors(), config.chunk_size)
     n_selected, n_tokens = int(rows.numel()), int(valid.sum())
     weighted = float(n_selected)
@@ -463,12 +386,11 @@ def distillation_loss(
             per_token = per_token + rest_tokens
         weighted += config.unselected_weight * int(rest.numel())
 
-    # 3. normalisation and report
+    # 3. the report (no division here)
     mean_entropy = None
     if entropy is not None and n_tokens:
         mean_entropy = float(entropy[valid].to(compute_dtype(entropy.dtype)).mean())
     return DistillationResult(
-        loss=normalize_loss(loss_sum, weighted, n_tokens, config.normalize),
         loss_sum=loss_sum,
         n_selected=n_selected,
         n_tokens=n_tokens,
@@ -490,7 +412,7 @@ def sft_loss(
     valid: Tensor | None = None,
     chunk_size: int | None = 256,
 ) -> DistillationResult:
-    """Cross entropy (temperature 1) against ``target_ids`` [N], normalised by valid tokens.
+    """Cross entropy (temperature 1) against ``target_ids`` [N]: its sum over valid tokens.
 
     student_logits [N, V]; negative ids (e.g. -100) count as padding. Same chunking as the
     distillation loss; n_selected == n_tokens and mean_teacher_entropy is None.
@@ -504,12 +426,5 @@ def sft_loss(
     safe_ids = target_ids.clamp(min=0)
     loss_sum, per_token = _row_sum(_cross_entropy_rows, student_logits, rows, (safe_ids,), chunk_size)
     n_tokens = int(rows.numel())
-    return DistillationResult(
-        loss=normalize_loss(loss_sum, n_tokens, n_tokens, "tokens"),
-        loss_sum=loss_sum,
-        n_selected=n_tokens,
-        n_tokens=n_tokens,
-        mean_teacher_entropy=None,
-        mask=mask,
-        per_token=per_token,
-    )
+    return DistillationResult(loss_sum=loss_sum, n_selected=n_tokens, n_tokens=n_tokens, mean_teacher_entropy=None,
+                              mask=mask, per_token=per_token)

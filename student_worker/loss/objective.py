@@ -1,14 +1,15 @@
-"""The trainer's per-micro-batch objective: the method's divergence on the selected positions, the
-anchors for what it leaves out, and the collapse guard's view of the rollouts.
+"""The trainer's objective: the method's divergence on the selected positions, the anchors for what
+it leaves out, and the one loss normaliser.
 
-One micro-batch gives one summed loss and one count; the trainer divides the gradients once per
-step by the global count (all ranks, all micro-batches), so gradient accumulation and DDP give
-the step of one process on the whole batch. Every token counts with its weight:
+One micro-batch gives one summed loss and its counts; the trainer sums the counts over the step
+(all ranks, all micro-batches) and divides the gradients once by `normalizer(...)` of them, so
+gradient accumulation and DDP give the step of one process on the whole batch. This module is the
+normaliser's only home: the loss functions return sums. Every token counts with its weight:
 
     loss = (sum_sel D_i + w sum_rest D_i + a sum_ref CE_j) / (n_sel + w n_rest + a n_ref)
 
-- D is the method's divergence (`divergences.distillation_loss`), selection by the teacher's
-  entropy against tau: a number, or `AutoTau` (the split between template and informative
+- D is the method's divergence (`divergences.distillation_loss`), selection (`selection.py`) by
+  the teacher's entropy against tau: a number, or `AutoTau` (the split between template and informative
   positions, an EMA over the previous steps' entropies of every rank, so every rank selects alike
   and a step does not depend on how it is cut into micro-batches);
 - w (`unselected_weight`) anchors the positions the mask leaves out; w = 0 is the paper's loss;
@@ -18,6 +19,8 @@ the step of one process on the whole batch. Every token counts with its weight:
   sees one backward.
 
 The loss is a weighted mean, so its scale does not jump when the selected fraction changes.
+`--normalize tokens` divides by every answer token instead, `sum` not at all; sft (no teacher)
+always divides by its answer tokens.
 """
 
 from __future__ import annotations
@@ -28,27 +31,47 @@ import numpy as np
 import torch
 
 from student_worker import distributed as dist_utils
-from student_worker.config import TrainConfig
-from student_worker.divergences import DistillationResult, DivergenceConfig, distillation_loss, sft_loss
-from student_worker.methods import METHODS
-from student_worker.targets import TeacherTargets
-from student_worker.tau import AutoTau, split_threshold
+from student_worker.loss.divergences import DistillationResult, DivergenceConfig, distillation_loss, sft_loss
+from student_worker.loss.methods import METHODS
+from student_worker.loss.targets import TeacherTargets
+from student_worker.loss.tau import AutoTau, split_threshold
+
+NORMALIZE = ("selected", "tokens", "sum")
+"""The normaliser's modes (`--normalize`)."""
+
+
+def normalizer(mode: str, weighted_count: float, n_tokens: float, anchor_count: float = 0.0) -> float:
+    """The one loss normaliser: what a step's summed loss (and its gradients) is divided by.
+
+    mode "selected": the weighted count of selected tokens (n_sel + w n_rest); "tokens": every
+    answer token; "sum": 1. The SFT anchor's weighted reference tokens (a n_ref) are added to
+    either count. Never below 1, so an empty selection gives a 0 loss, not a NaN.
+    """
+    if mode not in NORMALIZE:
+        raise ValueError(f"normalize must be one of {', '.join(NORMALIZE)}, got {mode!r}")
+    if mode == "sum":
+        return 1.0
+    return max(1.0, (weighted_count if mode == "selected" else n_tokens) + anchor_count)
 
 
 class Objective:
     """The loss of one micro-batch, built once from the config; `state_dict` goes into checkpoints."""
 
-    def __init__(self, cfg: TrainConfig):
+    def __init__(self, cfg):
+        """cfg: the run's `config.TrainConfig` (not imported: the config takes its choices from
+        this package, and the one-way imports keep it so)."""
         method = METHODS[cfg.method]
         self.div: DivergenceConfig | None = None
         self.auto_tau: AutoTau | None = None
-        self.sft_weight = cfg.sft_anchor
+        self.sft_weight = cfg.effective_sft_weight
+        # sft's one count is its answer tokens, whatever --normalize says
+        self.normalize = cfg.normalize if method.needs_teacher else "tokens"
         if method.needs_teacher:
             select = method.select if cfg.selection == "auto" else cfg.selection
             tau = cfg.tau_nats
             self.div = DivergenceConfig.for_method(
-                cfg.method, lam=cfg.temperature, tau=tau if tau is not None else 0.0, rho=cfg.rho, beta=cfg.beta,
-                select=select, normalize="sum", unselected_weight=cfg.w if select != "all" else 0.0)
+                cfg.method, temperature=cfg.temperature, tau=tau if tau is not None else 0.0, rho=cfg.rho, beta=cfg.beta,
+                select=select, unselected_weight=cfg.effective_unselected_weight if select != "all" else 0.0)
             if select == "entropy" and tau is None:
                 self.auto_tau = AutoTau()
         self._step_entropies: list[np.ndarray] = []
@@ -77,6 +100,10 @@ class Objective:
                 tau = self.auto_tau.tau if self.auto_tau.tau is not None else split_threshold(pool.numpy())
             div = dataclasses.replace(div, tau=float(tau))
         return distillation_loss(logits, targets, div, quantile_pool=pool if div.select == "quantile" else None)
+
+    def count(self, weighted_count: float, n_tokens: float, anchor_count: float = 0.0) -> float:
+        """This run's normaliser of summed counts (see `normalizer`)."""
+        return normalizer(self.normalize, weighted_count, n_tokens, anchor_count)
 
     def begin_step(self) -> None:
         """Before a step's first micro-batch: forget what an abandoned step collected."""

@@ -23,6 +23,7 @@ import torch
 
 from student_worker.data import Record, load_records
 from student_worker.rollout import SamplingConfig, StudentPrompt, generate, render_prompt, tokenizer_of
+from student_worker.student import eos_and_pad
 from task import metrics
 from task.answer import ACTIONS, parse_answer
 
@@ -67,17 +68,6 @@ def greedy_answers(model, prompts: list[StudentPrompt], max_new_tokens: int, eos
     sampling = SamplingConfig(max_new_tokens=max_new_tokens, eos_ids=tuple(eos_ids), pad_id=pad_id,
                               suppress_ids=tuple(suppress_ids))
     return [answers[0] for answers in generate(model, prompts, sampling, None)]
-
-
-def _eos_and_pad(model, tokenizer) -> tuple[tuple[int, ...], int]:
-    ids = getattr(model.generation_config, "eos_token_id", None)
-    ids = [ids] if isinstance(ids, int) else list(ids or [])
-    if tokenizer.eos_token_id is not None and tokenizer.eos_token_id not in ids:
-        ids.insert(0, tokenizer.eos_token_id)
-    if not ids:
-        raise ValueError("the model names no EOS token (generation config or tokenizer)")
-    pad = model.generation_config.pad_token_id
-    return tuple(ids), int(pad if pad is not None else ids[0])
 
 
 @dataclass
@@ -167,7 +157,7 @@ def greedy_texts(model, processor, records: list[Record], *, max_new_tokens: int
     from models.special_tokens import forbidden_answer_ids
 
     tokenizer = tokenizer_of(processor)
-    eos_ids, pad_id = _eos_and_pad(model, tokenizer)
+    eos_ids, pad_id = eos_and_pad(model, tokenizer)  # the rollouts' own
     suppress = tuple(sorted(set(forbidden_answer_ids(tokenizer)) | set(suppress_ids)))
     was_training = model.training
     model.eval()
@@ -198,12 +188,6 @@ def evaluate(model, processor, records: list[Record], *, max_new_tokens: int = 2
     texts = greedy_texts(model, processor, records, max_new_tokens=max_new_tokens, batch_size=batch_size,
                          progress=progress)
     return score(records, texts, encoder)
-
-
-def has_task_references(records: list[Record]) -> bool:
-    """True when some reference is a five-part answer (it has an Action part naming an action):
-    the data the task metrics are meant for."""
-    return any(r.reference is not None and "action" in (p := parse_answer(r.reference)).parts and p.ok for r in records)
 
 
 def task_figures(model, processor, records: list[Record], *, max_new_tokens: int, batch_size: int, encoder=None,

@@ -1,14 +1,13 @@
-"""The teacher's side of the loss: its targets, their k + 1 bins, and which positions are trained.
+"""The teacher's side of the loss: its targets and their k + 1 bins.
 
 Shapes: ``N`` answer positions (all answers of a batch concatenated), ``V`` vocabulary, ``k`` top-k.
 
 - `TeacherTargets`: the tempered teacher distributions at the N positions (full or top-k form),
   built from the teacher's replies by `TeacherTargets.from_replies`;
 - the bins: `topk_bins` (student log-probs on the teacher's k + 1 bins), `teacher_bins`,
-  `renormalize_logprobs`, `teacher_entropy`;
-- the selections, each an [N] bool mask that is False on padding: `select_all`,
-  `select_entropy_above` (the SOPD mask) and `select_quantile` (the top rho of the teacher's
-  entropies, ties kept).
+  `renormalize_logprobs`, `teacher_entropy`, `entropy_of`.
+
+Which positions are trained is `selection.py`.
 
 Log-probs are floored at ``LOG_FLOOR = -1e4`` nats before use: ``exp(-1e4)`` is exactly 0 in fp32
 and fp64, so ``0 * log 0 = 0`` comes out without NaN in values or gradients.
@@ -52,7 +51,7 @@ def _log1mexp(x: Tensor) -> Tensor:
 class TeacherTargets:
     """The teacher's tempered distributions at the N answer positions, in one of two forms.
 
-    Full form: ``logprobs`` [N, V] = log_softmax(z_t / lam).
+    Full form: ``logprobs`` [N, V] = log_softmax(z_t / temperature).
     Top-k form: ``topk_ids`` [N, k] (int32/int64, unique per row: checked), ``topk_logprobs`` [N, k]
     (any float dtype, fp16 on the wire) and ``tail_logprob`` [N] = log(1 - sum exp(topk_logprobs)),
     -inf when the tail is empty; computed from ``topk_logprobs`` when left out (less accurate after
@@ -60,7 +59,7 @@ class TeacherTargets:
 
     Either form may carry ``entropy`` [N] (the exact full-vocabulary tempered entropy, needed by the
     entropy selections on the top-k form), ``sampled_logprob`` [N] (the tempered teacher log-prob of
-    the token the student sampled) and ``temperature`` (checked against the loss's ``lam``).
+    the token the student sampled) and ``temperature`` (checked against the loss's ``temperature``).
     Tensors are detached (a target is a constant of the loss) and keep the dtype they arrive in; the
     loss upcasts chunk by chunk.
     """
@@ -226,57 +225,3 @@ def entropy_of(targets: TeacherTargets, chunk_size: int | None = None) -> Tensor
     if targets.logprobs is not None:
         return teacher_entropy(targets.logprobs, chunk_size=chunk_size)
     return None
-
-
-# --------------------------------------------------------------------------------------------------
-# Token selection: each returns an [N] bool mask, False on invalid (padding) positions
-# --------------------------------------------------------------------------------------------------
-
-
-def valid_or_all(valid: Tensor | None, n: int, device: torch.device) -> Tensor:
-    """``valid`` [N] as bool on ``device``, or all True when None."""
-    if valid is None:
-        return torch.ones(n, dtype=torch.bool, device=device)
-    if tuple(valid.shape) != (n,):
-        raise ValueError(f"valid must be [N] = [{n}], got shape {tuple(valid.shape)}")
-    return valid.to(device=device, dtype=torch.bool)
-
-
-def select_all(num_positions: int, valid: Tensor | None = None, *, device: torch.device | str | None = None) -> Tensor:
-    """Every valid position. -> [N] bool."""
-    if valid is not None:
-        return valid_or_all(valid, num_positions, valid.device)
-    return torch.ones(num_positions, dtype=torch.bool, device=device)
-
-
-def select_entropy_above(entropy: Tensor, tau: float, valid: Tensor | None = None) -> Tensor:
-    """The SOPD mask: valid positions whose teacher entropy is strictly above ``tau``. [N] -> [N] bool."""
-    return (entropy > tau) & valid_or_all(valid, entropy.shape[0], entropy.device)
-
-
-def quantile_threshold(entropy: Tensor, rho: float) -> float:
-    """The entropy of the ceil(rho * n)-th highest of ``entropy`` [n]; +inf when that count is 0."""
-    count = min(entropy.numel(), math.ceil(rho * entropy.numel() - 1e-9)) if rho > 0 else 0
-    if count == 0:
-        return math.inf
-    return float(entropy.float().topk(count).values[-1])
-
-
-def select_quantile(entropy: Tensor, rho: float, valid: Tensor | None = None, *, pool: Tensor | None = None) -> Tensor:
-    """The top ``rho`` of the teacher's entropies: valid positions whose entropy is at least the
-    ceil(rho * n)-th highest of ``pool``. [N] -> [N] bool.
-
-    pool [M]: the entropies the fraction is taken over; default this call's valid positions. The
-    trainer passes every rank's positions of the global micro-batch, so each rank gets its share of
-    the one-process mask. An adaptive threshold that does not depend on vocabulary size or
-    temperature; at least one position is kept when rho > 0 and any is valid.
-
-    Ties at the threshold are all kept (so a little more than rho may be selected): the mask then
-    depends only on the values, not on the order of positions, which differs between one process
-    and several ranks.
-    """
-    keep = valid_or_all(valid, entropy.shape[0], entropy.device)
-    if pool is None:
-        pool = entropy[keep]
-    threshold = quantile_threshold(pool, rho)
-    return (entropy.float() >= threshold) & keep

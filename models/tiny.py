@@ -337,7 +337,8 @@ def add_cli(subparsers) -> argparse.ArgumentParser:
     """Register `tiny` on the `sopd models` subparsers; the handler is `args.func(args)`."""
     parser = subparsers.add_parser(
         "tiny", help="build a random tiny Qwen3-VL teacher or Qwen2.5-VL student (offline)",
-        description=__doc__.split("\n\n")[0],
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="exit codes:\n  0  the model folder is written\n  2  a wrong argument (argparse)",
     )
     parser.add_argument("--role", required=True, choices=ROLES,
                         help="teacher = Qwen3-VL (patch 16), student = Qwen2.5-VL (patch 14)")

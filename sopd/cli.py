@@ -7,7 +7,10 @@ import sys
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="sopd", description="Selective on-policy distillation with a remote teacher.")
+    parser = argparse.ArgumentParser(prog="sopd", description="Selective on-policy distillation with a remote teacher.",
+                                     epilog="Each command's --help lists its exit codes. 2 is always a usage error (a wrong "
+                                            "flag, file or request); `sopd student train` exits 3 only when the teacher is "
+                                            "unreachable past --teacher-deadline.")
     groups = parser.add_subparsers(dest="group", required=True)
 
     models = groups.add_parser("models", help="model presets").add_subparsers(dest="cmd", required=True)

@@ -319,7 +319,12 @@ def _synth_data(folder: Path) -> Path:
 def add_cli(groups) -> None:
     cluster = groups.add_parser("cluster", help="run the deployment's topology as local processes").add_subparsers(dest="cmd", required=True)
     p = cluster.add_parser("up", help="router + N teacher replicas over zenoh + M trainers under torchrun, on the tiny models",
-                           description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                           description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter, epilog="""exit codes:
+  0      the trainers finished
+  1      a part exited before the run ended, or never came up within --ready-timeout
+  2      a wrong argument
+  128+N  stopped by signal N (143: SIGTERM, 130: Ctrl-C); the trainers checkpoint first
+  other  the trainers' own exit code (see `sopd student train --help`)""")
     p.add_argument("--teachers", type=int, default=2, help="teacher replicas (one process each)")
     p.add_argument("--students", type=int, default=2, help="trainer ranks (torchrun --nproc-per-node)")
     p.add_argument("--steps", type=int, default=3, help="optimizer steps the trainers run")

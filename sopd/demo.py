@@ -366,7 +366,9 @@ def run_cli(args: argparse.Namespace) -> int:
 def add_cli(groups) -> argparse.ArgumentParser:
     """Register `demo` on the top-level `sopd` subparsers."""
     p = groups.add_parser("demo", help="the end-to-end demo: teacher SFT, SOPD against the served teacher, evaluation",
-                          description=__doc__.split("\n\n")[0])
+                          description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+                          epilog="exit codes:\n  0  every stage ran; the report is written\n"
+                                 "  1  a stage failed (the message names it and its log)")
     p.add_argument("--dir", type=Path, default=None, help="run folder (default runs/demo, or runs/demo-quick)")
     p.add_argument("--quick", action="store_true", help="the same pipeline at smoke-test size (under 3 minutes)")
     p.add_argument("--fresh", action="store_true", help="redo every stage (default: reuse finished ones)")

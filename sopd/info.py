@@ -41,7 +41,10 @@ def _table(rows: list[dict]) -> str:
 
 
 def add_cli(subparsers) -> None:
-    p = subparsers.add_parser("info", help="list the replicas behind a teacher address, with model and load", description=__doc__)
+    p = subparsers.add_parser("info", help="list the replicas behind a teacher address, with model and load", description=__doc__,
+                              epilog="exit codes:\n  0  every replica found answered\n  1  no replica found, or one did not answer\n"
+                                     "  2  a wrong address or token file",
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--teacher", required=True, help="http://HOST:PORT or zenoh:ENDPOINT, comma-separated for several")
     p.add_argument("--json", action="store_true", help="print one JSON list")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds per replica")

@@ -62,7 +62,9 @@ def _table(result: dict) -> str:
 
 
 def add_cli(subparsers) -> None:
-    p = subparsers.add_parser("query", help="score one answer and print per-token teacher log-probs", description=__doc__)
+    p = subparsers.add_parser("query", help="score one answer and print per-token teacher log-probs", description=__doc__,
+                              epilog="exit codes:\n  0  scored\n  2  the teacher refused or could not be reached, or a wrong argument (the message says which)",
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--teacher", required=True, help="teacher address: http://127.0.0.1:8000 or zenoh:tcp/127.0.0.1:7447 (comma-separated for several)")
     p.add_argument("--prompt", required=True, help="the user turn's text")
     p.add_argument("--image", type=Path, default=None, help="an image file placed before the prompt text")

@@ -17,7 +17,9 @@ from protocol.zenoh_transport import Router
 
 
 def add_cli(groups) -> None:
-    p = groups.add_parser("router", help="run a zenoh router in this process", description=__doc__)
+    p = groups.add_parser("router", help="run a zenoh router in this process", description=__doc__,
+                           epilog="exit codes:\n  0  stopped by SIGTERM or Ctrl-C\n  2  it could not listen (address in use, a wrong endpoint or config)",
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--listen", action="append", required=True, metavar="ENDPOINT", help="e.g. tcp/0.0.0.0:7447 (repeatable)")
     p.add_argument("--config", default=None, metavar="FILE", help="a zenoh JSON5 config, passed through")
     p.set_defaults(func=_main)

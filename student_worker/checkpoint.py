@@ -6,7 +6,8 @@ A checkpoint folder `OUT/step_000120/` holds
     optimizer.pt        AdamW state (full, unsharded, also under FSDP)
     scheduler.pt        the LR scheduler's state
     rng_rank{r}.pt      python / numpy / torch / cuda RNG states of rank r
-    trainer_state.json  step, data position, world size, the last metrics
+    trainer_state.json  step, data position, world size, the objective's and the collapse guard's
+                        state (the automatic tau, the guard's history), when it was saved (for people)
     config.yaml         the run's TrainConfig, the launch command in its header
 
 and `OUT/latest` names the newest one. A folder without the final rename never looks like a

@@ -242,10 +242,17 @@ def run_cli(args: argparse.Namespace) -> int:
     return 0
 
 
+EXIT_CODES = """exit codes:
+  0  done: the figures are printed (and written to --out)
+  1  an error with its traceback: no model or data at the paths, or no record has a reference
+     answer naming an action"""
+
+
 def add_cli(subparsers) -> argparse.ArgumentParser:
     """Register `eval` on the top-level `sopd` subparsers."""
     p = subparsers.add_parser("eval", help="score a student on a chat JSONL (Action accuracy, macro-F1, Per-/Rea-cos)",
-                              description=__doc__.split("\n\n")[0])
+                              description=__doc__.split("\n\n")[0], epilog=EXIT_CODES,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--model", required=True, help="the student folder (a checkpoint's model or a preset)")
     p.add_argument("--data", required=True, help="chat JSONL (file or folder) with reference answers")
     p.add_argument("--max-new-tokens", type=int, default=256, help="answer budget; above the answers' length (default 256)")

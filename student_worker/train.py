@@ -434,8 +434,8 @@ class Recipe:
     # ---- checkpoints and errors --------------------------------------------------------------
 
     def _save(self) -> Path:
-        state = {"data": self.batches.state_dict(), "total_steps": self.total_steps, "lora": self.cfg.lora,
-                 "method": self.cfg.method, "objective": self.objective.state_dict(),
+        # What a resume reads back (`_resume`); the method, LoRA and step count are in config.yaml.
+        state = {"data": self.batches.state_dict(), "objective": self.objective.state_dict(),
                  "guard": self.guard.state_dict() if self.guard is not None else None}
         return checkpoint.save_checkpoint(
             self.out, self.step, model=self.hf, optimizer=self.optimizer, scheduler=self.scheduler,

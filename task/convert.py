@@ -350,7 +350,8 @@ def _run(args: argparse.Namespace) -> int:
 def add_cli(subparsers) -> argparse.ArgumentParser:
     """Register `convert` on the `sopd data` subparsers."""
     p = subparsers.add_parser("convert", help="convert SNEI, MUSON or chat records to the trainer's chat JSONL",
-                              description=__doc__.split("\n\n")[0])
+                              description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+                              epilog="exit codes:\n  0  converted\n  2  a bad record or argument (the message says which; --skip-bad skips bad records)")
     p.add_argument("--format", required=True, choices=FORMATS)
     p.add_argument("--input", required=True, type=Path, help="the annotation file (JSON or JSONL)")
     p.add_argument("--out", required=True, type=Path, help="output folder: train.jsonl, test.jsonl, report.json")

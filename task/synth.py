@@ -213,7 +213,8 @@ def _run(args: argparse.Namespace) -> int:
 def add_cli(subparsers) -> argparse.ArgumentParser:
     """Register `synth` on the `sopd data` subparsers."""
     p = subparsers.add_parser("synth", help="render synthetic social-navigation scenes with rule-derived answers",
-                              description=__doc__.split("\n\n")[0])
+                              description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+                              epilog="exit codes:\n  0  written\n  2  a wrong size, count or balance")
     p.add_argument("--out", required=True, type=Path, help="output folder (created)")
     p.add_argument("--n", required=True, type=int, help="labelled scenes (split into train/test)")
     p.add_argument("--seed", type=int, default=0, help="same seed, same files (default 0)")

@@ -1,4 +1,4 @@
-"""The student trainer's one typed config: defaults < YAML file < command-line flags, validated.
+"""The student trainer's one typed config: defaults < checkpoint < preset < YAML file < flags, validated.
 
 Every field is a flag (`lr` -> `--lr`, `max_steps` -> `--max-steps`, booleans as
 `--flag/--no-flag`) and a YAML key of the same name. The whole config is written into every

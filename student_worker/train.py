@@ -480,7 +480,8 @@ def _check_shared(answers, suppress: set[int]) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
-    """Flags over --config over (on --resume) the checkpoint's own config."""
+    """The run's config: on --resume the checkpoint's own config is the base, under a named preset,
+    --config and the flags (`config.from_args`)."""
     base = None
     if getattr(args, "resume", None):
         ckpt = checkpoint.resolve(args.resume)

@@ -17,8 +17,8 @@ One optimizer step = `grad_accum` micro-batches; a micro-batch is `batch_size` p
    tokens, the positions left out at weight w, the SFT anchor on labelled records' references;
 5. backward of that *sum*; after the last micro-batch the gradients are divided once by the
    normaliser (`loss.normalizer`) of the global counts (all ranks, all micro-batches), so the step
-   is exactly the step of one process on the global batch. DDP and FSDP average gradients over ranks, which the
-   loss undoes by multiplying by world_size;
+   is exactly the step of one process on the global batch. DDP and FSDP average gradients over
+   ranks, which the loss undoes by multiplying by world_size;
 6. clip, AdamW, LR schedule; metrics (the tau in use, the selected fraction, the rollouts'
    health); the collapse guard; checkpoint every `save_every` steps and on SIGTERM.
 

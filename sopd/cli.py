@@ -7,7 +7,10 @@ import sys
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="sopd", description="Selective on-policy distillation with a remote teacher.")
+    parser = argparse.ArgumentParser(prog="sopd", description="Selective on-policy distillation with a remote teacher.",
+                                     epilog="Each command's --help lists its exit codes. 2 is always a usage error (a wrong "
+                                            "flag, file or request); `sopd student train` exits 3 only when the teacher is "
+                                            "unreachable past --teacher-deadline.")
     groups = parser.add_subparsers(dest="group", required=True)
 
     models = groups.add_parser("models", help="model presets").add_subparsers(dest="cmd", required=True)
@@ -40,9 +43,9 @@ def build_parser() -> argparse.ArgumentParser:
 
         train.add_cli(student)
     if _wants(("eval",)):
-        from student_worker import evaluate
+        from student_worker import task_eval
 
-        evaluate.add_cli(groups)
+        task_eval.add_cli(groups)
     if _wants(("demo",)):  # light to register: its stages import torch only when they run
         from sopd import demo
 

@@ -114,13 +114,16 @@ def identity(b: Bench, steps: int = 20) -> None:
     records = load_records(b.files["test"], limit=16)
     out = b.results.setdefault("identity", {})
     for who in ("warm", "teacher"):
+        if all(f"{who}|{m}" in out for m in ("kd", "jsd")):
+            continue
         model = b.models[who]
-        data = b.files["distil"] if who == "warm" else b.files["teacher"]
+        labelled = b.files["student"] if who == "warm" else b.files["teacher"]
         before = b.eval(who, model)
         with teacher_process(model, log=b.root / f"serve-{who}.log", timeout=300) as url:
             out[f"{who}|served_vs_local"] = served_vs_local(url, model, records)
             for method in ("kd", "jsd"):
                 flags = ["--method", method, "--lr", str(b.cfg.lr), "--max-steps", str(steps), "--sft-weight", "0"]
+                data = labelled if method == "kd" else b.files["distil"]  # kd needs references
                 trained = b.train(f"identity-{who}-{method}", model, data, flags, teacher=url)
                 rows = stages.train_rows(b.root / "runs" / f"identity-{who}-{method}")
                 out[f"{who}|{method}"] = {"before": before, "after": b.eval(f"identity-{who}-{method}", trained),
@@ -174,7 +177,8 @@ def parts_tables(res: dict) -> str:
     out += ["**Which action each model picks after a given text** (the six actions scored as continuations of the text up to 'Action:')", "",
             "| text up to 'Action:' | model picking the action | Acc | n |", "|---|---|---:|---:|"]
     for r in res["actions"]:
-        out.append(f"| {r[\"text up to 'Action:'\"]} | {r['model picking the action']} | {r['accuracy']:.3f} | {r['n']} |")
+        text = r["text up to 'Action:'"]
+        out.append(f"| {text} | {r['model picking the action']} | {r['accuracy']:.3f} | {r['n']} |")
     return "\n".join(out)
 
 
@@ -318,7 +322,7 @@ def main(argv: list[str] | None = None) -> int:
     seeds = [int(s) for s in args.seeds.split(",")]
     if "identity" in todo:
         identity(b)
-    if "parts" in todo:
+    if "parts" in todo and b.results.get("parts", {}).get("n_records") != args.parts_records:
         parts(b, args.parts_records)
     if "labels" in todo:
         labels(b, [int(n) for n in args.labels.split(",")], args.label_steps)

@@ -24,7 +24,7 @@ from models.distributions import tempered_logprobs
 from student_worker.data import Record
 from student_worker.rollout import (SamplingConfig, answer_logits, build_answer_batch, generate, render_prompt,
                                     rollout_seed, tokenizer_of)
-from student_worker.tau import split_threshold
+from student_worker.loss import split_threshold
 from task.answer import ACTIONS, PARTS, parse_answer
 
 HEADERS = {p: p.capitalize() + ":" for p in PARTS}

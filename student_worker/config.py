@@ -101,6 +101,8 @@ class TrainConfig:
     sample_temperature: float = _f(1.0, "sampling temperature of the student's rollouts")
     top_p: float = _f(1.0, "nucleus sampling of the rollouts (1 = off)")
     max_new_tokens: int = _f(256, "longest sampled answer, in tokens (EOS included)")
+    skd_top_k: int = _f(25, "skd: K; a drafted token outside the teacher's top-K at its prefix is replaced by a sample from that top-K (1 = the teacher's greedy answer, vocabulary size = plain on-policy)")
+    skd_draft: int = _f(5, "skd: tokens the student drafts between two teacher checks")
 
     # ---- optimisation ---------------------------------------------------------------------------
     epochs: int = _f(5, "passes over the training data (ignored when max_steps is set)")
@@ -156,7 +158,7 @@ class TrainConfig:
             choices = spec.metadata.get("choices")
             if choices and getattr(self, name) not in choices and not (getattr(self, name) is None and spec.default is None):
                 raise ConfigError(f"{name}: {getattr(self, name)!r} is not one of {' | '.join(choices)}")
-        positive = ("temperature", "sample_temperature", "lr", "batch_size", "grad_accum", "samples_per_prompt", "max_new_tokens", "epochs", "teacher_timeout", "teacher_deadline", "teacher_workers", "log_every")
+        positive = ("temperature", "sample_temperature", "lr", "batch_size", "grad_accum", "samples_per_prompt", "max_new_tokens", "epochs", "teacher_timeout", "teacher_deadline", "teacher_workers", "log_every", "skd_top_k", "skd_draft")
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name}: must be > 0, got {getattr(self, name)}")

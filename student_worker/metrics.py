@@ -36,6 +36,9 @@ class StepTotals:
     cut_sum: float = 0.0
     nll_sum: float = 0.0  # -log q(y) of the sampled tokens, summed
     parse_sum: float = 0.0  # answers the task parser reads (--answer-format)
+    skd_replaced: float = 0.0  # skd: drafted tokens the teacher replaced, drafted tokens, teacher calls
+    skd_drafted: float = 0.0
+    skd_calls: float = 0.0
 
     def as_list(self) -> list[float]:
         return list(vars(self).values())
@@ -58,6 +61,8 @@ class StepTotals:
             "repetition": self.rep_sum / self.n_answers if self.n_answers else None,
             "truncated": self.cut_sum / self.n_answers if self.n_answers else None,
             "student_nll": self.nll_sum / self.n_tokens if self.nll_sum and self.n_tokens else None,
+            "skd_replaced_frac": self.skd_replaced / self.skd_drafted if self.skd_drafted else None,
+            "skd_calls_per_answer": self.skd_calls / self.n_answers if self.skd_calls and self.n_answers else None,
         }
 
 

@@ -23,6 +23,7 @@ from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from protocol.auth import TokenError, read_token
@@ -165,6 +166,8 @@ def attach(cfg: TrainConfig, device: torch.device, tokenizer, *, student_rows: i
                                   full_logprobs=cfg.full_logprobs, needs_images=needs_images)
         if cfg.top_k > info.limits.max_top_k:
             raise AttachError(f"top_k {cfg.top_k} is above the teacher's limit {info.limits.max_top_k}")
+        if cfg.method == "skd" and cfg.skd_top_k > info.limits.max_top_k:
+            raise AttachError(f"skd_top_k {cfg.skd_top_k} is above the teacher's limit {info.limits.max_top_k} (--max-top-k on serve)")
         if cfg.samples_per_prompt > info.limits.max_answers:
             raise AttachError(f"samples_per_prompt {cfg.samples_per_prompt} is above the teacher's limit of "
                               f"{info.limits.max_answers} answers per request")
@@ -240,6 +243,28 @@ class TeacherScorer:
                 totals.teacher_ms += f.result()[1]
                 totals.n_requests += 1
         return TeacherTargets.from_replies([f.result()[0] for f in mb.futures], full=self.cfg.full_logprobs)
+
+    def vet(self, records, prompts, which: list[int], answers: list[list[list[int]]], k: int) -> list:
+        """Speculative KD's check of the drafts (`speculative.Vet`): for prompts[p], p in `which`,
+        one score request with its answers so far (top-k at temperature 1, the teacher's own
+        distribution) -> per prompt, per answer, (top-k ids [L, k], top-k log-probs [L, k]).
+        A teacher that cannot be reached or refuses ends the step as `join` would."""
+        futures = []
+        for p, prompt_answers in zip(which, answers):
+            messages, images = teacher_messages(records[prompts[p].index], prompts[p].image_bytes)
+            futures.append(self.pool.submit(self.client.score, messages, prompt_answers, images=images,
+                                            temperature=1.0, top_k=k, logprobs_dtype="float16"))
+        out = []
+        for f in futures:
+            try:
+                reply = f.result()
+            except TeacherUnavailable as e:
+                raise StepAborted("unreachable", f"teacher error: {e}") from e
+            except SopdError as e:
+                raise StepAborted("refused", f"teacher error: {e}") from e
+            edges = np.cumsum([0, *reply.lengths])
+            out.append([(reply.topk_ids[a:b], reply.topk_logprobs[a:b]) for a, b in zip(edges[:-1], edges[1:])])
+        return out
 
     def close(self) -> None:
         """Cancel what is queued; the client's close ends retry loops still running on the pool."""

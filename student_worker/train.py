@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import signal
 import sys
 import time
@@ -60,6 +61,7 @@ from student_worker.rollout import (
     rollout_seed,
     tokenizer_of,
 )
+from student_worker.speculative import speculative_generate
 from student_worker.student import build_optimizer, clip_grad_norm, eos_and_pad, load_student, lr_factor, no_sync, unsharded, wrap_student
 from student_worker.teacher import AttachError, StepAborted, TeacherScorer
 
@@ -400,8 +402,17 @@ class Recipe:
         # and decoding a few images per step costs little next to sampling.
         prompts = [render_prompt(self.records[i], self.processor) for i in indices]
         if self.cfg.on_policy:
+            seeds = [rollout_seed(self.cfg.seed, epoch, p.index) for p in prompts]
             with unsharded(self.hf) if self.fsdp else contextlib.nullcontext():
-                answers = generate(self.hf, prompts, self.sampling, [rollout_seed(self.cfg.seed, epoch, p.index) for p in prompts])
+                if self.cfg.method == "skd":
+                    vet = functools.partial(self.scorer.vet, self.records, prompts, k=self.cfg.skd_top_k)
+                    answers, skd = speculative_generate(self.hf, prompts, self.sampling, seeds, vet,
+                                                        k=self.cfg.skd_top_k, draft=self.cfg.skd_draft)
+                    totals.skd_replaced += skd.replaced
+                    totals.skd_drafted += skd.drafted
+                    totals.skd_calls += skd.teacher_calls
+                else:
+                    answers = generate(self.hf, prompts, self.sampling, seeds)
             if self.suppress:
                 _check_shared(answers, self.suppress)
             flat = [a for prompt_answers in answers for a in prompt_answers]

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from student_fixtures import data_dir  # noqa: F401 (fixture)
+from student_fixtures import data_dir, teacher  # noqa: F401 (fixtures)
 
 from models.loading import load_model, load_processor
 from student_worker.data import load_records
@@ -96,3 +96,21 @@ def test_bad_arguments_are_refused(pair):
     student, s_proc, _, _, records = pair
     with pytest.raises(ValueError, match="k >= 1"):
         speculative_generate(student, [render_prompt(records[0], s_proc)], _sampling(s_proc), [0], lambda *a: [], k=0)
+
+
+def test_skd_trains_against_the_served_teacher(tiny_student, teacher, data_dir, tmp_path):  # noqa: F811
+    """`--method skd` end to end over HTTP: every answer is drafted in rounds the teacher vets (its
+    calls per answer are logged), K = 1 replaces some drafted tokens, and the run trains (the
+    forward-KL loss on the vetted answers is finite)."""
+    from student_fixtures import make_config, train_records
+    from student_worker.train import train
+
+    cfg = make_config(tiny_student, teacher.url, data_dir, tmp_path / "skd", method="skd", skd_top_k=1, skd_draft=3,
+                      max_steps=2, full_logprobs=False)
+    assert train(cfg) == 0
+    rows = train_records(tmp_path / "skd")
+    assert len(rows) == 2
+    for r in rows:
+        assert r["skd_calls_per_answer"] >= 2  # answers of up to 10 tokens in drafts of 3
+        assert 0 < r["skd_replaced_frac"] <= 1
+        assert r["loss"] >= 0 and r["loss"] == r["loss"]

@@ -43,6 +43,9 @@ METHODS: dict[str, Method] = {
     "fkl": Method("forward_kl", "all", on_policy=True),
     "rkl": Method("reverse_kl", "all", on_policy=True),
     "jsd": Method("jsd", "all", on_policy=True),  # ablation: sopd without its mask
+    # speculative KD (student_worker/speculative.py): the student's drafts, vetted by the teacher's
+    # top-K (--skd-top-k, --skd-draft), trained on with forward KL as in its paper
+    "skd": Method("forward_kl", "all", on_policy=True),
     "kd": Method("forward_kl", "all", on_policy=False),  # the teacher scores the reference answers
     "sft": Method(None, "all", on_policy=False),  # cross entropy on the reference answers
 }

@@ -89,7 +89,7 @@ class TrainConfig:
     unselected_weight: float | None = _f(None, "w: weight of the positions the selection leaves out, counted with the same weight in the normaliser (0 = the paper's loss; default: the method's, 0.1 for sopd)")
     sft_weight: float | None = _f(None, "on-policy methods: weight of a cross-entropy term on the reference answers of records that have one (unlabelled records never get it; default: the method's, 1.0 for sopd)")
     collapse_guard: str = _f("warn", "watch the rollouts (repetition, truncation, student NLL): warn when a collapse starts | stop with a checkpoint (exit 4) | off", choices=COLLAPSE_GUARD)
-    selection: str = _f("auto", "token selection: auto (the method's own) | all | entropy (H > tau) | quantile (top rho of H)", choices=SELECTIONS)
+    selection: str = _f("auto", "token selection: auto (the method's own) | all | entropy (H > tau) | quantile (top rho of H) | entropy_or_disagree (H > tau, or the student's top-1 is not the teacher's)", choices=SELECTIONS)
     rho: float = _f(0.5, "fraction of a batch's positions kept by selection=quantile (highest teacher entropy)")
     beta: float = _f(0.5, "gkd: beta*KL(T||M) + (1-beta)*KL(S||M), M = beta*T + (1-beta)*S")
     normalize: str = _f("selected", "loss normaliser over the global batch: selected tokens | all answer tokens | sum", choices=NORMALIZE)

@@ -663,3 +663,27 @@ def test_targets_from_replies_concatenate_in_answer_order():
     targets = TeacherTargets.from_replies([reply([[1, 2]], [0.5]), reply([[3, 4], [5, 6]], [1.0, 1.5])], full=False)
     assert targets.topk_ids.tolist() == [[1, 2], [3, 4], [5, 6]] and targets.entropy.tolist() == [0.5, 1.0, 1.5]
     assert targets.topk_logprobs.dtype == torch.float16 and targets.temperature == 2.0
+
+
+def test_entropy_or_disagree_keeps_where_the_teacher_is_sure_and_the_student_is_wrong():
+    """Four positions, the teacher's full distribution: position 0 confident and the student agrees
+    (left out), 1 confident and the student's top-1 differs (kept: the entropy mask alone drops
+    it), 2 uncertain (kept by entropy), 3 padding (never)."""
+    from student_worker.loss import TeacherTargets, distillation_loss
+
+    teacher_p = torch.tensor([[0.97, 0.01, 0.01, 0.01], [0.97, 0.01, 0.01, 0.01], [0.4, 0.3, 0.2, 0.1], [0.97, 0.01, 0.01, 0.01]])
+    logprobs = torch.log_softmax(teacher_p.log() / 2.0, -1)  # tempered at lambda 2, as the wire carries it
+    entropy = -(logprobs.exp() * logprobs).sum(-1)
+    targets = TeacherTargets(logprobs=logprobs, entropy=entropy, sampled_logprob=logprobs[:, 0], temperature=2.0)
+    student = torch.tensor([[3.0, 0.0, 0.0, 0.0], [0.0, 3.0, 0.0, 0.0], [3.0, 0.0, 0.0, 0.0], [0.0, 3.0, 0.0, 0.0]])
+    valid = torch.tensor([True, True, True, False])
+    tau = float((entropy[0] + entropy[2]) / 2)
+    both = distillation_loss(student, targets, select="entropy_or_disagree", tau=tau, valid=valid, temperature=2.0)
+    only_entropy = distillation_loss(student, targets, select="entropy", tau=tau, valid=valid, temperature=2.0)
+    assert both.mask.tolist() == [False, True, True, False]
+    assert only_entropy.mask.tolist() == [False, False, True, False]
+    assert both.loss_sum > only_entropy.loss_sum
+    with pytest.raises(ValueError, match="disagree"):
+        from student_worker.loss import select_tokens
+
+        select_tokens("entropy_or_disagree", valid, entropy, tau=tau, rho=0.5)

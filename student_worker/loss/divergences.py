@@ -126,7 +126,8 @@ class DivergenceConfig:
     beta: generalized_jsd weight, 0 = forward KL ... 1 = reverse KL (see `generalized_jsd`)
     temperature: lambda, applied to the student logits; must equal the teacher's (checked when
         the targets carry their temperature)
-    select: "all" | "entropy" (teacher entropy > tau) | "quantile" (the top rho of the entropies)
+    select: "all" | "entropy" (teacher entropy > tau) | "quantile" (the top rho of the entropies) |
+        "entropy_or_disagree" (entropy > tau, or the student's top-1 is not the teacher's)
     tau: entropy threshold in nats, on the tempered teacher distribution
     rho: fraction of valid positions kept by "quantile"
     unselected_weight: w, the weight of the valid positions the selection leaves out. 0 is the
@@ -369,7 +370,11 @@ def distillation_loss(
 
     # 1. selection
     entropy = entropy_of(targets, config.chunk_size)
-    mask = select_tokens(config.select, valid, entropy, tau=config.tau, rho=config.rho, quantile_pool=quantile_pool)
+    disagree = None
+    if config.select == "entropy_or_disagree":
+        disagree = student_logits.detach().argmax(-1) != targets.top1()
+    mask = select_tokens(config.select, valid, entropy, tau=config.tau, rho=config.rho, quantile_pool=quantile_pool,
+                         disagree=disagree)
     rows = mask.nonzero().squeeze(1)  # host sync: the chunk loop needs the count anyway
 
     # 2. divergences

@@ -72,14 +72,14 @@ class Objective:
             self.div = DivergenceConfig.for_method(
                 cfg.method, temperature=cfg.temperature, tau=tau if tau is not None else 0.0, rho=cfg.rho, beta=cfg.beta,
                 select=select, unselected_weight=cfg.effective_unselected_weight if select != "all" else 0.0)
-            if select == "entropy" and tau is None:
+            if select in ("entropy", "entropy_or_disagree") and tau is None:
                 self.auto_tau = AutoTau()
         self._step_entropies: list[np.ndarray] = []
 
     @property
     def tau(self) -> float | None:
         """The tau in use (None before the first automatic one, and when nothing selects by tau)."""
-        if self.div is None or self.div.select != "entropy":
+        if self.div is None or self.div.select not in ("entropy", "entropy_or_disagree"):
             return None
         return self.auto_tau.tau if self.auto_tau is not None else self.div.tau
 

@@ -3,6 +3,9 @@
 - `select_all`: every valid position (opd, kd, the ablations);
 - `select_entropy_above`: the SOPD mask, teacher entropy strictly above tau;
 - `select_quantile`: the top rho of the teacher's entropies, ties kept;
+- `select_entropy_or_disagree`: the SOPD mask, plus the positions where the student's top-1 is
+  not the teacher's: where the teacher is sure and the student is wrong, which the entropy mask
+  alone leaves out (and where a student trained from scratch still has the most to learn);
 - `select_tokens`: the dispatch on a rule's name, what the loss calls. A new rule is one function
   here and one branch of `select_tokens` (and its name in `SELECTIONS`).
 """
@@ -14,16 +17,17 @@ import math
 import torch
 from torch import Tensor
 
-SELECTIONS = ("all", "entropy", "quantile")
+SELECTIONS = ("all", "entropy", "quantile", "entropy_or_disagree")
 """The rules `select_tokens` knows (config.py adds "auto": the method's own)."""
 
 
 def select_tokens(rule: str, valid: Tensor, entropy: Tensor | None, *, tau: float, rho: float,
-                  quantile_pool: Tensor | None = None) -> Tensor:
-    """Dispatch on ``rule`` ("all" | "entropy" | "quantile"): valid [N] bool, entropy [N] or None -> [N] bool.
+                  quantile_pool: Tensor | None = None, disagree: Tensor | None = None) -> Tensor:
+    """Dispatch on ``rule`` (one of `SELECTIONS`): valid [N] bool, entropy [N] or None -> [N] bool.
 
     tau: the "entropy" threshold (nats); rho: the "quantile" fraction; quantile_pool: for
-    "quantile", the entropies the fraction is taken over (see `select_quantile`).
+    "quantile", the entropies the fraction is taken over (see `select_quantile`); disagree [N]
+    bool: for "entropy_or_disagree", where the two models' top-1 tokens differ.
     """
     if rule == "all":
         return select_all(valid.shape[0], valid)
@@ -36,6 +40,10 @@ def select_tokens(rule: str, valid: Tensor, entropy: Tensor | None, *, tau: floa
         return select_entropy_above(entropy, tau, valid)
     if rule == "quantile":
         return select_quantile(entropy, rho, valid, pool=quantile_pool)
+    if rule == "entropy_or_disagree":
+        if disagree is None:
+            raise ValueError("select='entropy_or_disagree' needs where the top-1 tokens differ (disagree=)")
+        return select_entropy_or_disagree(entropy, tau, disagree, valid)
     raise ValueError(f"select must be one of {', '.join(SELECTIONS)}, got {rule!r}")
 
 
@@ -86,3 +94,9 @@ def select_quantile(entropy: Tensor, rho: float, valid: Tensor | None = None, *,
         pool = entropy[keep]
     threshold = quantile_threshold(pool, rho)
     return (entropy.float() >= threshold) & keep
+
+
+def select_entropy_or_disagree(entropy: Tensor, tau: float, disagree: Tensor, valid: Tensor | None = None) -> Tensor:
+    """The SOPD mask or a disagreement: teacher entropy > ``tau``, or ``disagree`` [N] bool (the
+    student's top-1 token is not the teacher's). [N] -> [N] bool."""
+    return ((entropy > tau) | disagree.to(entropy.device, torch.bool)) & valid_or_all(valid, entropy.shape[0], entropy.device)

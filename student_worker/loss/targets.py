@@ -137,6 +137,12 @@ class TeacherTargets:
         """A copy with every tensor on ``device`` (dtypes kept: fp16 stays fp16 until the loss)."""
         return self._map(lambda t: t.to(device, non_blocking=non_blocking))
 
+    def top1(self) -> Tensor:
+        """[N] the teacher's most probable token at each position."""
+        if self.is_topk:
+            return self.topk_ids.gather(1, self.topk_logprobs.float().argmax(1, keepdim=True))[:, 0].long()
+        return self.logprobs.argmax(1)
+
     def index_select(self, rows: Tensor) -> TeacherTargets:
         """The targets at positions ``rows`` [n] (int64)."""
         return self._map(lambda t: t.index_select(0, rows))

@@ -93,6 +93,7 @@ class TrainConfig:
     rho: float = _f(0.5, "fraction of a batch's positions kept by selection=quantile (highest teacher entropy)")
     beta: float = _f(0.5, "gkd: beta*KL(T||M) + (1-beta)*KL(S||M), M = beta*T + (1-beta)*S")
     normalize: str = _f("selected", "loss normaliser over the global batch: selected tokens | all answer tokens | sum", choices=NORMALIZE)
+    distill_prefix: float = _f(1.0, "the share of each answer, from its start, where the selection may keep positions; later ones count like unselected ones, at w (1 = the whole answer)")
     top_k: int = _f(20, "teacher top-k entries per position (the rest is one tail bucket)")
     full_logprobs: bool = _f(False, "ask the teacher for full log-probs (exact divergence; small vocabularies only)")
 
@@ -174,7 +175,7 @@ class TrainConfig:
                 raise ConfigError(f"{name}: must be >= 0, got {getattr(self, name)}")
         if self.max_steps is not None and self.max_steps <= 0:
             raise ConfigError(f"max_steps: must be > 0, got {self.max_steps}")
-        for name in ("rho", "top_p"):
+        for name in ("rho", "top_p", "distill_prefix"):
             if not 0 < getattr(self, name) <= 1:
                 raise ConfigError(f"{name}: must be in (0, 1], got {getattr(self, name)}")
         for name in ("beta", "warmup", "min_lr_ratio"):

@@ -72,7 +72,7 @@ class HeldOut:
             batch = build_answer_batch(mb.prompts, mb.answers, self.sampling.pad_id, self.device)
             with self.autocast():
                 logits = answer_logits(self.model, batch)
-            result = sft_loss(logits, batch.targets) if targets is None else self.objective.distill(logits, targets, train=False)
+            result = sft_loss(logits, batch.targets) if targets is None else self.objective.distill(logits, targets, train=False, lengths=batch.lengths)
             loss_sum += float(result.loss_sum)
             weighted_count += result.weighted_count
             n_tokens += result.n_tokens

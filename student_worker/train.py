@@ -338,7 +338,8 @@ class Recipe:
                     result = sft_loss(logits, batch.targets)
                     loss_sum = result.loss_sum
                 else:
-                    result = self.objective.distill(logits[:n_roll], targets)
+                    n_answers = sum(len(answers) for answers in mb.answers)
+                    result = self.objective.distill(logits[:n_roll], targets, lengths=batch.lengths[:n_answers])
                     loss_sum = result.loss_sum
                     if mb.refs:
                         anchor, ce_sum, anchor_count, ce_tokens = self.objective.anchor(logits[n_roll:], batch.targets[n_roll:])

@@ -119,3 +119,27 @@ def test_sft_anchor_counts_each_reference_token_with_weight_a():
     assert float(scaled) == pytest.approx(0.5 * float(want)) and ce_sum == pytest.approx(float(want))
     assert (count, n) == (2.0, 4)
     assert math.isfinite(float(scaled))
+
+
+def test_distill_prefix_keeps_only_each_answers_first_share():
+    """answer_prefix marks the first ceil(share * L) positions of each answer; the loss then keeps
+    nothing after them (they count at w like unselected positions)."""
+    import torch
+
+    from student_worker.loss import DivergenceConfig, TeacherTargets, distillation_loss
+    from student_worker.loss.divergences import answer_prefix
+
+    assert answer_prefix([4, 3], 0.5).tolist() == [True, True, False, False, True, True, False]
+    assert answer_prefix([4], 1.0).tolist() == [True] * 4
+    g = torch.Generator().manual_seed(0)
+    logprobs = torch.log_softmax(torch.randn(7, 5, generator=g), -1)
+    targets = TeacherTargets(logprobs=logprobs, entropy=-(logprobs.exp() * logprobs).sum(-1),
+                             sampled_logprob=logprobs[:, 0], temperature=1.0)
+    student = torch.randn(7, 5, generator=g)
+    cfg = DivergenceConfig(divergence="jsd", select="all", temperature=1.0, unselected_weight=0.1)
+    whole = distillation_loss(student, targets, cfg)
+    early = distillation_loss(student, targets, cfg, eligible=answer_prefix([4, 3], 0.5))
+    assert early.mask.tolist() == [True, True, False, False, True, True, False]
+    per = whole.per_token
+    assert float(early.loss_sum) == pytest.approx(float(per[early.mask].sum() + 0.1 * per[~early.mask].sum()), rel=1e-6)
+    assert early.weighted_count == pytest.approx(4 + 0.1 * 3)

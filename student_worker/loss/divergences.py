@@ -337,6 +337,7 @@ def distillation_loss(
     *,
     valid: Tensor | None = None,
     quantile_pool: Tensor | None = None,
+    eligible: Tensor | None = None,
     **overrides: Any,
 ) -> DistillationResult:
     """The masked distillation loss of one batch: its sum and its counts (`DistillationResult`).
@@ -345,7 +346,9 @@ def distillation_loss(
     targets: the teacher at the same N positions, valid [N] bool (False = padding, never counted).
     quantile_pool [M]: for select="quantile", the entropies its fraction is taken over (the trainer
     passes every rank's, so the fraction is of the global batch); default this batch's own.
-    ``overrides`` replace config fields: ``distillation_loss(logits, targets, tau=2.0)``.
+    eligible [N] bool: the positions the selection may keep (`answer_prefix`); the others count
+    like unselected ones, at ``unselected_weight``. ``overrides`` replace config fields:
+    ``distillation_loss(logits, targets, tau=2.0)``.
 
     1. select positions (on the teacher only, so unselected rows are never computed);
     2. per-token divergence of the selected rows, ``config.chunk_size`` rows at a time;
@@ -375,6 +378,8 @@ def distillation_loss(
         disagree = student_logits.detach().argmax(-1) != targets.top1()
     mask = select_tokens(config.select, valid, entropy, tau=config.tau, rho=config.rho, quantile_pool=quantile_pool,
                          disagree=disagree)
+    if eligible is not None:
+        mask = mask & eligible.to(mask.device, torch.bool)
     rows = mask.nonzero().squeeze(1)  # host sync: the chunk loop needs the count anyway
 
     # 2. divergences
@@ -433,3 +438,13 @@ def sft_loss(
     n_tokens = int(rows.numel())
     return DistillationResult(loss_sum=loss_sum, n_selected=n_tokens, n_tokens=n_tokens, mean_teacher_entropy=None,
                               mask=mask, per_token=per_token)
+
+
+def answer_prefix(lengths: list[int], share: float, device: torch.device | str | None = None) -> Tensor:
+    """[sum(lengths)] bool: the first ceil(share * L) positions of each answer of length L.
+
+    Supervision late in a weak student's own answer is the least reliable (its prefix has left
+    what the teacher knows), and on the navigation task the teacher's knowledge sits in the first
+    part (Perception): the rest is read off the text before it (docs/RESULTS.md, the diagnosis)."""
+    return torch.cat([torch.arange(n, device=device) < math.ceil(share * n - 1e-9) for n in lengths]) if lengths \
+        else torch.zeros(0, dtype=torch.bool, device=device)

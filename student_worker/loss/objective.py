@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from student_worker import distributed as dist_utils
-from student_worker.loss.divergences import DistillationResult, DivergenceConfig, distillation_loss, sft_loss
+from student_worker.loss.divergences import DistillationResult, DivergenceConfig, answer_prefix, distillation_loss, sft_loss
 from student_worker.loss.methods import METHODS
 from student_worker.loss.targets import TeacherTargets
 from student_worker.loss.tau import AutoTau, split_threshold
@@ -64,6 +64,7 @@ class Objective:
         self.div: DivergenceConfig | None = None
         self.auto_tau: AutoTau | None = None
         self.sft_weight = cfg.effective_sft_weight
+        self.prefix = cfg.distill_prefix  # the share of each answer the selection may keep
         # sft's one count is its answer tokens, whatever --normalize says
         self.normalize = cfg.normalize if method.needs_teacher else "tokens"
         if method.needs_teacher:
@@ -83,7 +84,8 @@ class Objective:
             return None
         return self.auto_tau.tau if self.auto_tau is not None else self.div.tau
 
-    def distill(self, logits: torch.Tensor, targets: TeacherTargets, *, train: bool = True) -> DistillationResult:
+    def distill(self, logits: torch.Tensor, targets: TeacherTargets, *, train: bool = True,
+                lengths: list[int] | None = None) -> DistillationResult:
         """The divergence part. The automatic tau of a step is the EMA of the splits of the steps
         before it (`end_step`), so it does not depend on how the step is cut into micro-batches or
         ranks; the first step, with no history, counts every position (tau = 0). A held-out
@@ -99,7 +101,11 @@ class Objective:
             else:
                 tau = self.auto_tau.tau if self.auto_tau.tau is not None else split_threshold(pool.numpy())
             div = dataclasses.replace(div, tau=float(tau))
-        return distillation_loss(logits, targets, div, quantile_pool=pool if div.select == "quantile" else None)
+        eligible = None
+        if self.prefix < 1.0 and lengths is not None:
+            eligible = answer_prefix(lengths, self.prefix, logits.device)
+        return distillation_loss(logits, targets, div, quantile_pool=pool if div.select == "quantile" else None,
+                                 eligible=eligible)
 
     def count(self, weighted_count: float, n_tokens: float, anchor_count: float = 0.0) -> float:
         """This run's normaliser of summed counts (see `normalizer`)."""

@@ -109,12 +109,8 @@ def main(args: argparse.Namespace) -> int:
     rng = np.random.default_rng(args.seed)
 
     with BackgroundServer(config) as server, TeacherClient(server.url, encoding="binary") as client:
-        state = server.app.state.sopd
-        engine = state.engine  # the server's own engine: same weights, one copy
-        try:
-            device_threads = state.batcher._executor.submit(torch.get_num_threads).result()
-        except AttributeError:
-            device_threads = None
+        engine = server.service.engine  # the server's own engine: same weights, one copy
+        device_threads = server.service.batcher.executor.submit(torch.get_num_threads).result()
 
         images: dict[str, bytes] = {}
         content: list[dict] = []

@@ -29,6 +29,26 @@ class ErrorCode(str, Enum):
         return self in (ErrorCode.NOT_READY, ErrorCode.OVERLOADED, ErrorCode.INTERNAL)
 
 
+# The HTTP status of each code, defined once: the HTTP server answers with it, and the clients
+# carry it on every `SopdError` they raise from a reply (over zenoh too, which has no status of
+# its own), so a caller tells a refusal (4xx) from an outage (5xx) the same way on both.
+HTTP_STATUS = {
+    ErrorCode.INVALID_REQUEST: 400,
+    ErrorCode.UNSUPPORTED_VERSION: 400,
+    ErrorCode.INVALID_FRAME: 400,
+    ErrorCode.INVALID_IMAGE: 400,
+    ErrorCode.INVALID_ANSWER_TOKEN: 422,  # well-formed, but holds a token no answer may hold
+    ErrorCode.TOO_LONG: 400,
+    ErrorCode.IMAGE_NOT_FOUND: 409,  # the server's state lacks it: re-send the bytes
+    ErrorCode.PAYLOAD_TOO_LARGE: 413,
+    ErrorCode.UNAUTHORIZED: 401,
+    ErrorCode.UNSUPPORTED_MEDIA_TYPE: 415,
+    ErrorCode.NOT_READY: 503,
+    ErrorCode.OVERLOADED: 503,
+    ErrorCode.INTERNAL: 500,
+}
+
+
 class ErrorInfo(BaseModel):
     """What a caller needs to fix a request: `param` is a field path such as `answers[0][3]`."""
 
@@ -50,7 +70,15 @@ class SopdError(Exception):
         self.code = code
         self.message = message
         self.param = param
-        self.status = status  # set by clients from the HTTP reply; servers map `code` instead
+        # The HTTP reply's status where there was one, else the status of `code` (HTTP_STATUS):
+        # the same number whichever transport (or none, for LocalTeacher) the error came over.
+        self.status = status if status is not None else HTTP_STATUS[code]
+
+    @property
+    def is_refusal(self) -> bool:
+        """The teacher refused this request (a 4xx: bad request, a token no answer may hold, too
+        long, unauthorized): sending it again, or later, gets the same answer."""
+        return 400 <= self.status < 500
 
     @property
     def info(self) -> ErrorInfo:

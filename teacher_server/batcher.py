@@ -51,6 +51,7 @@ class Batcher(Generic[T, R]):
         max_batch_tokens: int,
         max_wait_ms: float = 2.0,
         max_queue: int = 1024,
+        executor: ThreadPoolExecutor | None = None,
     ):
         self.run, self.cost = run, cost
         self.max_batch_tokens = max_batch_tokens
@@ -59,7 +60,9 @@ class Batcher(Generic[T, R]):
         self.stats = BatchStats()
         self._queue: asyncio.Queue[_Queued[T]] | None = None
         self._worker: asyncio.Task | None = None
-        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sopd-device")
+        # One thread runs `run`: the device is serial. A caller may pass its own (LocalTeacher: one
+        # with its torch thread count set); it must have one worker. `stop()` shuts it down.
+        self.executor = executor or ThreadPoolExecutor(max_workers=1, thread_name_prefix="sopd-device")
         self._inflight = 0
         self._lock = threading.Lock()
 
@@ -81,7 +84,7 @@ class Batcher(Generic[T, R]):
                 await self._worker
             except asyncio.CancelledError:
                 pass
-        self._executor.shutdown(wait=True)
+        self.executor.shutdown(wait=True)
 
     async def submit(self, item: T) -> R:
         assert self._queue is not None, "Batcher.start() was not called"
@@ -117,7 +120,7 @@ class Batcher(Generic[T, R]):
             self._inflight = len(live)
             try:
                 if live:
-                    await loop.run_in_executor(self._executor, self._run_batch, live, tokens)
+                    await loop.run_in_executor(self.executor, self._run_batch, live, tokens)
             finally:
                 self._inflight = 0
                 for _ in batch:

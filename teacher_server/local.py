@@ -9,19 +9,19 @@ What it is for:
 - debugging: a breakpoint in `TeacherEngine.prepare` / `score` is reachable from the trainer,
   and tracebacks cross no process boundary.
 
-It bypasses the network (no HTTP, no codec, no batcher, no retries), but **not the engine**: the
-request is the very `ScoreRequest` that `protocol.client.TeacherClient` would send (built by
+It bypasses the network (no HTTP, no codec, no retries), but **not the service**: the request is
+the very `ScoreRequest` that `protocol.client.TeacherClient` would send (built by
 `make_request`, images as `ImageBlob`s only when the engine does not hold them yet), and it goes
-through `TeacherEngine.prepare` and `TeacherEngine.score` exactly as on the server. So the replies
-are the server's replies, and the attach check (`info()`, `vocab()`) sees the same teacher.
+to `TeacherService.score` (service.py), the score path of the HTTP and zenoh frontends: the same
+engine, the same batcher. So the replies are the server's replies, the requests that the trainer
+sends at once (a micro-batch's, from a thread pool) share one forward within the engine's token
+budget (one forward of 4 prompts took half the time of 4 forwards of one, on 2 CPU cores), one
+bad request fails alone, and the attach check (`info()`, `vocab()`) sees the same teacher.
 
 Differences from the HTTP path, all deliberate:
 
-- batching without a batcher: the requests that are waiting while the engine is busy (the
-  trainer sends a micro-batch's requests at once, from a thread pool), plus those that arrive
-  within `max_wait_ms` of the first, go to the engine as ONE `score` call, within the engine's
-  token budget (one forward of 4 prompts took half the time of 4 forwards of one, on 2 CPU
-  cores); a batch that fails is retried request by request, so one bad request fails alone;
+- the service runs on an event loop of its own, on a daemon thread of this object; the calls
+  block until it answers;
 - errors are raised at once (a local engine does not come back by waiting), as `SopdError`
   with the code the server would have answered with;
 - `info().limits.max_body_bytes` is None: there is no transport, hence no body limit.
@@ -30,28 +30,31 @@ CPU threads (`threads=`): when the teacher's forward runs on its own thread next
 that computes on the main thread, torch (OpenMP) gives each of the two threads a team of intra-op
 threads. With more OpenMP threads than cores, libgomp stops spin-waiting and every parallel
 region of the *student* pays a futex wake-up (OMP_WAIT_POLICY experiments agree): on 2 cores
-the trainer's sampling took 2.5x as long (benchmarks/step_time.py: 530 vs 211 ms a step). `threads=1` runs the engine on one dedicated
-thread with a single intra-op thread, so only the student's team exists; the trainer asks for it
-when the teacher is on the CPU. Other threads keep their counts, and so does the process's
-default for new threads.
+the trainer's sampling took 2.5x as long (benchmarks/step_time.py: 530 vs 211 ms a step). `threads=1` renders and scores on one dedicated
+thread with a single intra-op thread (the batcher's device thread), so only the student's team
+exists; the trainer asks for it when the teacher is on the CPU. Other threads keep their counts,
+and so does the process's default for new threads.
 """
 
 from __future__ import annotations
 
+import asyncio
 import threading
-import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Coroutine, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import TypeVar
 
 import torch
 
+from protocol.address import LOCAL_PREFIX
 from protocol.client import make_request, with_images
 from protocol.errors import ErrorCode, SopdError
-from protocol.schema import DetokenizeReply, ScoreReply, ScoreRequest, TeacherInfo, TokenizeReply, VocabReply
-from teacher_server.engine import EngineConfig, Prepared, TeacherEngine
+from protocol.schema import DetokenizeReply, DetokenizeRequest, ScoreReply, ScoreRequest, TeacherInfo, TokenizeReply, TokenizeRequest, VocabReply
+from teacher_server.engine import EngineConfig, TeacherEngine
+from teacher_server.service import ServiceConfig, TeacherService
 
-LOCAL_PREFIX = "local:"
+R = TypeVar("R")
 
 
 def _set_threads(n: int) -> None:
@@ -64,49 +67,55 @@ def _set_threads(n: int) -> None:
 
 class LocalTeacher:
     """Drop-in for `TeacherClient` (`info`, `vocab`, `score`, `score_request`, `tokenize`,
-    `detokenize`, `close`, `with`), backed by a `TeacherEngine` in this process.
+    `detokenize`, `close`, `with`), a caller of a `TeacherService` in this process.
 
     teacher: a model folder, an `EngineConfig`, or an already loaded `TeacherEngine` (shared, not
     owned: `close()` then leaves it alone). `engine_kw` go to `EngineConfig` (e.g. `device=`).
-    threads: None = score on the calling thread with torch's thread setting; N = score on one
-    dedicated thread limited to N intra-op threads (see the module docstring).
+    threads: None = render and score on the batcher's own thread with torch's thread setting;
+    N = on one dedicated thread (`device`) limited to N intra-op threads (see the module docstring).
     max_wait_ms: how long the first request of a batch waits for batch-mates (as the server's
-    `--max-wait-ms`). Thread-safe: one batch at a time is on the engine.
+    `--max-wait-ms`). Thread-safe: the service takes one batch at a time to the engine.
     """
 
     def __init__(self, teacher: str | Path | EngineConfig | TeacherEngine, *, threads: int | None = None,
                  max_wait_ms: float = 2.0, **engine_kw):
+        if threads is not None and threads < 1:
+            raise ValueError(f"threads must be >= 1, got {threads}")
         if isinstance(teacher, TeacherEngine):
             if engine_kw:
                 raise TypeError("engine options apply only when LocalTeacher loads the engine itself")
-            self._engine, self._owned = teacher, False
+            engine = teacher
         else:
             config = teacher if isinstance(teacher, EngineConfig) else EngineConfig(model=str(teacher), **engine_kw)
-            self._engine, self._owned = TeacherEngine(config), True
-        self._lock = threading.Lock()  # held by the caller whose batch is on the engine
-        self._pending: list[_Pending] = []  # requests not yet taken into a batch
-        self._pending_lock = threading.Lock()
-        self._max_wait = max_wait_ms / 1e3
-        self._name = LOCAL_PREFIX + self._engine.config.model
-        self._worker: ThreadPoolExecutor | None = None
+            engine = TeacherEngine(config)  # here, not in the service's load(): a bad folder raises to the caller
+        self.name = LOCAL_PREFIX + engine.config.model
+        self.device: ThreadPoolExecutor | None = None  # the one thread that renders and scores, for threads=N
         if threads is not None:
-            if threads < 1:
-                raise ValueError(f"threads must be >= 1, got {threads}")
             before = torch.get_num_threads()  # (also fixes this thread's own count)
-            self._worker = ThreadPoolExecutor(1, thread_name_prefix="local-teacher", initializer=_set_threads, initargs=(threads,))
-            self._worker.submit(int).result()  # start the worker: its count is set now ...
-            torch.set_num_threads(before)  # ... so the process default can go back (the worker keeps its own)
+            self.device = ThreadPoolExecutor(1, thread_name_prefix="local-teacher", initializer=_set_threads, initargs=(threads,))
+            self.device.submit(int).result()  # start the thread: its count is set now ...
+            torch.set_num_threads(before)  # ... so the process default can go back (the thread keeps its own)
+        self.service = TeacherService(ServiceConfig(engine.config, max_body_bytes=None, max_wait_ms=max_wait_ms), device=self.device)
+        self._loop = asyncio.new_event_loop()
+        if self.device is not None:
+            self._loop.set_default_executor(self.device)  # the service's rendering (asyncio.to_thread) runs there too
+        self._thread = threading.Thread(target=self._loop.run_forever, name="local-teacher-loop", daemon=True)
+        self._thread.start()
+        self._call(self.service.start(engine))
+
+    def _call(self, coro: Coroutine[object, object, R]) -> R:
+        """Run `coro` on the service's loop and wait for its result (or its exception)."""
+        return asyncio.run_coroutine_threadsafe(coro, self._loop).result()
 
     @property
     def engine(self) -> TeacherEngine:
-        if self._engine is None:
-            raise SopdError(ErrorCode.NOT_READY, f"the local teacher {self._name} is closed")
-        return self._engine
+        """The engine being served (NOT_READY once closed)."""
+        return self.service.ready_engine()
 
     @property
     def endpoints(self) -> list[str]:
         """As `TeacherClient.endpoints`: where the teacher is (for log lines)."""
-        return [self._name]
+        return [self.name]
 
     # ---- scoring -----------------------------------------------------------------------------
 
@@ -115,128 +124,46 @@ class LocalTeacher:
         return self.score_request(make_request(messages, answers, **kw), images)
 
     def score_request(self, req: ScoreRequest, images: Mapping[str, bytes] | None = None) -> ScoreReply:
-        mine = _Pending(req, images or {})
-        with self._pending_lock:
-            self._pending.append(mine)
-        with self._lock:
-            if not mine.done.is_set():  # no earlier caller took it into its batch: lead one
-                time.sleep(self._max_wait)  # batch-mates sent at the same moment arrive meanwhile
-                with self._pending_lock:
-                    batch, self._pending = self._pending, []
-                engine, worker = self.engine, self._worker
-                if worker is None:
-                    self._run(engine, batch)
-                else:
-                    worker.submit(self._run, engine, batch).result()
-        return mine.result()
-
-    @classmethod
-    def _run(cls, engine: TeacherEngine, batch: list["_Pending"]) -> None:
-        """Prepare each request (its errors are its own), then score them in batches within the
-        engine's token budget; a batch that fails is scored again one request at a time."""
+        engine, images = self.engine, images or {}
+        # As the HTTP client, with "what the teacher holds" read off the engine itself.
+        held = {h for h in req.image_hashes() if h in engine.images}
         try:
-            prepared = []
-            for item in batch:
-                try:
-                    prepared.append((item, cls._prepare_once_more(engine, item.request, item.images)))
-                except Exception as e:  # handed to its caller, who raises it
-                    item.finish(error=e)
-            for group in _within_budget(prepared, engine.config.max_batch_tokens):
-                try:
-                    replies = engine.score([p for _, p in group])
-                except Exception as e:
-                    if len(group) == 1:
-                        group[0][0].finish(error=e)
-                        continue
-                    replies = None  # one bad request must not fail its batch-mates
-                for i, (item, p) in enumerate(group):
-                    try:
-                        item.finish(reply=replies[i] if replies is not None else engine.score([p])[0])
-                    except Exception as e:
-                        item.finish(error=e)
-        finally:  # interrupted (KeyboardInterrupt): nobody may wait forever
-            for item in batch:
-                if not item.done.is_set():
-                    item.finish(error=SopdError(ErrorCode.INTERNAL, "the local teacher was interrupted while scoring"))
-
-    @classmethod
-    def _prepare_once_more(cls, engine: TeacherEngine, req: ScoreRequest, images: Mapping[str, bytes]) -> Prepared:
-        try:
-            return cls._prepare(engine, req, images, force_images=False)
+            return self._call(self.service.score(with_images(req, images, held=held)))
         except SopdError as e:
             # Something else scoring on a shared engine evicted an image between our check and
             # its use: send every byte once, as the client does on a 409.
             if e.code != ErrorCode.IMAGE_NOT_FOUND:
                 raise
-            return cls._prepare(engine, req, images, force_images=True)
-
-    @staticmethod
-    def _prepare(engine: TeacherEngine, req: ScoreRequest, images: Mapping[str, bytes], force_images: bool) -> Prepared:
-        # As the HTTP client, with "what the teacher holds" read off the engine itself.
-        held = {h for h in req.image_hashes() if h in engine.images}
-        return engine.prepare(with_images(req, images, held=held, force=force_images))
+            return self._call(self.service.score(with_images(req, images, held=held, force=True)))
 
     # ---- the other endpoints -----------------------------------------------------------------
 
     def info(self) -> TeacherInfo:
-        return self.engine.info()  # limits.max_body_bytes stays None: no transport
+        return self.service.info()  # limits.max_body_bytes stays None: no transport
 
     def vocab(self) -> VocabReply:
-        vocab, special = self.engine.vocab()
-        return VocabReply(vocab=vocab, special_tokens=special)
+        return self.service.vocab()
 
     def tokenize(self, text: str, add_special_tokens: bool = False) -> TokenizeReply:
-        ids, tokens = self.engine.tokenize(text, add_special_tokens)
-        return TokenizeReply(ids=ids, tokens=tokens)
+        return self.service.tokenize(TokenizeRequest(text=text, add_special_tokens=add_special_tokens))
 
     def detokenize(self, ids: Sequence[int]) -> DetokenizeReply:
-        text, tokens = self.engine.detokenize(list(ids))
-        return DetokenizeReply(text=text, tokens=tokens)
+        return self.service.detokenize(DetokenizeRequest(ids=list(ids)))
 
     # ---- lifetime ----------------------------------------------------------------------------
 
     def close(self) -> None:
-        """Drop the engine (its weights go with the last reference). Does not wait for a `score`
-        in progress on another thread: that one finishes on the engine it holds; later calls
-        raise NOT_READY. An engine passed in is not ours to free: it is only let go."""
-        self._engine = None
-        if self._worker is not None:
-            self._worker.shutdown(wait=False)
+        """Let the requests in progress finish, stop the service and its loop; later calls raise
+        NOT_READY. The engine goes with the last reference; one passed in is only let go."""
+        if self._loop.is_closed():
+            return
+        self._call(self.service.stop())  # (shuts `device` down too: it is the batcher's thread)
+        self._loop.call_soon_threadsafe(self._loop.stop)
+        self._thread.join()
+        self._loop.close()
 
     def __enter__(self) -> "LocalTeacher":
         return self
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-
-class _Pending:
-    """One caller's request waiting for its reply (set by whichever caller's batch scores it)."""
-
-    def __init__(self, request: ScoreRequest, images: Mapping[str, bytes]):
-        self.request, self.images = request, images
-        self.done = threading.Event()
-        self._reply: ScoreReply | None = None
-        self._error: BaseException | None = None
-
-    def finish(self, reply: ScoreReply | None = None, error: BaseException | None = None) -> None:
-        self._reply, self._error = reply, error
-        self.done.set()
-
-    def result(self) -> ScoreReply:
-        self.done.wait()
-        if self._error is not None:
-            raise self._error
-        return self._reply
-
-
-def _within_budget(items: list[tuple[_Pending, Prepared]], max_tokens: int) -> list[list[tuple[_Pending, Prepared]]]:
-    """Consecutive groups of at most max_tokens tokens each (a request alone may fill one)."""
-    groups, tokens = [], 0
-    for item in items:
-        if not groups or tokens + item[1].n_tokens > max_tokens:
-            groups.append([])
-            tokens = 0
-        groups[-1].append(item)
-        tokens += item[1].n_tokens
-    return groups

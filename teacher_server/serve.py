@@ -29,6 +29,7 @@ import uvicorn
 from protocol.auth import TOKEN_ENV, TOKEN_FILE_ENV, TokenError, read_token
 from teacher_server.engine import EngineConfig
 from teacher_server.http import ServeConfig, create_app
+from teacher_server.service import TeacherService
 
 log = logging.getLogger("sopd.teacher")
 
@@ -43,8 +44,8 @@ def bind(host: str, port: int) -> socket.socket:
     return sock
 
 
-def _uvicorn(config: ServeConfig, log_level: str = "info", on_load_error=None) -> uvicorn.Server:
-    app = create_app(config, on_load_error=on_load_error)
+def _uvicorn(service: TeacherService, token: str | None, log_level: str = "info") -> uvicorn.Server:
+    app = create_app(service, token)
     return uvicorn.Server(
         uvicorn.Config(app, log_level=log_level, timeout_graceful_shutdown=30, access_log=False, lifespan="on")
     )
@@ -57,7 +58,8 @@ class BackgroundServer:
         self.sock = bind(config.host, config.port)
         self.port = self.sock.getsockname()[1]
         self.url = f"http://{config.host}:{self.port}"
-        self.server = _uvicorn(config, log_level)
+        self.service = TeacherService(config)
+        self.server = _uvicorn(self.service, config.token, log_level)
         self.server.install_signal_handlers = lambda: None  # not the main thread
         self.thread = threading.Thread(target=lambda: asyncio.run(self.server.serve(sockets=[self.sock])), daemon=True)
         self.thread.start()
@@ -209,7 +211,7 @@ def serve_main(args: argparse.Namespace) -> int:
         log.error("--no-http needs zenoh: give --zenoh-listen, --zenoh-connect or --zenoh-config")
         return 2
     if args.no_http:
-        return _serve_zenoh(args, config, None)
+        return _serve_zenoh(args, TeacherService(config), None)
     sock = bind(config.host, config.port)
     port = sock.getsockname()[1]
     if args.port_file:
@@ -220,60 +222,58 @@ def serve_main(args: argparse.Namespace) -> int:
     # uvicorn drains on SIGTERM, restores the previous handler and re-raises the signal; with the
     # default handler that is exit -15. A drained shutdown is a clean one: make the re-raise a no-op.
     signal.signal(signal.SIGTERM, lambda signum, frame: None)
-    failed: list[str] = []
 
     def load_failed(error: str) -> None:
         # Fail fast: a replica that cannot load its model should exit so its supervisor sees it,
         # not sit there answering 503 forever.
-        failed.append(error)
         server.should_exit = True
 
-    server = _uvicorn(config, args.log_level, on_load_error=load_failed)
+    service = TeacherService(config, on_load_error=load_failed)
+    server = _uvicorn(service, config.token, args.log_level)
     if zenoh_on:
-        rc = _serve_zenoh(args, config, (server, sock))
-        return 1 if failed else rc
+        return _serve_zenoh(args, service, (server, sock))
     server.run(sockets=[sock])
-    if failed:
-        log.error("model %s failed to load: %s", args.model, failed[0])
+    if service.load_error:
+        log.error("model %s failed to load: %s", args.model, service.load_error)
         return 1
     return 0
 
 
-def _serve_zenoh(args: argparse.Namespace, config: ServeConfig, http: tuple[uvicorn.Server, socket.socket] | None) -> int:
-    """Serve over zenoh, beside HTTP (`http` = the server and its socket) or alone: one engine,
-    one batcher, one loop. On shutdown the token goes first, then the queue drains, then the
-    replies already computed go out, then the session closes."""
+def _serve_zenoh(args: argparse.Namespace, service: TeacherService, http: tuple[uvicorn.Server, socket.socket] | None) -> int:
+    """Serve `service` over zenoh, beside HTTP (`http` = the server and its socket) or alone: one
+    engine, one batcher, one loop. On shutdown the token goes first, then the queue drains, then
+    the replies already computed go out, then the session closes."""
     from teacher_server.zenoh_server import ZenohReplica
 
-    server = http[0] if http else _uvicorn(config, args.log_level)
-    app = server.config.app  # uvicorn loads it lazily; a FastAPI instance is returned as is
     try:
-        replica = ZenohReplica(app.state.sopd, mode=args.zenoh_mode, listen=args.zenoh_listen, connect=args.zenoh_connect,
+        replica = ZenohReplica(service, mode=args.zenoh_mode, listen=args.zenoh_listen, connect=args.zenoh_connect,
                                config_file=args.zenoh_config, replica_id=args.replica_id)
     except (ConnectionError, ValueError) as e:
         log.error("%s", e)
         return 2
 
     async def main() -> None:
-        stop = asyncio.Event()
+        stopping = asyncio.Event()  # set on SIGTERM / SIGINT (zenoh alone), uvicorn's should_exit or a load failure
         ready = asyncio.create_task(replica.run_when_ready())
 
         async def watch() -> None:  # uvicorn (or our handler) sets should_exit on SIGTERM / load failure
-            while not server.should_exit and not app.state.sopd.load_error:
+            while not (http and http[0].should_exit) and not stopping.is_set() and not service.load_error:
                 await asyncio.sleep(0.05)
             replica.withdraw()
-            stop.set()
+            stopping.set()
 
         watcher = asyncio.create_task(watch())
         try:
             if http:
-                await server.serve(sockets=[http[1]])
+                await http[0].serve(sockets=[http[1]])  # its lifespan loads the model and drains the queue
             else:
                 loop = asyncio.get_running_loop()
                 for sig in (signal.SIGTERM, signal.SIGINT):
-                    loop.add_signal_handler(sig, lambda: setattr(server, "should_exit", True))
-                async with app.router.lifespan_context(app):  # loads the model; drains the batcher on exit
-                    await stop.wait()
+                    loop.add_signal_handler(sig, stopping.set)
+                loader = asyncio.create_task(service.load())
+                await stopping.wait()
+                loader.cancel()
+                await service.stop()
         finally:
             ready.cancel()
             watcher.cancel()
@@ -282,4 +282,7 @@ def _serve_zenoh(args: argparse.Namespace, config: ServeConfig, http: tuple[uvic
             replica.close()
 
     asyncio.run(main())
-    return 1 if app.state.sopd.load_error else 0
+    if service.load_error:
+        log.error("model %s failed to load: %s", args.model, service.load_error)
+        return 1
+    return 0

@@ -76,7 +76,7 @@ def test_no_token_and_a_wrong_token_get_401_everywhere_but_health(server):
 def test_the_clients_send_the_token(server):
     with TeacherClient(server.url, token=TOKEN) as c:
         reply = c.score(MESSAGES, [[10, 20, 30]], top_k=4)
-        assert reply.lengths == [3] and c.info().model == server.app.state.sopd.engine.name
+        assert reply.lengths == [3] and c.info().model == server.service.engine.name
 
     async def run():
         async with AsyncTeacherClient(server.url, token=TOKEN) as c:

@@ -21,8 +21,8 @@ from prometheus_client.parser import text_string_to_metric_families
 from transformers import AutoTokenizer
 
 from protocol import codec
-from protocol.client import AsyncTeacherClient, RetryPolicy, TeacherClient, make_request
-from protocol.errors import ErrorCode, SopdError
+from protocol.client import AsyncTeacherClient, RetryPolicy, TeacherClient, TeacherUnavailable, make_request
+from protocol.errors import HTTP_STATUS, ErrorCode, SopdError
 from protocol.fingerprint import fingerprint, tokenizer_vocab
 from teacher_fixtures import (
     FRAME_PREFIX,
@@ -39,7 +39,6 @@ from teacher_fixtures import (
     user,
 )
 from teacher_server.engine import EngineConfig
-from teacher_server.http import STATUS
 from teacher_server.serve import BackgroundServer, ServeConfig
 
 MAX_SEQ = 192
@@ -302,7 +301,7 @@ def test_concurrent_requests_are_batched_and_equal_one_by_one(server, tok):
     single = after[("sopd_batch_requests_bucket", (("le", "1.0"),))] - before[("sopd_batch_requests_bucket", (("le", "1.0"),))]
     assert n_items == len(reqs)
     assert n_batches < len(reqs) and single < n_batches, "some device batch should have held more than one request"
-    assert server.app.state.sopd.batcher.stats.items >= len(reqs)
+    assert server.service.batcher.stats.items >= len(reqs)
     for b, s, r in zip(batched, alone, reqs):
         assert b.request_id == r.request_id and b.lengths == s.lengths
         for f in ("tail_logprob", "entropy", "sampled_logprob", "topk_logprobs"):
@@ -383,7 +382,7 @@ def test_request_whose_images_exceed_the_cache_is_scored(tiny_teacher, reference
     ans = ids(tok, "the left one")
     with BackgroundServer(cfg) as srv, TeacherClient(srv.url) as c:
         first = c.score(messages, [ans], images=imgs, temperature=2.0, top_k=4, logprobs_dtype="float32")
-        assert len(srv.app.state.sopd.engine.images) == 1
+        assert len(srv.service.engine.images) == 1
         again = c.score(messages, [ans], images=imgs, temperature=2.0, top_k=4, logprobs_dtype="float32")  # by hash: 409, then the bytes
         assert_still_serving(srv.url)
     ref = reference.logprobs(messages, imgs, ans, 2.0)
@@ -536,8 +535,8 @@ def test_extreme_aspect_ratio_image_is_a_4xx(server):
 
 
 def test_every_error_code_has_a_status():
-    assert set(STATUS) == set(ErrorCode)
-    assert all(400 <= STATUS[c] < 500 for c in ErrorCode if not c.retryable)
+    assert set(HTTP_STATUS) == set(ErrorCode)
+    assert all(400 <= HTTP_STATUS[c] < 500 for c in ErrorCode if not c.retryable)
 
 
 def test_answer_with_a_forbidden_token_is_422_naming_it(server, tok):
@@ -597,6 +596,7 @@ def test_client_raises_4xx_at_once(server):
             c.score([user("x")], [[5, 6]], top_k=MAX_TOP_K + 1)
     assert time.monotonic() - t0 < 5
     assert e.value.status == 400 and e.value.code == ErrorCode.INVALID_REQUEST and e.value.param == "top_k"
+    assert e.value.is_refusal and not isinstance(e.value, TeacherUnavailable)
 
 
 # ---------------------------------------------------------------------------------------------

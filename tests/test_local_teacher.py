@@ -134,9 +134,8 @@ def test_concurrent_requests_share_a_forward_and_fail_alone(tiny_teacher, data_d
     kw = dict(temperature=2.0, top_k=5, logprobs_dtype="float32")
     with LocalTeacher(tiny_teacher, threads=1, max_wait_ms=50) as t:
         serial = t.score(messages, answers, images=images, **kw)
-        batches = []
-        score = t.engine.score
-        t.engine.score = lambda batch: batches.append(len(batch)) or score(batch)
+        registry = t.service.metrics.registry  # the server's sopd_batch_requests histogram: one sample a batch
+        before = [registry.get_sample_value(f"sopd_batch_requests_{s}") for s in ("count", "sum")]
         bad = [[10**6]]
         with ThreadPoolExecutor(4) as pool:
             futures = [pool.submit(t.score, messages, bad if i == 2 else answers, images=images, **kw) for i in range(4)]
@@ -145,7 +144,8 @@ def test_concurrent_requests_share_a_forward_and_fail_alone(tiny_teacher, data_d
         assert e.value.code == ErrorCode.INVALID_REQUEST
         for i in (0, 1, 3):
             _assert_same(futures[i].result(), serial, atol=1e-5)
-        assert sum(batches) == 3 and len(batches) < 3, batches
+        batches, scored = (registry.get_sample_value(f"sopd_batch_requests_{s}") - b for s, b in zip(("count", "sum"), before))
+        assert scored == 3 and batches < 3, (batches, scored)
 
 
 def test_dedicated_thread(tiny_teacher, local, data_dir):
@@ -158,7 +158,7 @@ def test_dedicated_thread(tiny_teacher, local, data_dir):
     before = torch.get_num_threads()
     with LocalTeacher(tiny_teacher, threads=1) as t:
         _assert_same(t.score(messages, answers, images=images, **kw), local.score(messages, answers, images=images, **kw))
-        assert t._worker.submit(torch.get_num_threads).result() == 1
+        assert t.device.submit(torch.get_num_threads).result() == 1
         with ThreadPoolExecutor(1) as fresh:  # a thread that starts now gets the process default
             assert fresh.submit(torch.get_num_threads).result() == before
     assert torch.get_num_threads() == before

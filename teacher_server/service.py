@@ -1,0 +1,228 @@
+"""The teacher service: one engine, one batcher, one set of metrics, every reply written once.
+
+Every frontend is a caller of `TeacherService` and of nothing else: the HTTP routes (http.py), the
+zenoh queryables (zenoh_server.py) and the in-process `LocalTeacher` (local.py). It is vLLM's
+engine-client seam: the service knows nothing of HTTP or zenoh (requests come in as schema
+objects, or for scoring as the codec's bytes; errors go out as `SopdError`, which each transport
+encodes its own way), and the transports know nothing of models.
+
+Lifetime, on the serving event loop: `load()` (the model off the loop, so health answers
+meanwhile; a failure is kept in `load_error`) or `start(engine)` for an engine already loaded,
+then requests, then `stop()`, which lets the queue drain.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections.abc import AsyncIterable, Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+
+from protocol import codec
+from protocol.errors import ErrorCode, SopdError
+from protocol.load import load
+from protocol.schema import (
+    DetokenizeReply,
+    DetokenizeRequest,
+    ScoreReply,
+    ScoreRequest,
+    TeacherInfo,
+    TokenizeReply,
+    TokenizeRequest,
+    VocabReply,
+)
+from teacher_server.batcher import Batcher
+from teacher_server.engine import EngineConfig, Prepared, TeacherEngine
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class ServiceConfig:
+    """What shapes the service whatever the transport: the engine, the body limit, the batcher."""
+
+    engine: EngineConfig
+    max_body_bytes: int | None = 256 << 20  # a request body, on every transport; None: no transport (LocalTeacher)
+    max_wait_ms: float = 2.0  # longest a request waits for batch-mates
+    max_queue: int = 1024  # requests queued or on the device before OVERLOADED
+
+
+class Metrics:
+    """The Prometheus registry `/metrics` exports and zenoh `stats` reads (protocol/load.py)."""
+
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry()
+        r = self.registry
+        self.requests = Counter("sopd_requests", "Score requests by outcome", ["code"], registry=r)
+        self.tokens = Counter("sopd_answer_tokens", "Answer tokens scored", registry=r)
+        self.batch_size = Histogram("sopd_batch_requests", "Requests per device batch", buckets=(1, 2, 4, 8, 16, 32, 64), registry=r)
+        self.batch_tokens = Histogram("sopd_batch_tokens", "Tokens per device batch", buckets=(256, 1024, 4096, 16384, 65536), registry=r)
+        self.batch_seconds = Histogram("sopd_batch_seconds", "Device time per batch", registry=r)
+        self.queue_depth = Gauge("sopd_queue_depth", "Requests queued or on the device", registry=r)
+        self.latency = Histogram("sopd_request_seconds", "End-to-end /v1/score latency", registry=r)
+        self.image_cache = Gauge("sopd_image_cache_bytes", "Processed images held", registry=r)
+
+
+@dataclass(frozen=True)
+class ScoredFrame:
+    """A score reply encoded for the wire."""
+
+    payload: bytes
+    media_type: str
+    request_id: str
+
+
+class TeacherService:
+    """The engine, its batcher and its metrics, behind the calls every frontend makes.
+
+    engine_factory: builds the engine in `load()` (tests pass one that fails). on_load_error: told
+    why loading failed (`sopd teacher serve` exits on it). device: the one thread the batcher runs
+    the engine on (default: a new one; `LocalTeacher` passes one with its own torch thread count).
+    """
+
+    def __init__(self, config: ServiceConfig, *, engine_factory: Callable[[EngineConfig], TeacherEngine] = TeacherEngine,
+                 on_load_error: Callable[[str], None] | None = None, device: ThreadPoolExecutor | None = None):
+        self.config = config
+        self.metrics = Metrics()
+        self.engine: TeacherEngine | None = None  # set once loaded, with the batcher
+        self.batcher: Batcher[Prepared, ScoreReply] | None = None
+        self.load_error: str | None = None
+        self.stopped = False
+        self.engine_factory, self.on_load_error, self.device = engine_factory, on_load_error, device
+
+    # ---- lifetime ----------------------------------------------------------------------------
+
+    async def load(self) -> None:
+        """Load the engine off the event loop (health answers meanwhile), then start the batcher."""
+        try:
+            engine = await asyncio.to_thread(self.engine_factory, self.config.engine)
+        except Exception as e:  # noqa: BLE001 - reported by /readyz and every request
+            log.exception("model failed to load")
+            self.load_error = f"{type(e).__name__}: {e}"
+            if self.on_load_error is not None:
+                self.on_load_error(self.load_error)
+            return
+        await self.start(engine)
+        log.info("ready: %s", engine.name)
+
+    async def start(self, engine: TeacherEngine) -> None:
+        """Serve `engine` from now on: its batcher starts on the running loop."""
+        m = self.metrics
+        batcher: Batcher[Prepared, ScoreReply] = Batcher(
+            engine.score, lambda p: p.n_tokens, max_batch_tokens=engine.config.max_batch_tokens, max_wait_ms=self.config.max_wait_ms,
+            max_queue=self.config.max_queue, executor=self.device,
+        )
+        batcher.stats.on_batch = lambda n, tok, dt: (m.batch_size.observe(n), m.batch_tokens.observe(tok), m.batch_seconds.observe(dt))
+        batcher.start()
+        self.batcher, self.engine = batcher, engine
+
+    async def stop(self) -> None:
+        """Let what is queued finish, stop the batcher (SIGTERM drains through this) and let the
+        engine go: later calls answer NOT_READY."""
+        self.stopped = True
+        if self.batcher is not None:
+            await self.batcher.stop()
+        self.engine = self.batcher = None
+
+    def ready_engine(self) -> TeacherEngine:
+        """The loaded engine, or NOT_READY while it loads or after it failed."""
+        if self.engine is None:
+            if self.stopped:
+                raise SopdError(ErrorCode.NOT_READY, "the teacher service has stopped")
+            msg = f"model failed to load: {self.load_error}" if self.load_error else "model is still loading"
+            raise SopdError(ErrorCode.NOT_READY, msg)
+        return self.engine
+
+    # ---- scoring -----------------------------------------------------------------------------
+
+    async def score(self, req: ScoreRequest) -> ScoreReply:
+        """The score path, for every frontend: render off the loop, then the batcher's next forward."""
+        engine, batcher = self.ready_engine(), self.batcher  # (kept: stop() lets both go)
+        prepared = await asyncio.to_thread(engine.prepare, req)  # image decode and rendering: CPU, any thread
+        self.metrics.queue_depth.set(batcher.depth + 1)
+        reply = await batcher.submit(prepared)
+        self.metrics.queue_depth.set(batcher.depth)
+        return reply
+
+    async def score_frame(self, content_type: str, body: bytes | AsyncIterable[bytes], reply_type: str | None = None, *,
+                          declared_size: str | None = None) -> ScoredFrame:
+        """Score a request as it came off the wire and encode the reply (`reply_type`, default the
+        request's), every outcome counted in the metrics. body: the bytes, or chunks as they arrive
+        (an HTTP upload, counted against the limit as it comes; `declared_size` its Content-Length)."""
+        t0 = time.perf_counter()
+        try:
+            if content_type not in (codec.BINARY, codec.JSON):
+                raise SopdError(ErrorCode.UNSUPPORTED_MEDIA_TYPE, f"content-type {content_type!r}; send {codec.BINARY} or {codec.JSON}")
+            body = await self._read_body(body, declared_size)
+            self.ready_engine()  # after the body checks, so every outcome is counted below
+            req = codec.decode_request(body, content_type)
+            reply = await self.score(req)
+            out_type = reply_type or content_type
+            payload = await asyncio.to_thread(codec.encode_reply, reply, out_type)
+        except SopdError as e:
+            self.metrics.requests.labels(code=e.code.value).inc()
+            raise
+        self.metrics.requests.labels(code="ok").inc()
+        self.metrics.tokens.inc(req.n_answer_tokens)
+        self.metrics.latency.observe(time.perf_counter() - t0)
+        return ScoredFrame(payload, out_type, reply.request_id)
+
+    def check_body_size(self, size: int | str) -> None:
+        """PAYLOAD_TOO_LARGE for a body over `max_body_bytes` (a declared size may be any header text)."""
+        limit = self.config.max_body_bytes
+        if limit is not None and str(size).isdigit() and int(size) > limit:
+            raise SopdError(ErrorCode.PAYLOAD_TOO_LARGE, f"body is {size} bytes, over the limit of {limit}")
+
+    async def _read_body(self, body: bytes | AsyncIterable[bytes], declared_size: str | None) -> bytes:
+        if isinstance(body, bytes):
+            self.check_body_size(len(body))
+            return body
+        if declared_size is not None:
+            self.check_body_size(declared_size)
+        chunks, size, limit = [], 0, self.config.max_body_bytes
+        async for chunk in body:  # a chunked upload has no Content-Length: count as it comes
+            size += len(chunk)
+            if limit is not None and size > limit:
+                raise SopdError(ErrorCode.PAYLOAD_TOO_LARGE, f"body is over the limit of {limit} bytes")
+            chunks.append(chunk)
+        return b"".join(chunks)
+
+    # ---- the other replies -------------------------------------------------------------------
+
+    def info(self) -> TeacherInfo:
+        out = self.ready_engine().info()
+        out.limits.max_body_bytes = self.config.max_body_bytes  # the service's own limit, not the engine's
+        return out
+
+    def vocab(self) -> VocabReply:
+        vocab, special = self.ready_engine().vocab()
+        return VocabReply(vocab=vocab, special_tokens=special)
+
+    def tokenize(self, req: TokenizeRequest) -> TokenizeReply:
+        ids, tokens = self.ready_engine().tokenize(req.text, req.add_special_tokens)
+        return TokenizeReply(ids=ids, tokens=tokens)
+
+    def detokenize(self, req: DetokenizeRequest) -> DetokenizeReply:
+        text, tokens = self.ready_engine().detokenize(req.ids)
+        return DetokenizeReply(text=text, tokens=tokens)
+
+    # ---- load and metrics --------------------------------------------------------------------
+
+    def exposition(self) -> bytes:
+        """The Prometheus text of the registry, its gauges read now."""
+        if self.batcher is not None:
+            self.metrics.queue_depth.set(self.batcher.depth)
+        if self.engine is not None:
+            self.metrics.image_cache.set(self.engine.images.nbytes)
+        return generate_latest(self.metrics.registry)
+
+    def stats(self) -> dict:
+        """The replica's load, from the same registry by the same formula as `/metrics` readers (protocol/load.py)."""
+        if self.batcher is not None:
+            self.metrics.queue_depth.set(self.batcher.depth)
+        samples = ((s.name, s.labels, s.value) for fam in self.metrics.registry.collect() for s in fam.samples)
+        return {"ready": self.engine is not None, **load(samples)}

@@ -10,8 +10,12 @@
   replica admitted): one serving a different model, vocabulary or tokenizer is refused, not mixed in.
 - Retries: scoring is a pure function, so any request may be retried safely, on any replica.
   Connection errors, timeouts, a replica that vanishes mid-request, 5xx and 503 are retried with
-  exponential back-off until `RetryPolicy.deadline_s`, then `TeacherUnavailable` is raised. 4xx
-  errors are raised at once as `SopdError`.
+  exponential back-off until `RetryPolicy.deadline_s`, then `TeacherUnavailable` is raised. A
+  refusal (4xx: invalid_request, too_long, invalid_answer_token, unauthorized, ...) is raised at
+  once as the `SopdError` the teacher answered with: its `code`, `message`, `param` and `status`
+  (the HTTP status; over zenoh the status of the code, `protocol.errors.HTTP_STATUS`), and
+  `is_refusal` True. So a caller tells "fix the request" from "the teacher is gone" by class:
+  `TeacherUnavailable` first, then any other `SopdError`.
 - Access: `token=` sends `Authorization: Bearer <token>` on HTTP (protocol/auth.py reads it from a
   file or the environment); zenoh is guarded by the router's user/password instead.
 - Images: messages refer to images by sha256. The client remembers which replica holds which
@@ -33,6 +37,7 @@ from dataclasses import dataclass, field
 import httpx
 
 from protocol import codec
+from protocol.address import ZENOH_PREFIX, client_addresses
 from protocol.auth import authorization
 from protocol.errors import ErrorCode, ErrorReply, SopdError, TransportFailure
 from protocol.load import load, parse_metrics
@@ -47,15 +52,16 @@ from protocol.schema import (
     VocabReply,
 )
 
-ZENOH = "zenoh:"
 INFO = "/v1/info"
 
 
 class TeacherUnavailable(SopdError):
-    """No replica answered before the retry deadline."""
+    """No replica answered before the retry deadline (code OVERLOADED, status 503); `last_error`
+    is the last try's failure (a transport error, or a 5xx / 503 reply), None if there was none."""
 
-    def __init__(self, message: str):
+    def __init__(self, message: str, last_error: Exception | None = None):
         super().__init__(ErrorCode.OVERLOADED, message)
+        self.last_error = last_error
 
 
 class NoReplica(TransportFailure):
@@ -92,7 +98,7 @@ class _Endpoint:
 
     @property
     def address(self) -> str:
-        return f"{ZENOH}{self.url}" if self.pool is not None else self.url
+        return f"{ZENOH_PREFIX}{self.url}" if self.pool is not None else self.url
 
 
 @dataclass
@@ -103,20 +109,6 @@ class _Reply:
     content: bytes
     content_type: str
     status: int | None = None  # HTTP only
-
-
-def _addresses(endpoints: str | Sequence[str]) -> list[str]:
-    items = endpoints.split(",") if isinstance(endpoints, str) else [a for e in endpoints for a in e.split(",")]
-    addrs = [a.strip().rstrip("/") for a in items if a.strip()]
-    if not addrs:
-        raise ValueError("no teacher address given")
-    for a in addrs:
-        if a.startswith(ZENOH):
-            if "/" not in a[len(ZENOH):]:
-                raise ValueError(f"teacher address {a!r}: zenoh:<endpoint> needs an endpoint such as zenoh:tcp/127.0.0.1:7447")
-        elif not a.startswith(("http://", "https://")):
-            raise ValueError(f"teacher address {a!r} must start with http://, https:// or zenoh: (e.g. zenoh:tcp/127.0.0.1:7447)")
-    return addrs
 
 
 def _http_reply(resp: httpx.Response) -> _Reply:
@@ -141,7 +133,7 @@ _TRANSPORT = (httpx.TransportError, TransportFailure)  # retried on another repl
 def _retryable(e: Exception) -> bool:
     if isinstance(e, _TRANSPORT):
         return True
-    return isinstance(e, SopdError) and (e.code.retryable or (e.status or 0) >= 500)
+    return isinstance(e, SopdError) and (e.code.retryable or e.status >= 500)
 
 
 def _identity(info: TeacherInfo) -> tuple:
@@ -152,18 +144,18 @@ class _Balancer:
     """Replica choice, admission and image bookkeeping, shared by the sync and async clients."""
 
     def __init__(self, endpoints: str | Sequence[str], retry: RetryPolicy | None, encoding: str, zenoh_config: str | None = None):
-        self.addresses = _addresses(endpoints)
+        self.addresses = client_addresses(endpoints)
         self.retry = retry or RetryPolicy()
         self.content_type = {"binary": codec.BINARY, "json": codec.JSON}[encoding]
         self._rr = itertools.count()
         self._lock = threading.Lock()
         self.reference: TeacherInfo | None = None  # the first admitted replica's info
-        self.endpoints = [_Endpoint(a) for a in self.addresses if not a.startswith(ZENOH)]
+        self.endpoints = [_Endpoint(a) for a in self.addresses if not a.startswith(ZENOH_PREFIX)]
         self.pools = []
         try:
             for a in self.addresses:
-                if a.startswith(ZENOH):
-                    self._open_pool(a[len(ZENOH):], zenoh_config)
+                if a.startswith(ZENOH_PREFIX):
+                    self._open_pool(a[len(ZENOH_PREFIX):], zenoh_config)
         except BaseException:
             self.close()
             raise
@@ -334,7 +326,8 @@ class _Attempts:
                 self.b.release(ep, failed, counted=not self.probing)
         if time.monotonic() - self.start > self.b.retry.deadline_s:
             where = ", ".join(self.b.addresses)
-            raise TeacherUnavailable(f"no teacher answered {self.path} within {self.b.retry.deadline_s:.0f}s ({where}); last error: {self.last}")
+            raise TeacherUnavailable(f"no teacher answered {self.path} within {self.b.retry.deadline_s:.0f}s ({where}); last error: {self.last}",
+                                     self.last)
         return None
 
     def wait(self) -> float:

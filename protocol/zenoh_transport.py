@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import atexit
 import json
+import logging
 import os
 import re
 import socket
@@ -37,9 +38,9 @@ import zenoh
 
 from protocol.errors import TransportFailure
 
+log = logging.getLogger(__name__)
 ROOT = "sopd/teacher"
 OPS = ("score", "info", "vocab", "tokenize", "detokenize", "stats")
-SCHEME = "zenoh:"
 DEFAULT_MAX_MESSAGE = 1 << 30  # zenoh's default transport/link/rx/max_message_size
 
 
@@ -196,11 +197,17 @@ class ZenohPool:
                 self._seen(str(r.ok.key_expr), True)
 
     def _read(self) -> None:
+        """Report every token that appears or vanishes, until the session closes. A callback that
+        raises is logged and the next sample read: one bad callback must not end discovery."""
         try:
             for sample in self._sub.handler:
-                self._seen(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
-        except Exception:  # noqa: BLE001 - the channel closes with the session
-            pass
+                try:
+                    self._seen(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+                except Exception:  # noqa: BLE001 - the callback's bug, not the pool's: log it and go on
+                    log.exception("zenoh: on_change failed for %s; discovery goes on", sample.key_expr)
+        except Exception as e:  # noqa: BLE001 - zenoh ends the channel with an error when the session closes
+            if not self.session.is_closed():
+                log.warning("zenoh: liveliness discovery on %s ended: %s: %s", self.endpoint, type(e).__name__, e)
 
     def _seen(self, key: str, alive: bool) -> None:
         # A replica that dies has its pending queries ended by zenoh (no reply) as its session goes:

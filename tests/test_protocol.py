@@ -1,14 +1,17 @@
 """The wire: schema validation, the binary frame, the JSON view, the tokenizer fingerprint."""
 
 import json
+import socket
 import struct
 import subprocess
 import sys
 
+import httpx
 import numpy as np
 import pytest
 
 from protocol import codec
+from protocol.client import RetryPolicy, TeacherClient, TeacherUnavailable
 from protocol.errors import ErrorCode, SopdError
 from protocol.fingerprint import compare, fingerprint
 from protocol.schema import PROTOCOL_VERSION, ImageBlob, ScoreReply, ScoreRequest, sha256_hex
@@ -168,3 +171,16 @@ def test_protocol_imports_without_torch():
 
 def test_sha256_hex_is_of_file_bytes():
     assert sha256_hex(b"abc") == "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad"
+
+
+def test_an_unreachable_teacher_is_unavailable_not_a_refusal():
+    """After the deadline the client raises TeacherUnavailable (the trainer's "resume once the
+    teacher is back"), never a refusal, with the last try's error kept."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # nothing listens there once closed
+    with TeacherClient(f"http://127.0.0.1:{port}", retry=RetryPolicy(deadline_s=0.3, initial_backoff_s=0.05)) as c:
+        with pytest.raises(TeacherUnavailable) as e:
+            c.info()
+    assert not e.value.is_refusal and e.value.status == 503 and e.value.code == ErrorCode.OVERLOADED
+    assert isinstance(e.value.last_error, httpx.TransportError) and f"127.0.0.1:{port}" in e.value.message

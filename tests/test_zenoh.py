@@ -23,12 +23,14 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+import zenoh
 
 from protocol import codec
 from protocol.client import RetryPolicy, TeacherClient, make_request
 from protocol.errors import ErrorCode, SopdError
 from protocol.load import load, parse_metrics
-from protocol.zenoh_transport import Router, free_endpoint, slug
+from protocol.zenoh_transport import Router, ZenohPool, free_endpoint, replica_prefix, slug, token_key
+from protocol.zenoh_transport import make_config as zenoh_config
 from student_fixtures import data_dir, make_config, start_teacher, train_records  # noqa: F401 (fixtures)
 from sopd.info import survey
 from teacher_server.serve import teacher_process
@@ -160,6 +162,7 @@ def test_a_reply_over_the_clients_message_size_is_a_clear_error(pool, tmp_path):
         with pytest.raises(SopdError) as e:
             c.score_request(req)
     assert e.value.code == ErrorCode.PAYLOAD_TOO_LARGE and "max_message_size" in e.value.message
+    assert e.value.status == 413 and e.value.is_refusal  # zenoh has no status: the code's, as over HTTP
 
 
 def test_a_late_replica_is_picked_up_and_a_zenoh_only_replica_exits_cleanly(pool, expected):
@@ -297,6 +300,33 @@ def test_a_replica_killed_mid_stream_loses_no_request(pool, expected):
         assert_same(reply, expected[i % len(ANSWERS)])
     assert dead not in counts  # dropped
     assert done.is_set() and gone_after[0] < 1.0, gone_after
+
+
+def test_discovery_survives_a_callback_that_raises(caplog):
+    """A pool's on_change that raises once is logged, and later tokens are still reported."""
+    endpoint = free_endpoint()
+    seen: list[str] = []
+
+    def on_change(pool, announced, alive):
+        seen.append(announced.replica)
+        if len(seen) == 1:
+            raise RuntimeError("a bug in the caller's callback")
+
+    with Router([endpoint]):
+        replica = zenoh.open(zenoh_config(mode="client", connect=[endpoint]))
+        pool = ZenohPool(endpoint, on_change)
+        try:
+            tokens = [replica.liveliness().declare_token(token_key(replica_prefix("m", name), 10, "ab" * 8)) for name in ("r1", "r2")]
+            deadline = time.monotonic() + 10
+            while "r2" not in seen and time.monotonic() < deadline:
+                time.sleep(0.01)
+            for t in tokens:
+                t.undeclare()
+        finally:
+            pool.close()
+            replica.close()
+    assert seen[:2] == ["r1", "r2"]
+    assert "a bug in the caller's callback" in caplog.text and "discovery goes on" in caplog.text
 
 
 def test_bad_addresses_say_what_is_wrong():

@@ -31,6 +31,7 @@ SHA256_PATTERN = r"^[0-9a-f]{64}$"
 
 
 def sha256_hex(data: bytes) -> str:
+    """An image's digest, defined once: the sha256 of its file bytes, as messages refer to it."""
     return hashlib.sha256(data).hexdigest()
 
 

@@ -13,7 +13,8 @@ starts what docker-compose.yml and deploy/k8s run on a cluster, on this machine:
    prints each step from the run's metrics.jsonl.
 
 Every child runs in its own session (process group) with its output prefixed by its name
-(`[teacher-1] ...`). Everything stops when the trainers finish, when any part exits early, and on
+(`[router]`, `[teacher-0]` ... `[teacher-N-1]` for N replicas, `[students]` for the torchrun job;
+the launcher's own lines `[cluster]`). Everything stops when the trainers finish, when any part exits early, and on
 Ctrl-C / SIGTERM: SIGTERM first (trainers write a checkpoint, replicas drain, the router closes),
 in that order, then SIGKILL to whatever is left of each process group after `--stop-timeout`.
 The launcher is a child subreaper (Linux), so a worker orphaned by torchrun is still ours to stop.
@@ -241,6 +242,7 @@ def up(args: argparse.Namespace) -> int:
 def _run(args, cluster: Cluster, interrupt: _Interrupt, env: dict[str, str], endpoint: str, models: tuple[Path, Path],
          data: Path, out: Path) -> int:
     """Start the parts in order and watch them; returns the exit code (`up` stops everything)."""
+    from protocol.address import ZENOH_PREFIX
     from protocol.client import TeacherClient
 
     sopd = [sys.executable, "-m", "sopd.cli"]
@@ -281,7 +283,7 @@ def _run(args, cluster: Cluster, interrupt: _Interrupt, env: dict[str, str], end
     for i in range(args.teachers):
         cluster.start(f"teacher-{i}", [*sopd, "teacher", "serve", "--model", str(teacher_model), "--port", "0", "--zenoh-connect", endpoint,
                                        "--replica-id", f"cluster-{i}", "--log-level", "warning", *shlex.split(args.teacher_args)], env)
-    with TeacherClient("zenoh:" + endpoint) as pool:
+    with TeacherClient(ZENOH_PREFIX + endpoint) as pool:
         code = wait_until(lambda: len(pool.replicas()) >= args.teachers,
                           lambda: f"{len(pool.replicas())} of {args.teachers} replicas ready after {args.ready_timeout:.0f}s")
     if code is not None:
@@ -290,7 +292,7 @@ def _run(args, cluster: Cluster, interrupt: _Interrupt, env: dict[str, str], end
 
     # 3. the trainers: one torchrun job of M local ranks
     trainer = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={args.students}", "-m", "sopd.cli", "student", "train",
-               "--teacher", f"zenoh:{endpoint}", "--model", str(student_model), "--data", str(data), "--out", str(out),
+               "--teacher", ZENOH_PREFIX + endpoint, "--model", str(student_model), "--data", str(data), "--out", str(out),
                "--max-steps", str(args.steps), "--method", args.method, "--batch-size", "1", "--samples-per-prompt", "2",
                "--max-new-tokens", "16", "--lr", "1e-3", "--no-progress", *shlex.split(args.trainer_args)]
     students = cluster.start("students", trainer, env)

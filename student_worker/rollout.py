@@ -22,7 +22,6 @@ Contracts:
 
 from __future__ import annotations
 
-import hashlib
 import io
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -32,7 +31,7 @@ import torch
 from PIL import Image
 from transformers import GenerationConfig, LogitsProcessor, LogitsProcessorList, TopPLogitsWarper
 
-from protocol.schema import ImagePart, Message, TextPart
+from protocol.schema import ImagePart, Message, TextPart, sha256_hex
 from models.chat import template_chat
 from student_worker.data import DataError, Record
 
@@ -346,7 +345,7 @@ def teacher_messages(record: Record, image_bytes: Sequence[bytes] = ()) -> tuple
         for p in m["content"]:
             if p["type"] == "image":
                 data = next(images)
-                digest = hashlib.sha256(data).hexdigest()
+                digest = sha256_hex(data)
                 blobs[digest] = data
                 parts.append(ImagePart(sha256=digest))
             else:

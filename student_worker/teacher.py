@@ -13,13 +13,13 @@ from pathlib import Path
 
 import torch
 
+from protocol.address import LOCAL_PREFIX
 from protocol.auth import TokenError, read_token
 from protocol.client import RetryPolicy, TeacherClient
 from protocol.fingerprint import compare, fingerprint, tokenizer_vocab
 from protocol.schema import ScoreReply, TeacherInfo
 from student_worker.config import ConfigError, TrainConfig
 
-LOCAL_TEACHER = "local:"
 SHOWN_EXTRA_IDS = 8  # a warning names at most this many teacher-only ids
 
 
@@ -40,13 +40,13 @@ def parse_teacher_address(address: str) -> tuple[str, str | list[str]]:
     `TeacherClient` itself, which knows its transports.
     """
     address = address.strip()
-    if address.startswith(LOCAL_TEACHER):
-        folder = address[len(LOCAL_TEACHER):]
+    if address.startswith(LOCAL_PREFIX):
+        folder = address[len(LOCAL_PREFIX):]
         if not Path(folder).is_dir():
             raise ConfigError(f"teacher: {address!r}: local:DIR needs the teacher's model folder; {folder!r} is not a folder")
         return "local", folder
     addresses = [a.strip() for a in address.split(",") if a.strip()]
-    if any(a.startswith(LOCAL_TEACHER) for a in addresses):
+    if any(a.startswith(LOCAL_PREFIX) for a in addresses):
         raise ConfigError(f"teacher: {address!r}: local:DIR is one teacher in this process; it cannot be mixed with other addresses")
     return "client", addresses
 

@@ -128,7 +128,7 @@ class TrainConfig:
     parallel: str = _f("ddp", "multi-process strategy under torchrun: ddp | fsdp (FSDP2 fully_shard, for large students)", choices=PARALLEL)
 
     # ---- teacher --------------------------------------------------------------------------------
-    teacher_timeout: float = _f(60.0, "seconds one teacher HTTP request may take")
+    teacher_timeout: float = _f(60.0, "seconds one try of a teacher request may take, over HTTP or zenoh (a slow try is retried until --teacher-deadline)")
     teacher_deadline: float = _f(300.0, "seconds to keep retrying an unreachable/overloaded teacher before stopping with a checkpoint")
     strict_tokenizer: bool = _f(False, "refuse a teacher tokenizer that is a superset of the student's (by default it is accepted, and the teacher-only ids are never sampled)")
     teacher_token_file: str | None = _f(None, "file holding the teacher's bearer token (HTTP); default $SOPD_TEACHER_TOKEN_FILE, else the token in $SOPD_TEACHER_TOKEN (the file's path is saved in the config, never the token)", metavar="FILE")

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import threading
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -31,17 +30,6 @@ class _Queued(Generic[T]):
     enqueued: float = field(default_factory=time.perf_counter)
 
 
-@dataclass
-class BatchStats:
-    """Observed by the transport's metrics; updated from the worker."""
-
-    batches: int = 0
-    items: int = 0
-    last_batch_size: int = 0
-    last_batch_tokens: int = 0
-    on_batch: Callable[[int, int, float], None] | None = None  # (items, tokens, seconds)
-
-
 class Batcher(Generic[T, R]):
     def __init__(
         self,
@@ -52,19 +40,19 @@ class Batcher(Generic[T, R]):
         max_wait_ms: float = 2.0,
         max_queue: int = 1024,
         executor: ThreadPoolExecutor | None = None,
+        on_batch: Callable[[int, int, float], None] | None = None,
     ):
         self.run, self.cost = run, cost
+        self.on_batch = on_batch  # (items, tokens, seconds) of each batch, from the device thread: the service's metrics
         self.max_batch_tokens = max_batch_tokens
         self.max_wait = max_wait_ms / 1e3
         self.max_queue = max_queue
-        self.stats = BatchStats()
         self._queue: asyncio.Queue[_Queued[T]] | None = None
         self._worker: asyncio.Task | None = None
         # One thread runs `run`: the device is serial. A caller may pass its own (LocalTeacher: one
         # with its torch thread count set); it must have one worker. `stop()` shuts it down.
         self.executor = executor or ThreadPoolExecutor(max_workers=1, thread_name_prefix="sopd-device")
         self._inflight = 0
-        self._lock = threading.Lock()
 
     @property
     def depth(self) -> int:
@@ -153,11 +141,8 @@ class Batcher(Generic[T, R]):
                     except Exception as e:  # noqa: BLE001
                         outcomes.append((q, None, e))
         dt = time.perf_counter() - t0
-        self.stats.batches += 1
-        self.stats.items += len(batch)
-        self.stats.last_batch_size, self.stats.last_batch_tokens = len(batch), tokens
-        if self.stats.on_batch:
-            self.stats.on_batch(len(batch), tokens, dt)
+        if self.on_batch:
+            self.on_batch(len(batch), tokens, dt)
         for q, result, error in outcomes:
             loop = q.future.get_loop()
             loop.call_soon_threadsafe(_settle, q.future, result, error)

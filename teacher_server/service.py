@@ -115,8 +115,8 @@ class TeacherService:
         batcher: Batcher[Prepared, ScoreReply] = Batcher(
             engine.score, lambda p: p.n_tokens, max_batch_tokens=engine.config.max_batch_tokens, max_wait_ms=self.config.max_wait_ms,
             max_queue=self.config.max_queue, executor=self.device,
+            on_batch=lambda n, tok, dt: (m.batch_size.observe(n), m.batch_tokens.observe(tok), m.batch_seconds.observe(dt)),
         )
-        batcher.stats.on_batch = lambda n, tok, dt: (m.batch_size.observe(n), m.batch_tokens.observe(tok), m.batch_seconds.observe(dt))
         batcher.start()
         self.batcher, self.engine = batcher, engine
 

@@ -301,7 +301,6 @@ def test_concurrent_requests_are_batched_and_equal_one_by_one(server, tok):
     single = after[("sopd_batch_requests_bucket", (("le", "1.0"),))] - before[("sopd_batch_requests_bucket", (("le", "1.0"),))]
     assert n_items == len(reqs)
     assert n_batches < len(reqs) and single < n_batches, "some device batch should have held more than one request"
-    assert server.service.batcher.stats.items >= len(reqs)
     for b, s, r in zip(batched, alone, reqs):
         assert b.request_id == r.request_id and b.lengths == s.lengths
         for f in ("tail_logprob", "entropy", "sampled_logprob", "topk_logprobs"):

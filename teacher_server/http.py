@@ -1,4 +1,4 @@
-"""The HTTP transport: routes over `TeacherService` (service.py). Errors map to status codes here only.
+"""The HTTP transport: routes over `TeacherService` (service.py); errors become status codes here only (`HTTP_STATUS`).
 
 `POST /v1/score` takes the binary frame (`application/vnd.sopd.frame`) or JSON by Content-Type
 and answers in the encoding the Accept header asks for (default: the request's). The engine is

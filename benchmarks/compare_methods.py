@@ -66,10 +66,20 @@ ROWS = [
     ("lambda", "lambda 1", "--method sopd --temperature 1"),
     ("lambda", "lambda 2", "--method sopd"),
     ("lambda", "lambda 4", "--method sopd --temperature 4"),
+    # Without a single label: the 1,000 unlabelled prompts only, no SFT term (the `@unlabelled`
+    # data marker), the remedies the diagnosis points to, each against the same budget.
+    ("remedies", "SOPD, no labels", "@unlabelled --method sopd --sft-weight 0"),
+    ("remedies", "+ lambda 1", "@unlabelled --method sopd --sft-weight 0 --temperature 1"),
+    ("remedies", "+ distil only the first 40% of each answer", "@unlabelled --method sopd --sft-weight 0 --distill-prefix 0.4"),
+    ("remedies", "+ keep where the top-1s differ", "@unlabelled --method sopd --sft-weight 0 --selection entropy_or_disagree"),
+    ("remedies", "forward KL on-policy, no labels", "@unlabelled --method fkl"),
+    ("remedies", "speculative KD (K 25, drafts of 5), no labels", "@unlabelled --method skd"),
 ]
 TITLES = {"methods": "Table 1: methods", "ablations": "Table 2: ablations of SOPD",
-          "tau": "Table 3a: entropy threshold tau (nats, tempered teacher)", "lambda": "Table 3b: temperature lambda"}
+          "tau": "Table 3a: entropy threshold tau (nats, tempered teacher)", "lambda": "Table 3b: temperature lambda",
+          "remedies": "Table 4: distillation without labels (the 1,000 unlabelled prompts, no SFT term)"}
 LABELLED_ONLY = ("--method sft", "--method kd")  # methods that train on reference answers only
+UNLABELLED = "@unlabelled"  # a row marker: the run sees the unlabelled prompts only
 BEGIN, END = "<!-- compare_methods:begin -->", "<!-- compare_methods:end -->"
 
 
@@ -79,9 +89,11 @@ def slug(flags: str) -> str:
 
 def run_row(cfg: DemoConfig, work: Path, files: dict, warm: Path, flags: str, seed: int, url: str) -> Path:
     folder = work / "compare" / "runs" / f"{slug(flags)}-seed{seed}"
+    unlabelled = flags.startswith(UNLABELLED)
+    flags = flags.removeprefix(UNLABELLED).strip()
     on_policy = not flags.startswith(LABELLED_ONLY)
     teacher = url if flags != "--method sft" else None
-    data = files["distil"] if on_policy else files["student"]
+    data = files["distil"] / "unlabelled.jsonl" if unlabelled else files["distil"] if on_policy else files["student"]
     run_cfg = dataclasses.replace(cfg, seed=seed)
     args = shlex.split(flags) + ["--lr", str(cfg.lr), "--max-steps", str(cfg.steps)]
     t0 = time.monotonic()

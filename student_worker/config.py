@@ -40,6 +40,7 @@ PARALLEL = ("ddp", "fsdp")
 EVAL_ANSWERS = ("auto", "reference", "sampled")
 ANSWER_FORMATS = ("none", "navigation")
 COLLAPSE_GUARD = ("warn", "stop", "off")
+REPORT_TO = ("none", "tensorboard", "wandb", "trackio")  # student_worker/tracking.py
 
 PRESETS: dict[str, dict] = {
     # The paper's setting exactly: fixed tau on the tempered teacher entropy, only selected
@@ -142,6 +143,8 @@ class TrainConfig:
     resume: str | None = _f(None, "resume from a checkpoint folder (or an out folder: its latest checkpoint)", metavar="DIR")
     log_every: int = _f(1, "write a metrics line every N optimizer steps")
     progress: bool = _f(True, "tqdm progress bar on rank 0")
+    report_to: list = _f(["none"], "also send every metrics.jsonl row to these trackers (rank 0): none | tensorboard (OUT/tensorboard/RUN_NAME) | wandb | trackio; comma-separated or repeated", choices=REPORT_TO)
+    run_name: str | None = _f(None, "the run's name in the trackers (default: the output folder's name)", metavar="NAME")
 
     # ---- checks -----------------------------------------------------------------------------
 
@@ -153,9 +156,14 @@ class TrainConfig:
         if self.needs_teacher and not self.teacher:
             raise ConfigError(f"teacher: required for method {self.method!r} (--teacher ADDRESS[,ADDRESS...] or local:DIR); only sft trains without one")
         for name, spec in _fields().items():
-            choices = spec.metadata.get("choices")
-            if choices and getattr(self, name) not in choices and not (getattr(self, name) is None and spec.default is None):
-                raise ConfigError(f"{name}: {getattr(self, name)!r} is not one of {' | '.join(choices)}")
+            choices, value = spec.metadata.get("choices"), getattr(self, name)
+            for v in (value if isinstance(value, list) else [value]) if choices else ():  # a list field: each entry
+                if v not in choices and not (v is None and spec.default is None):
+                    raise ConfigError(f"{name}: {v!r} is not one of {' | '.join(choices)}")
+        if "none" in self.report_to and len(self.report_to) > 1:
+            raise ConfigError(f"report_to: none with trackers ({','.join(self.report_to)}); give either none or trackers")
+        if self.run_name is not None and (not self.run_name.strip() or self.run_name in (".", "..") or any(c in self.run_name for c in "/\\")):
+            raise ConfigError(f"run_name: {self.run_name!r} must be a non-empty name without / or \\ (it names a folder)")
         positive = ("temperature", "sample_temperature", "lr", "batch_size", "grad_accum", "samples_per_prompt", "max_new_tokens", "epochs", "teacher_timeout", "teacher_deadline", "teacher_workers", "log_every")
         for name in positive:
             if not getattr(self, name) > 0:
@@ -209,6 +217,16 @@ class TrainConfig:
         if not self.on_policy:
             return 0.0
         return self.sft_weight if self.sft_weight is not None else METHODS[self.method].sft_weight
+
+    @property
+    def effective_run_name(self) -> str:
+        """The run's name in the trackers: `run_name` when given, else the output folder's name."""
+        return self.run_name or Path(self.out).resolve().name
+
+    @property
+    def trackers(self) -> list[str]:
+        """`report_to` without none and repeats, in the order given."""
+        return [t for t in dict.fromkeys(self.report_to) if t != "none"]
 
     @property
     def needs_teacher(self) -> bool:
@@ -282,9 +300,11 @@ def _coerce(name: str, value, source: str):
             raise ValueError(value)
         if typ is list:
             if isinstance(value, str):
-                value = [v for v in value.split(",") if v]
+                value = [value]
             if not isinstance(value, (list, tuple)):
                 raise ValueError(value)
+            # a repeated flag gives a list of strings, each of them may be comma-separated
+            value = [v for item in value for v in (item.split(",") if isinstance(item, str) else [item]) if v != ""]
             default = _fields()[name].default_factory()
             elem = type(default[0]) if default else str
             return [elem(v) for v in value]
@@ -341,8 +361,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         flag = "--" + _flag(name)
         if typ is bool:
             parser.add_argument(flag, dest=name, action=argparse.BooleanOptionalAction, default=None, help=help_text)
-        elif typ is list:
-            parser.add_argument(flag, dest=name, default=None, metavar="A,B,...", help=help_text)
+        elif typ is list:  # repeated, the values add up: --report-to tensorboard --report-to wandb
+            parser.add_argument(flag, dest=name, action="append", default=None, metavar="A,B,...", help=help_text)
         else:
             choices = spec.metadata.get("choices")
             metavar = spec.metadata.get("metavar") or (None if choices else typ.__name__.upper())

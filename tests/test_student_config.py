@@ -81,6 +81,20 @@ def test_flags_override_yaml_override_defaults(tmp_path):
     assert c.epochs == 5  # untouched default
 
 
+def test_report_to_comma_separated_or_repeated_from_flags_yaml_and_a_checkpoint(tmp_path):
+    c = TrainConfig(**{**REQUIRED, "out": "runs/exp7/"}).validate()
+    assert (c.report_to, c.trackers, c.effective_run_name) == (["none"], [], "exp7")  # the output folder's name
+    c = from_args(_parse([*_required_flags(), "--report-to", "tensorboard,wandb", "--report-to", "trackio",
+                          "--run-name", "lr-sweep-3"])).validate()
+    assert (c.trackers, c.effective_run_name) == (["tensorboard", "wandb", "trackio"], "lr-sweep-3")
+    again = from_args(_parse([]), base=TrainConfig.from_dict(c.to_dict())).validate()  # what --resume starts from
+    assert (again.report_to, again.run_name) == (["tensorboard", "wandb", "trackio"], "lr-sweep-3")
+    (tmp_path / "c.yaml").write_text("report_to: tensorboard\n")
+    assert from_args(_parse([*_required_flags(), "--config", str(tmp_path / "c.yaml")])).validate().trackers == ["tensorboard"]
+    # every list flag adds up when repeated
+    assert from_args(_parse([*_required_flags(), "--lora-targets", "q_proj", "--lora-targets", "v_proj,o_proj"])).lora_targets == ["q_proj", "v_proj", "o_proj"]
+
+
 def test_flags_override_a_base_config():
     base = TrainConfig(**REQUIRED, max_steps=10, seed=3)
     c = from_args(_parse(["--max-steps", "20"]), base)
@@ -122,6 +136,10 @@ def test_bad_yaml(tmp_path, yaml_text, message):
         (dict(top_k=0), "top_k: 0 gives no distribution"),
         (dict(adam_betas=[0.9]), "adam_betas"),
         (dict(method="sft", teacher=None, selection="entropy"), "sft has no teacher"),
+        (dict(report_to=["tensorboard", "mlflow"]), "report_to: 'mlflow' is not one of none | tensorboard | wandb | trackio"),
+        (dict(report_to=["none", "wandb"]), "report_to: none with trackers"),
+        (dict(run_name="a/b"), "run_name: 'a/b' must be a non-empty name"),
+        (dict(run_name=" "), "run_name: ' ' must be a non-empty name"),
     ],
 )
 def test_validation_names_the_field(overrides, message):

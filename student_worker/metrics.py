@@ -1,7 +1,7 @@
 """Training visibility: what a step sums and reports, one JSONL line per step, a tqdm bar, and a
 PNG of the curves at the end.
 
-Only rank 0 writes; the other ranks get a logger whose methods do nothing, so the loop calls it
+Only rank 0 writes (and reports to the trackers of `--report-to`, `tracking.py`); the other ranks get a logger whose methods do nothing, so the loop calls it
 unconditionally. Each line is a flat JSON object with `kind` ("train" or "eval") and `step`.
 On resume the file is cut back to the resumed step, so every step appears once even when a
 killed run had logged steps past its last checkpoint.
@@ -96,11 +96,12 @@ def read_jsonl(path: str | Path) -> list[dict]:
 
 class MetricsLogger:
     def __init__(self, path: str | Path, *, total_steps: int, start_step: int = 0, progress: bool = True,
-                 lines: bool = True):
+                 lines: bool = True, trackers=None):
         """progress: a tqdm bar; without one, `lines` prints one plain line per logged row (what a
-        pipe, a SLURM log or `sopd demo` wants: no carriage returns)."""
+        pipe, a SLURM log or `sopd demo` wants: no carriage returns). trackers: where each row also
+        goes, with the values written here (`tracking.Trackers`; None: the file only)."""
         self.path = Path(path)
-        self.total_steps, self.lines = total_steps, lines
+        self.total_steps, self.lines, self.trackers = total_steps, lines, trackers
         self.path.parent.mkdir(parents=True, exist_ok=True)
         kept = [r for r in read_jsonl(self.path) if r.get("step", 0) <= start_step] if start_step else []
         with self.path.open("w") as fh:
@@ -113,7 +114,10 @@ class MetricsLogger:
             self._bar = tqdm(total=total_steps, initial=start_step, desc="train", unit="step", dynamic_ncols=True)
 
     def log(self, record: dict) -> None:
-        self._fh.write(json.dumps({k: _clean(v) for k, v in record.items()}) + "\n")
+        row = {k: _clean(v) for k, v in record.items()}
+        self._fh.write(json.dumps(row) + "\n")
+        if self.trackers is not None:
+            self.trackers.log(row)
         if self._bar is not None and record.get("kind") == "train":
             # postfix first: update() redraws, so the bar shows this step's numbers, not the last
             extra = {"tau": f"{record['tau']:.3g}"} if record.get("tau") is not None else {}
@@ -135,6 +139,8 @@ class MetricsLogger:
         if self._bar is not None:
             self._bar.close()
         self._fh.close()
+        if self.trackers is not None:
+            self.trackers.close()
 
 
 def progress_line(record: dict, total_steps: int) -> str:

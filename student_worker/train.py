@@ -40,7 +40,7 @@ import torch
 from protocol.client import TeacherUnavailable
 from protocol.errors import SopdError
 from models.special_tokens import forbidden_answer_ids
-from student_worker import checkpoint, teacher
+from student_worker import checkpoint, teacher, tracking
 from student_worker import distributed as dist_utils
 from student_worker.config import ConfigError, TrainConfig, from_args, launch_command
 from student_worker.collapse import CollapseGuard, RolloutStats, rollout_sums, sampled_nll
@@ -105,7 +105,7 @@ class Recipe:
     def setup(self) -> None:
         """Each step fails fast, with a message saying what to fix, before the costlier next one:
 
-        1. ranks, devices, seeds;
+        1. the trackers' packages (`--report-to`), then ranks, devices, seeds;
         2. data (a bad file fails before any model loads);
         3. the student's processor (the tokenizer the attach check compares);
         4. the teacher: connect and attach check, before the student's weights load;
@@ -115,6 +115,7 @@ class Recipe:
         8. the resumed state, when resuming;
         9. the held-out evaluation, the metrics log and the signal handlers.
         """
+        tracking.require(self.cfg.trackers)
         self._setup_distributed()
         self._setup_data()
         self._setup_processor()
@@ -224,7 +225,8 @@ class Recipe:
         if self.dist.is_main:
             self.out.mkdir(parents=True, exist_ok=True)
             self.log = MetricsLogger(self.out / "metrics.jsonl", total_steps=self.total_steps, start_step=self.step,
-                                     progress=self.cfg.progress)
+                                     progress=self.cfg.progress,
+                                     trackers=tracking.Trackers(self.cfg, self.out, start_step=self.step))
         self.heldout = None
         if self.eval_records:
             self.heldout = HeldOut(self.eval_records, cfg=self.cfg, dist=self.dist, hf=self.hf, model=self.model,

@@ -8,7 +8,7 @@ import types
 
 import numpy as np
 import pytest
-from student_fixtures import data_dir, train_records  # noqa: F401 (fixtures)
+from student_fixtures import REPO, data_dir, train_records  # noqa: F401 (fixtures)
 
 from student_worker.config import TrainConfig
 from student_worker.metrics import read_jsonl
@@ -48,6 +48,18 @@ def test_tensorboard_holds_every_figure_of_metrics_jsonl(tiny_student, data_dir,
                 expected.setdefault(TRACKER_NAMES[key], []).append((r["step"], np.float32(value)))
     assert scalars == expected
     assert [v for _, v in scalars["train/loss"]] == [np.float32(r["loss"]) for r in train_records(out)]
+
+
+def test_the_readme_table_is_the_name_map():
+    """README's metrics.jsonl key -> tracker name table, read pairwise, is exactly TRACKER_NAMES."""
+    pairs = {}
+    for line in (REPO / "README.md").read_text().splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) == 3 and cells[1].startswith(("`train/", "`eval/")):
+            keys, names = ([n.strip(" `") for n in cell.split(",")] for cell in cells[:2])
+            assert len(keys) == len(names), line
+            pairs.update(zip(keys, names))
+    assert pairs == TRACKER_NAMES
 
 
 def test_resume_purges_the_events_past_the_resumed_step(tmp_path):

@@ -8,7 +8,8 @@ loads, and a missing one is a ConfigError (exit 2) that says what to install.
 
 - tensorboard: `torch.utils.tensorboard.SummaryWriter` into OUT/tensorboard/RUN_NAME. On resume
   it purges the events past the resumed step (a killed run may have logged steps after its last
-  checkpoint), as metrics.jsonl is cut back, so every step appears once.
+  checkpoint), and a new run into the same folder purges them all, as metrics.jsonl is cut back,
+  so every step appears once.
 - wandb, trackio: `init(project, name, config)`, `log(figures, step=step)`, `finish()`; the project
   is $WANDB_PROJECT / $TRACKIO_PROJECT, else "sopd". A resumed run is a new run of the same name
   whose steps continue from the checkpoint's.
@@ -90,13 +91,18 @@ class Trackers:
         self.runs = []
         for name, module in require(cfg.trackers).items():
             if name == "tensorboard":
-                # purge_step: TensorBoard drops the events of a killed run past the resumed step
+                # purge_step: TensorBoard drops the earlier events from that step on: a killed run's
+                # past the resumed step, all of them for a new run into the same folder (as metrics.jsonl)
                 writer = module.SummaryWriter(str(Path(out) / "tensorboard" / cfg.effective_run_name),
-                                              purge_step=start_step + 1 if start_step else None)
+                                              purge_step=start_step + 1 if start_step else 0)
                 self.runs.append(_TensorBoard(writer))
             else:  # wandb and trackio share one API
                 project = os.environ.get(f"{name.upper()}_PROJECT", "sopd")
-                module.init(project=project, name=cfg.effective_run_name, config=cfg.to_dict())
+                try:
+                    module.init(project=project, name=cfg.effective_run_name, config=cfg.to_dict())
+                except Exception as e:  # theirs to raise (no login, no network): one line, exit 2
+                    raise ConfigError(f"report_to: {name}.init failed: {type(e).__name__}: {e}; fix its setup (wandb: "
+                                      f"`wandb login`, or WANDB_MODE=offline) or leave {name} out of --report-to") from None
                 self.runs.append(_RunAPI(module))
 
     def log(self, row: dict) -> None:

@@ -10,19 +10,20 @@ import numpy as np
 import pytest
 from student_fixtures import REPO, data_dir, train_records  # noqa: F401 (fixtures)
 
-from student_worker.config import TrainConfig
+from student_worker.config import ConfigError, TrainConfig
 from student_worker.metrics import read_jsonl
 from student_worker.tracking import NOT_TRACKED, TRACKER_NAMES, Trackers
 from student_worker.train import EXIT_USAGE, main
 
 
 def _scalars(folder) -> dict[str, list[tuple[int, float]]]:
-    """Every scalar of a run folder, as TensorBoard's own reader sees it (purges applied)."""
+    """Every scalar of a run folder, as TensorBoard's own reader shows it (purges applied)."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     acc = EventAccumulator(str(folder))
     acc.Reload()
-    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+    found = {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+    return {tag: events for tag, events in found.items() if events}  # a purge leaves a tag, empty
 
 
 def test_tensorboard_holds_every_figure_of_metrics_jsonl(tiny_student, data_dir, tmp_path):  # noqa: F811
@@ -64,7 +65,7 @@ def test_the_readme_table_is_the_name_map():
 
 def test_resume_purges_the_events_past_the_resumed_step(tmp_path):
     """A killed run logged steps 1-3 after its checkpoint of step 1: the resumed run's steps replace
-    them, as metrics.jsonl is cut back; held-out task figures go under eval/."""
+    them, as metrics.jsonl is cut back; held-out task figures go under eval/; a new run replaces all."""
     pytest.importorskip("tensorboard", reason="the tensorboard extra (pip install -e '.[dev]')")
     cfg = TrainConfig(model="m", data="d", out=str(tmp_path / "r"), method="sft", report_to=["tensorboard"]).validate()
     first = Trackers(cfg, cfg.out)
@@ -78,6 +79,10 @@ def test_resume_purges_the_events_past_the_resumed_step(tmp_path):
     scalars = _scalars(tmp_path / "r" / "tensorboard" / "r")
     assert scalars == {"train/loss": [(1, 1.0), (2, 20.0)], "eval/loss": [(2, 0.5)],
                        "eval/task_accuracy": [(2, 0.25)], "eval/task_n": [(2, 4.0)]}
+    anew = Trackers(cfg, cfg.out)  # a new run into the same folder: only its own events
+    anew.log({"kind": "eval", "step": 0, "eval_loss": 0.75})
+    anew.close()
+    assert _scalars(tmp_path / "r" / "tensorboard" / "r") == {"eval/loss": [(0, 0.75)]}
 
 
 def test_wandb_and_trackio_get_the_run_name_config_and_steps(tmp_path, monkeypatch):
@@ -96,6 +101,13 @@ def test_wandb_and_trackio_get_the_run_name_config_and_steps(tmp_path, monkeypat
     run.log({"kind": "train", "step": 5, "loss": 1.5, "teacher_ms": None, "collapsed": False})
     run.close()
     assert calls == [("init", "nav", "exp7", 3e-4), ("log", {"train/loss": 1.5}, 5), ("finish",)]
+
+    def refuse(**kw):  # e.g. wandb without a login
+        raise RuntimeError("no api key")
+
+    fake.init = refuse
+    with pytest.raises(ConfigError, match="report_to: trackio.init failed: RuntimeError: no api key"):
+        Trackers(cfg, cfg.out)
 
 
 @pytest.mark.parametrize("tracker, blocked", [("wandb", ["wandb"]), ("trackio", ["trackio"]),

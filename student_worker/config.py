@@ -144,7 +144,7 @@ class TrainConfig:
     log_every: int = _f(1, "write a metrics line every N optimizer steps")
     progress: bool = _f(True, "tqdm progress bar on rank 0")
     report_to: list = _f(["none"], "also send every metrics.jsonl row to these trackers (rank 0): none | tensorboard (OUT/tensorboard/RUN_NAME) | wandb | trackio; comma-separated or repeated", choices=REPORT_TO)
-    run_name: str | None = _f(None, "the run's name in the trackers (default: the output folder's name)", metavar="NAME")
+    run_name: str | None = _f(None, "the run's name in the trackers; None: the output folder's name", metavar="NAME")
 
     # ---- checks -----------------------------------------------------------------------------
 

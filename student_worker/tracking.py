@@ -34,6 +34,8 @@ TRACKER_NAMES: dict[str, str] = {
     "tau": "train/tau",
     "teacher_entropy": "train/teacher_entropy",
     "student_nll": "train/student_nll",
+    "skd_replaced_frac": "train/skd_replaced_frac",
+    "skd_calls_per_answer": "train/skd_calls_per_answer",
     "answer_len": "train/answer_len",
     "repetition": "train/repetition",
     "truncated": "train/truncated",

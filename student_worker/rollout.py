@@ -26,13 +26,13 @@ import io
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
-import numpy as np
 import torch
 from PIL import Image
-from transformers import GenerationConfig, LogitsProcessor, LogitsProcessorList, TopPLogitsWarper
+from transformers import LogitsProcessorList
 
 from protocol.schema import ImagePart, Message, TextPart, sha256_hex
 from models.chat import template_chat
+from models.sampling import RowSampler, cut_at_eos, generation_config, mix_seed, row_generators
 from student_worker.data import DataError, Record
 
 
@@ -94,21 +94,17 @@ def reference_answer(record: Record, tokenizer, eos_id: int) -> list[int]:
 
 def rollout_seed(seed: int, epoch: int, index: int) -> int:
     """A well-mixed 63-bit seed for one prompt's sampling."""
-    return _mix(seed, epoch, index)
+    return mix_seed(seed, epoch, index)
 
 
 def sample_generators(seeds: Sequence[int], n: int, device) -> list[torch.Generator]:
     """Sample j of the prompt with seed s draws from a generator seeded by (s, j): `generate`'s streams."""
-    return [torch.Generator(device=device).manual_seed(_mix(seed, j)) for seed in seeds for j in range(n)]
+    return [g for seed in seeds for g in row_generators(seed, n, device)]
 
 
 def teacher_sample_seed(seed: int, j: int) -> int:
     """The seed of the teacher-side draws for sample j of a prompt (speculative KD's replacements)."""
-    return _mix(seed, j, 1)
-
-
-def _mix(*words: int) -> int:
-    return int(np.random.SeedSequence(list(words)).generate_state(2, np.uint64)[0] >> np.uint64(1))
+    return mix_seed(seed, j, 1)
 
 
 @dataclass(frozen=True)
@@ -151,38 +147,6 @@ def generation_inputs(prompts: Sequence[StudentPrompt], pad_id: int, device) -> 
     return {k: v.to(device) for k, v in inputs.items()}
 
 
-class RowSampler(LogitsProcessor):
-    """The whole sampling rule, one row at a time, as a logits processor for greedy `generate`.
-
-    Suppressed ids get -inf; then (sampling) the scores are tempered, nucleus-filtered (`top_p`)
-    and each row adds its own noise -log(E), E ~ Exp(1), drawn from its own generator. The argmax
-    that greedy decoding takes is then an exact sample of softmax(z / T) on the nucleus (the
-    exponential race, i.e. the Gumbel-max trick). Why not `do_sample=True`: HF draws every row from
-    one shared stream, so a prompt's samples would depend on which prompts share its batch; here
-    row r's draws depend only on its own seed, so batching changes nothing (DDP ranks, resumes and
-    micro-batch sizes all see the same samples of a prompt). Without generators: greedy decoding
-    (temperature and top-p do not move the argmax).
-    """
-
-    def __init__(self, suppress_ids: Sequence[int], temperature: float = 1.0, top_p: float = 1.0,
-                 generators: list[torch.Generator] | None = None):
-        self.suppress = torch.tensor(sorted(set(suppress_ids)), dtype=torch.long) if suppress_ids else None
-        self.temperature, self.generators = temperature, generators
-        self.top_p = TopPLogitsWarper(top_p) if top_p < 1.0 else None
-
-    def __call__(self, input_ids: torch.Tensor, scores: torch.Tensor) -> torch.Tensor:
-        if self.suppress is not None:
-            scores = scores.index_fill(-1, self.suppress.to(scores.device), float("-inf"))
-        if self.generators is None:
-            return scores
-        scores = scores / self.temperature
-        if self.top_p is not None:
-            scores = self.top_p(input_ids, scores)
-        noise = torch.stack([torch.empty(scores.shape[-1], device=scores.device).exponential_(generator=g)
-                             for g in self.generators])
-        return scores - noise.log()
-
-
 @torch.no_grad()
 def generate(model, prompts: Sequence[StudentPrompt], sampling: SamplingConfig, seeds: Sequence[int] | None, *,
              return_logits: bool = False, generators: list[torch.Generator] | None = None):
@@ -207,15 +171,7 @@ def generate(model, prompts: Sequence[StudentPrompt], sampling: SamplingConfig, 
             raise ValueError(f"generate: {len(generators)} generators for {len(prompts)} prompts (and no seeds)")
     elif seeds is not None:
         generators = sample_generators(seeds, n, device)
-    config = GenerationConfig(
-        do_sample=False,  # the sampling is RowSampler's
-        num_beams=1, max_new_tokens=sampling.max_new_tokens,
-        eos_token_id=list(sampling.eos_ids), pad_token_id=sampling.pad_id,
-        # explicit neutral values: what is not set is taken from the model's generation_config, and
-        # real checkpoints set repetition_penalty (1.05), top_k, temperature there
-        repetition_penalty=1.0, no_repeat_ngram_size=0, temperature=1.0, top_k=50, top_p=1.0,
-        output_logits=return_logits, return_dict_in_generate=True,
-    )
+    config = generation_config(sampling.max_new_tokens, sampling.eos_ids, sampling.pad_id, output_logits=return_logits)
     # Eval mode (no dropout) only where it changes something: switching a HF model's mode walks
     # every module and cost ~10 ms each way on the tiny students, a few % of a step.
     switch = model.training and _has_dropout(model)
@@ -246,15 +202,6 @@ def _has_dropout(model) -> bool:
     """Whether train mode would drop anything: a Dropout with p > 0 (LoRA's included) or attention dropout."""
     return any((isinstance(m, torch.nn.Dropout) and m.p > 0) or (getattr(m, "attention_dropout", 0) or 0) > 0
                for m in model.modules())
-
-
-def cut_at_eos(tokens: list[int], eos_ids) -> list[int]:
-    """Tokens up to and including the first EOS (the padding after it dropped)."""
-    eos = set(eos_ids)
-    for i, t in enumerate(tokens):
-        if t in eos:
-            return tokens[: i + 1]
-    return tokens
 
 
 # ---------------------------------------------------------------------------------------------

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import torch
 
+from models.sampling import eos_ids
 from student_worker.config import ConfigError, TrainConfig
 from student_worker.distributed import DistInfo
 
@@ -75,11 +76,7 @@ def eos_and_pad(model, tokenizer) -> tuple[tuple[int, ...], int]:
     """(EOS ids, pad id) of the student's generation: the generation config's EOS ids (Qwen:
     <|im_end|>, <|endoftext|>) with the tokenizer's first; the tokenizer's pad, else the first EOS.
     Rollouts, held-out answers and `sopd eval` all take them from here."""
-    ids = getattr(model.generation_config, "eos_token_id", None)
-    ids = [ids] if isinstance(ids, int) else list(ids or [])
-    first = tokenizer.eos_token_id
-    if first is not None:
-        ids = [first] + [i for i in ids if i != first]
+    ids = eos_ids(model, tokenizer)  # (models/sampling.py: the teacher's generate reads the same)
     if not ids:
         raise ConfigError("model: neither the generation config nor the tokenizer names an EOS token")
     pad = tokenizer.pad_token_id

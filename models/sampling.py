@@ -1,0 +1,93 @@
+"""The decoding rule both sides share: the student's rollouts and the teacher's `/v1/generate`.
+
+One definition, so the teacher's greedy answer to a prompt is the one the student path computes on
+the same weights, token for token, and a seeded sample is the same draw on both sides:
+
+- `RowSampler`: forbidden ids suppressed, then greedy, or an exact seeded sample per row;
+- `row_generators`: the generators of a prompt's n samples, seeded by (seed, j);
+- `generation_config`: HF's `GenerationConfig` with every knob set to neutral, so nothing is taken
+  from the checkpoint's own generation config;
+- `eos_ids` and `cut_at_eos`: where an answer ends (the EOS kept as its last token).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from transformers import GenerationConfig, LogitsProcessor, TopPLogitsWarper
+
+
+def mix_seed(*words: int) -> int:
+    """A well-mixed 63-bit seed from a tuple of integers."""
+    return int(np.random.SeedSequence(list(words)).generate_state(2, np.uint64)[0] >> np.uint64(1))
+
+
+def row_generators(seed: int, n: int, device) -> list[torch.Generator]:
+    """Sample j of a prompt with seed `seed` draws from a generator seeded by (seed, j)."""
+    return [torch.Generator(device=device).manual_seed(mix_seed(seed, j)) for j in range(n)]
+
+
+class RowSampler(LogitsProcessor):
+    """The whole sampling rule, one row at a time, as a logits processor for greedy `generate`.
+
+    Suppressed ids get -inf; then (sampling) the scores are tempered, nucleus-filtered (`top_p`)
+    and each row adds its own noise -log(E), E ~ Exp(1), drawn from its own generator. The argmax
+    that greedy decoding takes is then an exact sample of softmax(z / T) on the nucleus (the
+    exponential race, i.e. the Gumbel-max trick). Why not `do_sample=True`: HF draws every row from
+    one shared stream, so a prompt's samples would depend on which prompts share its batch; here
+    row r's draws depend only on its own seed, so batching changes nothing (DDP ranks, resumes and
+    micro-batch sizes all see the same samples of a prompt). Without generators: greedy decoding
+    (temperature and top-p do not move the argmax).
+    """
+
+    def __init__(self, suppress_ids: Sequence[int], temperature: float = 1.0, top_p: float = 1.0,
+                 generators: list[torch.Generator] | None = None):
+        self.suppress = torch.tensor(sorted(set(suppress_ids)), dtype=torch.long) if suppress_ids else None
+        self.temperature, self.generators = temperature, generators
+        self.top_p = TopPLogitsWarper(top_p) if top_p < 1.0 else None
+
+    def __call__(self, input_ids: torch.Tensor, scores: torch.Tensor) -> torch.Tensor:
+        if self.suppress is not None:
+            scores = scores.index_fill(-1, self.suppress.to(scores.device), float("-inf"))
+        if self.generators is None:
+            return scores
+        scores = scores / self.temperature
+        if self.top_p is not None:
+            scores = self.top_p(input_ids, scores)
+        noise = torch.stack([torch.empty(scores.shape[-1], device=scores.device).exponential_(generator=g)
+                             for g in self.generators])
+        return scores - noise.log()
+
+
+def generation_config(max_new_tokens: int, eos_ids: Sequence[int], pad_id: int, *, output_logits: bool = False) -> GenerationConfig:
+    """Greedy decoding (the sampling is `RowSampler`'s) with every other knob neutral."""
+    return GenerationConfig(
+        do_sample=False, num_beams=1, max_new_tokens=max_new_tokens,
+        eos_token_id=list(eos_ids), pad_token_id=pad_id,
+        # explicit neutral values: what is not set is taken from the model's generation_config, and
+        # real checkpoints set repetition_penalty (1.05), top_k, temperature there
+        repetition_penalty=1.0, no_repeat_ngram_size=0, temperature=1.0, top_k=50, top_p=1.0,
+        output_logits=output_logits, return_dict_in_generate=True,
+    )
+
+
+def eos_ids(model, tokenizer) -> tuple[int, ...]:
+    """The generation config's EOS ids (Qwen: <|im_end|>, <|endoftext|>) with the tokenizer's
+    first; () when neither names one."""
+    ids = getattr(model.generation_config, "eos_token_id", None)
+    ids = [ids] if isinstance(ids, int) else list(ids or [])
+    first = tokenizer.eos_token_id
+    if first is not None:
+        ids = [first] + [i for i in ids if i != first]
+    return tuple(ids)
+
+
+def cut_at_eos(tokens: list[int], eos_ids) -> list[int]:
+    """Tokens up to and including the first EOS (the padding after it dropped)."""
+    eos = set(eos_ids)
+    for i, t in enumerate(tokens):
+        if t in eos:
+            return tokens[: i + 1]
+    return tokens

@@ -8,7 +8,8 @@
   client (ties: round robin); a replica that fails is benched for a short back-off.
 - Identity: before a replica's first request its info is checked against the pool's (the first
   replica admitted): one serving a different model, vocabulary or tokenizer is refused, not mixed in.
-- Retries: scoring is a pure function, so any request may be retried safely, on any replica.
+- Retries: scoring is a pure function, and so is generation (greedy, or seeded), so any request
+  may be retried safely, on any replica.
   Connection errors, timeouts, a replica that vanishes mid-request, 5xx and 503 are retried with
   exponential back-off until `RetryPolicy.deadline_s`, then `TeacherUnavailable` is raised. A
   refusal (4xx: invalid_request, too_long, invalid_answer_token, unauthorized, ...) is raised at
@@ -33,6 +34,7 @@ import threading
 import time
 from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import TypeVar
 
 import httpx
 
@@ -43,6 +45,8 @@ from protocol.errors import ErrorCode, ErrorReply, SopdError, TransportFailure
 from protocol.load import load, parse_metrics
 from protocol.schema import (
     DetokenizeReply,
+    GenerateReply,
+    GenerateRequest,
     ImageBlob,
     Message,
     ScoreReply,
@@ -53,6 +57,7 @@ from protocol.schema import (
 )
 
 INFO = "/v1/info"
+R = TypeVar("R", ScoreRequest, GenerateRequest)
 
 
 class TeacherUnavailable(SopdError):
@@ -214,8 +219,12 @@ class _Balancer:
                 raise ReplicaRefused(f"{ep.address} refused: {ep.refused}")
             ep.admitted = True
 
-    def build(self, ep: _Endpoint, req: ScoreRequest, images: Mapping[str, bytes], force_images: bool) -> bytes:
-        return codec.encode_request(with_images(req, images, held=ep.images, force=force_images), self.content_type)
+    def build(self, ep: _Endpoint, req: ScoreRequest | GenerateRequest, images: Mapping[str, bytes], force_images: bool) -> tuple[bytes | None, dict | None]:
+        """(body, json) of one try: a score request in the client's encoding, a generate request as JSON."""
+        req = with_images(req, images, held=ep.images, force=force_images)
+        if isinstance(req, ScoreRequest):
+            return codec.encode_request(req, self.content_type), None
+        return None, req.model_dump(mode="json")
 
     def headers(self) -> dict[str, str]:
         return {"content-type": self.content_type, "accept": self.content_type}
@@ -230,7 +239,7 @@ class _Balancer:
             p.close()
 
 
-def with_images(req: ScoreRequest, images: Mapping[str, bytes], held: Collection[str], force: bool = False) -> ScoreRequest:
+def with_images(req: R, images: Mapping[str, bytes], held: Collection[str], force: bool = False) -> R:
     """`req` carrying the bytes of each image it refers to that the teacher does not hold yet
     (`held`), or of every image when `force` (after an image_not_found). images: sha256 -> bytes."""
     wanted = list(dict.fromkeys(req.image_hashes()))
@@ -268,7 +277,7 @@ class _Attempts:
     returns None after which the caller sleeps `wait()` and tries again.
     """
 
-    def __init__(self, b: _Balancer, method: str, path: str, decode, *, req: ScoreRequest | None = None,
+    def __init__(self, b: _Balancer, method: str, path: str, decode, *, req: ScoreRequest | GenerateRequest | None = None,
                  images: Mapping[str, bytes] | None = None, json: dict | None = None):
         self.b, self.method, self.path, self.decode = b, method, path, decode
         self.req, self.images, self.json = req, images or {}, json
@@ -284,14 +293,14 @@ class _Attempts:
         self.probing = not ep.admitted
         if self.probing:
             return ep, "GET", INFO, None, None
-        body = None
+        body, json = None, self.json
         if self.req is not None:
             try:
-                body = self.b.build(ep, self.req, self.images, force_images=self.resend)
+                body, json = self.b.build(ep, self.req, self.images, force_images=self.resend)
             except Exception:
                 self.b.release(ep, failed=False)
                 raise
-        return ep, self.method, self.path, body, self.json
+        return ep, self.method, self.path, body, json
 
     def done(self, resp: _Reply | None, error: Exception | None):
         ep, failed = self.ep, False
@@ -386,6 +395,14 @@ class TeacherClient:
     def score_request(self, req: ScoreRequest, images: Mapping[str, bytes] | None = None) -> ScoreReply:
         return self._run(_Attempts(self._b, "POST", "/v1/score", _score_decoder(self._b.content_type), req=req, images=images))
 
+    def generate(self, messages, *, images: Mapping[str, bytes] | None = None, **kw) -> GenerateReply:
+        """The teacher's own answer(s) to a prompt: kw are `max_new_tokens`, `temperature` (0 =
+        greedy), `seed`, `n` (GenerateRequest). Retried, balanced and image-cached as `score`."""
+        return self.generate_request(GenerateRequest(messages=list(messages), **kw), images)
+
+    def generate_request(self, req: GenerateRequest, images: Mapping[str, bytes] | None = None) -> GenerateReply:
+        return self._run(_Attempts(self._b, "POST", "/v1/generate", _model_decoder(GenerateReply), req=req, images=images))
+
     def survey(self) -> list[dict]:
         """Every replica known now, asked once (no retry): address, info, load, error, and whether
         it matches the first one that answered (`sopd teacher info`)."""
@@ -472,6 +489,12 @@ class AsyncTeacherClient:
 
     async def score_request(self, req: ScoreRequest, images: Mapping[str, bytes] | None = None) -> ScoreReply:
         return await self._run(_Attempts(self._b, "POST", "/v1/score", _score_decoder(self._b.content_type), req=req, images=images))
+
+    async def generate(self, messages, *, images: Mapping[str, bytes] | None = None, **kw) -> GenerateReply:
+        return await self.generate_request(GenerateRequest(messages=list(messages), **kw), images)
+
+    async def generate_request(self, req: GenerateRequest, images: Mapping[str, bytes] | None = None) -> GenerateReply:
+        return await self._run(_Attempts(self._b, "POST", "/v1/generate", _model_decoder(GenerateReply), req=req, images=images))
 
     async def _exchange(self, ep: _Endpoint, method: str, path: str, body: bytes | None, json: dict | None) -> _Reply:
         if ep.pool is not None:  # zenoh has no asyncio API: its blocking get runs on a thread

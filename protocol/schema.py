@@ -11,7 +11,7 @@ import hashlib
 import math
 import uuid
 from dataclasses import dataclass
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
 import numpy as np
 from protocol.errors import FieldError
@@ -86,30 +86,18 @@ class ImageBlob(BaseModel):
         return cls(sha256=sha256_hex(data), data=data)
 
 
-# ---------------------------------------------------------------------------------------------
-# Score
-# ---------------------------------------------------------------------------------------------
-
-
-class ScoreRequest(BaseModel):
-    """One context and one or more answers (n samples of the same prompt) to score.
-
-    `answers` are token ids in the student's tokenizer, which must be compatible with the
-    teacher's (checked by fingerprint at attach time). The teacher renders `messages` with its
-    own processor and chat template (`add_generation_prompt=True`) and appends each answer.
-    """
+class PromptRequest(BaseModel):
+    """What score and generate requests share: the version, an id, a prompt and images, one set
+    of rules: the prompt ends before the assistant's turn, and every image sent is referenced
+    by a message, once."""
 
     model_config = ConfigDict(extra="forbid", ser_json_bytes="base64", val_json_bytes="base64")
+    after_prompt: ClassVar[str]  # what follows the generation prompt, for the error message
 
     version: int = PROTOCOL_VERSION
     request_id: str = Field(default_factory=lambda: uuid.uuid4().hex, min_length=1, max_length=128)
     messages: list[Message] = Field(min_length=1)
     images: list[ImageBlob] = Field(default_factory=list, description="bytes of images the teacher may not hold yet")
-    answers: list[Annotated[list[int], Field(min_length=1)]] = Field(min_length=1)
-    temperature: float = Field(default=1.0, description="tempering of the teacher logits, > 0")
-    top_k: int = Field(default=20, ge=0, description="top-k entries per position; 0 = none (entropy, tail, sampled only)")
-    return_full_logprobs: bool = Field(default=False, description="also the full tempered log-probs [N, V]")
-    logprobs_dtype: Literal["float16", "float32"] = Field(default="float16", description="dtype of top-k/full log-probs")
 
     @field_validator("version")
     @classmethod
@@ -117,6 +105,45 @@ class ScoreRequest(BaseModel):
         if v != PROTOCOL_VERSION:
             raise ValueError(f"unsupported protocol version {v}; this side speaks {PROTOCOL_VERSION}")
         return v
+
+    @model_validator(mode="after")
+    def _prompt_consistent(self) -> "PromptRequest":
+        if self.messages[-1].role == "assistant":
+            raise FieldError(f"messages[{len(self.messages) - 1}]", f"the last message is an assistant turn; {self.after_prompt}, so drop it")
+        sent = [b.sha256 for b in self.images]
+        if len(set(sent)) != len(sent):
+            raise FieldError("images", "the same sha256 is sent twice")
+        referenced = {h for m in self.messages for h in m.image_hashes()}
+        for i, h in enumerate(sent):
+            if h not in referenced:
+                raise FieldError(f"images[{i}]", f"sha256 {h[:12]}... is not referenced by any message")
+        return self
+
+    def image_hashes(self) -> list[str]:
+        """Hashes in the order the images appear in the chat (duplicates kept)."""
+        return [h for m in self.messages for h in m.image_hashes()]
+
+
+# ---------------------------------------------------------------------------------------------
+# Score
+# ---------------------------------------------------------------------------------------------
+
+
+class ScoreRequest(PromptRequest):
+    """One context and one or more answers (n samples of the same prompt) to score.
+
+    `answers` are token ids in the student's tokenizer, which must be compatible with the
+    teacher's (checked by fingerprint at attach time). The teacher renders `messages` with its
+    own processor and chat template (`add_generation_prompt=True`) and appends each answer.
+    """
+
+    after_prompt: ClassVar[str] = "answers are appended after the generation prompt"
+
+    answers: list[Annotated[list[int], Field(min_length=1)]] = Field(min_length=1)
+    temperature: float = Field(default=1.0, description="tempering of the teacher logits, > 0")
+    top_k: int = Field(default=20, ge=0, description="top-k entries per position; 0 = none (entropy, tail, sampled only)")
+    return_full_logprobs: bool = Field(default=False, description="also the full tempered log-probs [N, V]")
+    logprobs_dtype: Literal["float16", "float32"] = Field(default="float16", description="dtype of top-k/full log-probs")
 
     @field_validator("temperature")
     @classmethod
@@ -133,23 +160,6 @@ class ScoreRequest(BaseModel):
                 j = next(j for j, t in enumerate(ans) if t < 0)
                 raise FieldError(f"answers[{i}][{j}]", f"token id {ans[j]} is negative")
         return answers
-
-    @model_validator(mode="after")
-    def _images_consistent(self) -> "ScoreRequest":
-        if self.messages[-1].role == "assistant":
-            raise FieldError(f"messages[{len(self.messages) - 1}]", "the last message is an assistant turn; answers are appended after the generation prompt, so drop it")
-        sent = [b.sha256 for b in self.images]
-        if len(set(sent)) != len(sent):
-            raise FieldError("images", "the same sha256 is sent twice")
-        referenced = {h for m in self.messages for h in m.image_hashes()}
-        for i, h in enumerate(sent):
-            if h not in referenced:
-                raise FieldError(f"images[{i}]", f"sha256 {h[:12]}... is not referenced by any message")
-        return self
-
-    def image_hashes(self) -> list[str]:
-        """Hashes in the order the images appear in the chat (duplicates kept)."""
-        return [h for m in self.messages for h in m.image_hashes()]
 
     @property
     def n_answer_tokens(self) -> int:
@@ -252,6 +262,52 @@ class ScoreReply(BaseModel):
 
 
 # ---------------------------------------------------------------------------------------------
+# Generate
+# ---------------------------------------------------------------------------------------------
+
+
+class GenerateRequest(PromptRequest):
+    """A prompt for the teacher to answer in its own words (labels for sequence-level KD).
+
+    The teacher renders `messages` as for scoring (its own processor and chat template) and
+    decodes: greedily at temperature 0 (the default), else n samples of softmax(z / temperature),
+    sample j drawn from a generator seeded by (seed, j). Vision placeholders and `<|im_start|>`
+    are never generated (models/special_tokens.py).
+    """
+
+    after_prompt: ClassVar[str] = "the teacher answers after the generation prompt"
+
+    max_new_tokens: int | None = Field(default=None, ge=1, description="longest answer; default the server's limit (info limits.max_new_tokens)")
+    temperature: float = Field(default=0.0, description="0 = greedy; > 0: sample softmax(z / temperature)")
+    seed: int = Field(default=0, ge=0, description="the samples' seed (temperature > 0)")
+    n: int = Field(default=1, ge=1, description="answers to return; at most the server's max_answers")
+
+    @field_validator("temperature")
+    @classmethod
+    def _finite_non_negative(cls, v: float) -> float:
+        if not math.isfinite(v) or v < 0:
+            raise ValueError(f"must be a finite number >= 0 (0 = greedy), got {v}")
+        return v
+
+
+
+class GeneratedAnswer(BaseModel):
+    token_ids: list[int] = Field(description="teacher token ids, the EOS kept as the last one when finish_reason is stop")
+    text: str = Field(description="the decoded answer, without its EOS")
+    finish_reason: Literal["stop", "length"] = Field(description="stop: ended with EOS; length: hit max_new_tokens")
+    mean_logprob: float = Field(description="mean log-prob of token_ids under the untempered teacher (temperature 1): its confidence")
+
+
+class GenerateReply(BaseModel):
+    version: int = PROTOCOL_VERSION
+    request_id: str
+    model: str
+    answers: list[GeneratedAnswer]
+    queue_ms: float = 0.0
+    compute_ms: float = 0.0
+
+
+# ---------------------------------------------------------------------------------------------
 # Info, tokenize
 # ---------------------------------------------------------------------------------------------
 
@@ -270,6 +326,7 @@ class Limits(BaseModel):
     max_body_bytes: int | None = Field(default=None, description="the transport's body limit; None in-process, where there is no transport")
     max_seq_len: int
     max_batch_tokens: int
+    max_new_tokens: int | None = Field(default=None, description="longest /v1/generate answer; None: a teacher from before /v1/generate")
 
 
 class TeacherInfo(BaseModel):

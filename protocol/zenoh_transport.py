@@ -40,7 +40,7 @@ from protocol.errors import TransportFailure
 
 log = logging.getLogger(__name__)
 ROOT = "sopd/teacher"
-OPS = ("score", "info", "vocab", "tokenize", "detokenize", "stats")
+OPS = ("score", "generate", "info", "vocab", "tokenize", "detokenize", "stats")
 DEFAULT_MAX_MESSAGE = 1 << 30  # zenoh's default transport/link/rx/max_message_size
 
 

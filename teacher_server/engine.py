@@ -2,14 +2,17 @@
 
 Knows nothing of HTTP or zenoh. Two steps, so a batcher can sit between them:
 
-1. `prepare(request)` (any thread, CPU): check the request against the model, render the chat with
-   the teacher's own processor and chat template, resolve images by hash (raising IMAGE_NOT_FOUND
-   for a hash it no longer holds), and count the tokens the request will cost.
+1. `prepare(request)` (any thread, CPU; `prepare_generation` for a generate request): check the
+   request against the model, render the chat with the teacher's own processor and chat
+   template, resolve images by hash (raising IMAGE_NOT_FOUND for a hash it no longer holds), and
+   count the tokens the request will cost.
 2. `score(batch)` (one thread, the device): a forward over every answer of every request (either
    one row per prompt+answer, or, when it saves enough tokens, each prompt once with its KV cache
    repeated for its n answers), hidden states kept only at answer positions, the output head
    applied in chunks of positions, and each chunk reduced to top-k, tail mass, exact entropy and
    the sampled token's log-prob, so memory stays bounded with a 151,936-token vocabulary.
+   `generate(prepared)` (the same thread) answers a prompt with HF `generate`; `run(batch)`, the
+   batcher's call, takes both kinds, so generation and scoring share the device one at a time.
 
 Position i of an answer is the distribution that predicts answer token i, i.e. the logits at
 sequence position prompt_len + i - 1. Everything returned is of log_softmax(z / temperature).
@@ -25,15 +28,26 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from transformers import DynamicCache
+from transformers import DynamicCache, LogitsProcessorList
 
 from protocol.errors import ErrorCode, SopdError
 from protocol.fingerprint import fingerprint, tokenizer_vocab
-from protocol.schema import Limits, Message, ScoreReply, ScoreRequest, TeacherInfo, TokenizerFingerprint
+from protocol.schema import (
+    GeneratedAnswer,
+    GenerateReply,
+    GenerateRequest,
+    Limits,
+    Message,
+    ScoreReply,
+    ScoreRequest,
+    TeacherInfo,
+    TokenizerFingerprint,
+)
 from models import distributions
 from models.chat import template_chat
 from models.distributions import tempered_logprobs
 from models.loading import load_model, load_processor
+from models.sampling import RowSampler, cut_at_eos, eos_ids, generation_config, row_generators
 from models.special_tokens import forbidden_answer_ids
 from teacher_server.images import ImageCache, ProcessedImage, decode_image
 
@@ -58,6 +72,7 @@ class EngineConfig:
     image_cache_bytes: int = 2 << 30
     feature_cache_entries: int = 256  # vision-tower outputs kept on device, by sha256
     share_prompt: str = "auto"  # auto | always | never: one prompt pass + KV cache for n answers
+    max_new_tokens: int = 512  # longest /v1/generate answer
 
 
 @dataclass
@@ -72,6 +87,22 @@ class Prepared:
     @property
     def n_tokens(self) -> int:
         return sum(len(self.prompt_ids) + len(a) for a in self.request.answers)
+
+
+@dataclass
+class PreparedGeneration:
+    """A validated, rendered generate request waiting for the device."""
+
+    request: GenerateRequest
+    prompt_ids: list[int]
+    images: list[ProcessedImage]
+    max_new_tokens: int
+    received_at: float = field(default_factory=time.perf_counter)
+
+    @property
+    def n_tokens(self) -> int:
+        """Its cost in the batcher's token budget: the rows it decodes, each at its longest."""
+        return self.request.n * (len(self.prompt_ids) + self.max_new_tokens)
 
 
 def _resolve_device(device: str) -> torch.device:
@@ -135,6 +166,7 @@ class TeacherEngine:
         self.max_seq_len = config.max_seq_len or min(max_pos, 32768)
         self.image_token_id = getattr(mcfg, "image_token_id", None)
         self.pad_id = self.tokenizer.pad_token_id if self.tokenizer.pad_token_id is not None else 0
+        self.eos_ids = eos_ids(self.model, self.tokenizer)  # where a generated answer ends, as the student's rollouts
         self.image_processor = getattr(self.processor, "image_processor", None)
         self.merge_size = getattr(self.image_processor, "merge_size", 1)
         self.image_token = getattr(self.processor, "image_token", None)
@@ -170,6 +202,7 @@ class TeacherEngine:
                 max_image_pixels=c.max_image_pixels,
                 max_seq_len=self.max_seq_len,
                 max_batch_tokens=c.max_batch_tokens,
+                max_new_tokens=c.max_new_tokens,
             ),
         )
 
@@ -224,7 +257,25 @@ class TeacherEngine:
                 token = self.forbidden_answer_ids[ans[j]]
                 raise SopdError(ErrorCode.INVALID_ANSWER_TOKEN, f"answers[{i}][{j}]: token id {ans[j]} is {token}, which no answer may hold (vision placeholders and turn markers are prompt structure); never sample it", f"answers[{i}][{j}]")
 
-    def _resolve_images(self, req: ScoreRequest) -> list[ProcessedImage]:
+    def prepare_generation(self, req: GenerateRequest) -> PreparedGeneration:
+        """As `prepare`, for a prompt to answer: its bounds against this server's limits, its
+        images, its rendering."""
+        c = self.config
+        max_new = req.max_new_tokens if req.max_new_tokens is not None else c.max_new_tokens
+        if max_new > c.max_new_tokens:
+            raise SopdError(ErrorCode.INVALID_REQUEST, f"max_new_tokens: {max_new} is above this server's limit of {c.max_new_tokens}", "max_new_tokens")
+        if req.n > c.max_answers:
+            raise SopdError(ErrorCode.INVALID_REQUEST, f"n: {req.n} answers, over this server's limit of {c.max_answers}", "n")
+        images = self._resolve_images(req)
+        prompt_ids = self._render(req.messages, images)
+        if len(prompt_ids) + max_new > self.max_seq_len:
+            raise SopdError(ErrorCode.TOO_LONG, f"max_new_tokens: prompt ({len(prompt_ids)} tokens) + {max_new} new tokens is over the maximum sequence length {self.max_seq_len}", "max_new_tokens")
+        prepared = PreparedGeneration(req, prompt_ids, images, max_new)
+        if prepared.n_tokens > c.max_batch_tokens:
+            raise SopdError(ErrorCode.TOO_LONG, f"n: {req.n} x (prompt {len(prompt_ids)} + {max_new} new tokens) is over the batch budget {c.max_batch_tokens}; ask for fewer answers or tokens", "n")
+        return prepared
+
+    def _resolve_images(self, req: ScoreRequest | GenerateRequest) -> list[ProcessedImage]:
         hashes = req.image_hashes()
         if not hashes:
             return []
@@ -301,6 +352,45 @@ class TeacherEngine:
             start += n
             replies.append(self._reply(p, {k: torch.cat(v) for k, v in parts.items()}, t0))
         return replies
+
+    def run(self, batch: list[Prepared | PreparedGeneration]) -> list[ScoreReply | GenerateReply]:
+        """The batcher's one call on the device thread: the batch's score requests in one forward,
+        then each generation on its own (so the two never run at once on the model)."""
+        to_score = [p for p in batch if isinstance(p, Prepared)]
+        scored = iter(self.score(to_score) if to_score else [])
+        return [next(scored) if isinstance(p, Prepared) else self.generate(p) for p in batch]
+
+    @torch.inference_mode()
+    def generate(self, p: PreparedGeneration) -> GenerateReply:
+        """HF `generate` from the teacher's rendering, with the student rollouts' decoding rule
+        (models/sampling.py): forbidden ids suppressed; greedy at temperature 0 (one row, copied n
+        times: every greedy answer is the same), else row j sampled with its (seed, j) generator.
+        Each answer's confidence is the mean log-prob of its tokens under the raw logits (T = 1)."""
+        t0 = time.perf_counter()
+        req = p.request
+        rows = req.n if req.temperature > 0 else 1
+        ids = torch.tensor([p.prompt_ids] * rows, device=self.device)
+        inputs = {"input_ids": ids, "attention_mask": torch.ones_like(ids)}
+        if p.images:
+            inputs["pixel_values"] = torch.cat([im.pixel_values for im in p.images] * rows).to(self.device, self.dtype)
+            inputs["image_grid_thw"] = torch.tensor([im.grid_thw for im in p.images] * rows, device=self.device)
+            inputs["mm_token_type_ids"] = (ids == self.image_token_id).int()
+        if hasattr(self.model.model, "rope_deltas"):
+            self.model.model.rope_deltas = None  # model state left by an earlier call; never read a stale one
+        generators = row_generators(req.seed, rows, self.device) if req.temperature > 0 else None
+        sampler = RowSampler(list(self.forbidden_answer_ids), req.temperature or 1.0, 1.0, generators)
+        out = self.model.generate(**inputs, generation_config=generation_config(p.max_new_tokens, self.eos_ids, self.pad_id, output_logits=True),
+                                  logits_processor=LogitsProcessorList([sampler]))
+        logp = tempered_logprobs(torch.stack(out.logits, dim=1), 1.0)  # [rows, new tokens, V], the raw logits
+        answers = []
+        for r, row in enumerate(out.sequences[:, ids.shape[1]:].tolist()):
+            tokens = cut_at_eos(row, self.eos_ids)
+            stop = tokens[-1] in self.eos_ids
+            mean = logp[r, torch.arange(len(tokens)), torch.tensor(tokens, device=self.device)].mean()
+            answers.append(GeneratedAnswer(token_ids=tokens, text=self.tokenizer.decode(tokens[:-1] if stop else tokens),
+                                           finish_reason="stop" if stop else "length", mean_logprob=float(mean)))
+        return GenerateReply(request_id=req.request_id, model=self.name, answers=answers * (req.n // rows),
+                             queue_ms=(t0 - p.received_at) * 1e3, compute_ms=(time.perf_counter() - t0) * 1e3)
 
     def _pad(self, seqs: list[list[int]]) -> tuple[torch.Tensor, torch.Tensor]:
         """Right padding: causal attention hides it from every real position, and position ids of

@@ -4,7 +4,8 @@
 and answers in the encoding the Accept header asks for (default: the request's). The engine is
 loaded after the socket is bound, so `/healthz` answers at once and `/readyz` turns 200 when the
 model is in memory. With a bearer token configured, every other path (`/metrics` and `/docs`
-included) answers 401 without it (`BearerAuth`).
+included) answers 401 without it (`BearerAuth`). `POST /v1/generate` takes and answers JSON only
+(a prompt to answer: no tensors cross).
 """
 
 from __future__ import annotations
@@ -88,15 +89,17 @@ def _reply_type(request: Request, request_type: str) -> str:
 
 
 def _openapi(app: FastAPI) -> dict:
-    """FastAPI's schema plus the score models: /v1/score reads its raw body (binary or JSON), so
-    FastAPI cannot see them on its own."""
+    """FastAPI's schema plus the score and generate models: their routes read the raw body (binary
+    or JSON; counted against the body limit as it comes), so FastAPI cannot see them on its own."""
     if app.openapi_schema is None:
         from fastapi.openapi.utils import get_openapi
 
         doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
         comps = doc.setdefault("components", {}).setdefault("schemas", {})
         ref = "#/components/schemas/{model}"
-        for model, mode in ((schema.ScoreRequest, "validation"), (schema.ScoreReply, "serialization"), (ErrorReply, "serialization")):
+        models = ((schema.ScoreRequest, "validation"), (schema.ScoreReply, "serialization"), (schema.GenerateRequest, "validation"),
+                  (schema.GenerateReply, "serialization"), (ErrorReply, "serialization"))
+        for model, mode in models:
             js = model.model_json_schema(ref_template=ref, mode=mode)
             comps.update(js.pop("$defs", {}))
             comps[model.__name__] = js
@@ -131,6 +134,22 @@ async def score(request: Request, service: Service) -> Response:
     except SopdError as e:
         return _error(e)
     return Response(frame.payload, media_type=frame.media_type, headers={"x-request-id": frame.request_id})
+
+
+_GENERATE_DOC = {
+    "requestBody": {"required": True, "content": {codec.JSON: {"schema": {"$ref": "#/components/schemas/GenerateRequest"}}}},
+    "responses": {"200": {"content": {codec.JSON: {"schema": {"$ref": "#/components/schemas/GenerateReply"}}}}},
+}
+
+
+@router.post("/v1/generate", summary="Answer a prompt with the teacher", openapi_extra=_GENERATE_DOC)
+async def generate(request: Request, service: Service) -> Response:
+    content_type = request.headers.get("content-type", codec.JSON).split(";")[0].strip()
+    try:
+        payload = await service.generate_json(content_type, request.stream(), declared_size=request.headers.get("content-length"))
+    except SopdError as e:
+        return _error(e)
+    return Response(payload, media_type=codec.JSON)
 
 
 @router.get("/v1/info", response_model=schema.TeacherInfo)

@@ -50,7 +50,18 @@ import torch
 from protocol.address import LOCAL_PREFIX
 from protocol.client import make_request, with_images
 from protocol.errors import ErrorCode, SopdError
-from protocol.schema import DetokenizeReply, DetokenizeRequest, ScoreReply, ScoreRequest, TeacherInfo, TokenizeReply, TokenizeRequest, VocabReply
+from protocol.schema import (
+    DetokenizeReply,
+    DetokenizeRequest,
+    GenerateReply,
+    GenerateRequest,
+    ScoreReply,
+    ScoreRequest,
+    TeacherInfo,
+    TokenizeReply,
+    TokenizeRequest,
+    VocabReply,
+)
 from teacher_server.engine import EngineConfig, TeacherEngine
 from teacher_server.service import ServiceConfig, TeacherService
 
@@ -66,7 +77,7 @@ def _set_threads(n: int) -> None:
 
 
 class LocalTeacher:
-    """Drop-in for `TeacherClient` (`info`, `vocab`, `score`, `score_request`, `tokenize`,
+    """Drop-in for `TeacherClient` (`info`, `vocab`, `score`, `score_request`, `generate`, `tokenize`,
     `detokenize`, `close`, `with`), a caller of a `TeacherService` in this process.
 
     teacher: a model folder, an `EngineConfig`, or an already loaded `TeacherEngine` (shared, not
@@ -124,17 +135,27 @@ class LocalTeacher:
         return self.score_request(make_request(messages, answers, **kw), images)
 
     def score_request(self, req: ScoreRequest, images: Mapping[str, bytes] | None = None) -> ScoreReply:
+        return self._with_images(self.service.score, req, images)
+
+    def generate(self, messages, *, images: Mapping[str, bytes] | None = None, **kw) -> GenerateReply:
+        """As `TeacherClient.generate`: kw are `max_new_tokens`, `temperature`, `seed`, `n`."""
+        return self.generate_request(GenerateRequest(messages=list(messages), **kw), images)
+
+    def generate_request(self, req: GenerateRequest, images: Mapping[str, bytes] | None = None) -> GenerateReply:
+        return self._with_images(self.service.generate, req, images)
+
+    def _with_images(self, call, req: ScoreRequest | GenerateRequest, images: Mapping[str, bytes] | None):
         engine, images = self.engine, images or {}
         # As the HTTP client, with "what the teacher holds" read off the engine itself.
         held = {h for h in req.image_hashes() if h in engine.images}
         try:
-            return self._call(self.service.score(with_images(req, images, held=held)))
+            return self._call(call(with_images(req, images, held=held)))
         except SopdError as e:
-            # Something else scoring on a shared engine evicted an image between our check and
-            # its use: send every byte once, as the client does on a 409.
+            # Something else on a shared engine evicted an image between our check and its use:
+            # send every byte once, as the client does on a 409.
             if e.code != ErrorCode.IMAGE_NOT_FOUND:
                 raise
-            return self._call(self.service.score(with_images(req, images, held=held, force=True)))
+            return self._call(call(with_images(req, images, held=held, force=True)))
 
     # ---- the other endpoints -----------------------------------------------------------------
 

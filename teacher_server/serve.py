@@ -159,6 +159,7 @@ def add_cli(subparsers) -> None:
     p.add_argument("--max-images", type=int, default=16, help="images per request")
     p.add_argument("--max-image-pixels", type=int, default=16_777_216, help="decoded pixels per image (bomb guard)")
     p.add_argument("--max-batch-tokens", type=int, default=16_384, help="token budget of one device batch")
+    p.add_argument("--max-new-tokens", type=int, default=512, help="longest answer of POST /v1/generate (reported in /v1/info limits)")
     p.add_argument("--max-wait-ms", type=float, default=2.0, help="longest a request waits for batch-mates")
     p.add_argument("--max-body-mb", type=float, default=256.0)
     p.add_argument("--chunk-positions", type=int, default=256, help="positions per [chunk, V] head+reduction")
@@ -194,6 +195,7 @@ def serve_main(args: argparse.Namespace) -> int:
         chunk_positions=args.chunk_positions,
         image_cache_bytes=int(args.image_cache_mb * 2**20),
         share_prompt=args.share_prompt,
+        max_new_tokens=args.max_new_tokens,
     )
     try:
         token = read_token(args.token_file)

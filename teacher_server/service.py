@@ -1,5 +1,8 @@
 """The teacher service: one engine, one batcher, one set of metrics, every reply written once.
 
+Two paths, each in one place: scoring (`score`, `score_frame`) and generation (`generate`,
+`generate_json`, `POST /v1/generate`), queued on the same batcher and device thread.
+
 Every frontend is a caller of `TeacherService` and of nothing else: the HTTP routes (http.py), the
 zenoh queryables (zenoh_server.py) and the in-process `LocalTeacher` (local.py). It is vLLM's
 engine-client seam: the service knows nothing of HTTP or zenoh (requests come in as schema
@@ -21,13 +24,16 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from pydantic import ValidationError
 
 from protocol import codec
-from protocol.errors import ErrorCode, SopdError
+from protocol.errors import ErrorCode, SopdError, from_validation_error
 from protocol.load import load
 from protocol.schema import (
     DetokenizeReply,
     DetokenizeRequest,
+    GenerateReply,
+    GenerateRequest,
     ScoreReply,
     ScoreRequest,
     TeacherInfo,
@@ -36,7 +42,7 @@ from protocol.schema import (
     VocabReply,
 )
 from teacher_server.batcher import Batcher
-from teacher_server.engine import EngineConfig, Prepared, TeacherEngine
+from teacher_server.engine import EngineConfig, Prepared, PreparedGeneration, TeacherEngine
 
 log = logging.getLogger(__name__)
 
@@ -65,6 +71,8 @@ class Metrics:
         self.queue_depth = Gauge("sopd_queue_depth", "Requests queued or on the device", registry=r)
         self.latency = Histogram("sopd_request_seconds", "End-to-end /v1/score latency", registry=r)
         self.image_cache = Gauge("sopd_image_cache_bytes", "Processed images held", registry=r)
+        self.generate_requests = Counter("sopd_generate_requests", "Generate requests by outcome", ["code"], registry=r)
+        self.generated_tokens = Counter("sopd_generated_tokens", "Tokens generated", registry=r)
 
 
 @dataclass(frozen=True)
@@ -89,7 +97,7 @@ class TeacherService:
         self.config = config
         self.metrics = Metrics()
         self.engine: TeacherEngine | None = None  # set once loaded, with the batcher
-        self.batcher: Batcher[Prepared, ScoreReply] | None = None
+        self.batcher: Batcher[Prepared | PreparedGeneration, ScoreReply | GenerateReply] | None = None
         self.load_error: str | None = None
         self.stopped = False
         self.engine_factory, self.on_load_error, self.device = engine_factory, on_load_error, device
@@ -112,8 +120,10 @@ class TeacherService:
     async def start(self, engine: TeacherEngine) -> None:
         """Serve `engine` from now on: its batcher starts on the running loop."""
         m = self.metrics
-        batcher: Batcher[Prepared, ScoreReply] = Batcher(
-            engine.score, lambda p: p.n_tokens, max_batch_tokens=engine.config.max_batch_tokens, max_wait_ms=self.config.max_wait_ms,
+        # One queue and one device thread for both kinds of request (engine.run takes both), so a
+        # generation never runs next to a forward on the same model.
+        batcher: Batcher[Prepared | PreparedGeneration, ScoreReply | GenerateReply] = Batcher(
+            engine.run, lambda p: p.n_tokens, max_batch_tokens=engine.config.max_batch_tokens, max_wait_ms=self.config.max_wait_ms,
             max_queue=self.config.max_queue, executor=self.device,
             on_batch=lambda n, tok, dt: (m.batch_size.observe(n), m.batch_tokens.observe(tok), m.batch_seconds.observe(dt)),
         )
@@ -170,6 +180,36 @@ class TeacherService:
         self.metrics.tokens.inc(req.n_answer_tokens)
         self.metrics.latency.observe(time.perf_counter() - t0)
         return ScoredFrame(payload, out_type, reply.request_id)
+
+    # ---- generation --------------------------------------------------------------------------
+
+    async def generate(self, req: GenerateRequest) -> GenerateReply:
+        """The generate path, for every frontend: render off the loop, then its turn on the device."""
+        engine, batcher = self.ready_engine(), self.batcher
+        prepared = await asyncio.to_thread(engine.prepare_generation, req)
+        self.metrics.queue_depth.set(batcher.depth + 1)
+        reply = await batcher.submit(prepared)
+        self.metrics.queue_depth.set(batcher.depth)
+        return reply
+
+    async def generate_json(self, content_type: str, body: bytes | AsyncIterable[bytes], *, declared_size: str | None = None) -> bytes:
+        """A generate request as it came off the wire (JSON only) -> the reply's JSON, every outcome counted."""
+        try:
+            if content_type != codec.JSON:
+                raise SopdError(ErrorCode.UNSUPPORTED_MEDIA_TYPE, f"content-type {content_type!r}; /v1/generate takes {codec.JSON}")
+            body = await self._read_body(body, declared_size)
+            self.ready_engine()
+            try:
+                req = GenerateRequest.model_validate_json(body)
+            except ValidationError as e:
+                raise from_validation_error(e) from None
+            reply = await self.generate(req)
+        except SopdError as e:
+            self.metrics.generate_requests.labels(code=e.code.value).inc()
+            raise
+        self.metrics.generate_requests.labels(code="ok").inc()
+        self.metrics.generated_tokens.inc(sum(len(a.token_ids) for a in reply.answers))
+        return reply.model_dump_json().encode()
 
     def check_body_size(self, size: int | str) -> None:
         """PAYLOAD_TOO_LARGE for a body over `max_body_bytes` (a declared size may be any header text)."""

@@ -100,6 +100,8 @@ class ZenohReplica:
             content_type = str(query.encoding).split(";")[0].strip() if query.encoding is not None else codec.BINARY
             frame = await service.score_frame(content_type, body)
             return frame.payload, frame.media_type
+        if op == "generate":  # JSON, as over HTTP; the same checks and counts
+            return await service.generate_json(codec.JSON, body), codec.JSON
         service.check_body_size(len(body))
         if op == "stats":
             return json.dumps(service.stats()).encode(), codec.JSON

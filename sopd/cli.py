@@ -9,8 +9,8 @@ import sys
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sopd", description="Selective on-policy distillation with a remote teacher.",
                                      epilog="Each command's --help lists its exit codes. 2 is always a usage error (a wrong "
-                                            "flag, file or request); `sopd student train` exits 3 only when the teacher is "
-                                            "unreachable past --teacher-deadline.")
+                                            "flag, file or request); `sopd student train` and `sopd teacher label` exit 3 only "
+                                            "when the teacher is unreachable past their deadline.")
     groups = parser.add_subparsers(dest="group", required=True)
 
     models = groups.add_parser("models", help="model presets").add_subparsers(dest="cmd", required=True)
@@ -38,6 +38,10 @@ def build_parser() -> argparse.ArgumentParser:
         from teacher_server import serve
 
         serve.add_cli(teacher)
+    if _wants(("teacher", "label")):  # reads records as the trainer does (student_worker), so torch
+        from sopd import label
+
+        label.add_cli(teacher)
     if _wants(("student",)):
         from student_worker import train
 

@@ -22,6 +22,7 @@ the number of ranks (one process with batch 4 sees what two ranks with batch 2 s
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -116,9 +117,9 @@ def data_files(path: str | Path) -> list[Path]:
     return [path]
 
 
-def load_records(path: str | Path, limit: int | None = None) -> list[Record]:
-    """Every record of a JSONL file, or of every *.jsonl under a folder (sorted by path)."""
-    records: list[Record] = []
+def read_objects(path: str | Path) -> Iterator[tuple[dict, Path, str]]:
+    """(the JSON object, the folder its image paths are relative to, "file.jsonl:line") of every
+    non-empty line of a JSONL file, or of every *.jsonl under a folder (sorted by path)."""
     for file in data_files(path):
         with file.open(encoding="utf-8") as fh:
             for line_no, line in enumerate(fh, 1):
@@ -126,12 +127,18 @@ def load_records(path: str | Path, limit: int | None = None) -> list[Record]:
                     continue
                 source = f"{file}:{line_no}"
                 try:
-                    obj = json.loads(line)
+                    yield json.loads(line), file.parent, source
                 except json.JSONDecodeError as e:
                     raise DataError(f"{source}: not valid JSON: {e}") from None
-                records.append(parse_record(obj, base_dir=file.parent, index=len(records), source=source))
-                if limit is not None and len(records) >= limit:
-                    return records
+
+
+def load_records(path: str | Path, limit: int | None = None) -> list[Record]:
+    """Every record of a JSONL file, or of every *.jsonl under a folder (sorted by path)."""
+    records: list[Record] = []
+    for obj, base_dir, source in read_objects(path):
+        records.append(parse_record(obj, base_dir=base_dir, index=len(records), source=source))
+        if limit is not None and len(records) >= limit:
+            return records
     if not records:
         raise DataError(f"{path}: no records")
     return records

@@ -1,0 +1,137 @@
+"""`sopd teacher label`: the teacher's own answers to prompts, written as chat JSONL for SFT.
+
+Sequence-level KD's data: each record's prompt (its messages and images, as the trainer sends
+them: `student_worker.rollout.teacher_messages`) goes to `POST /v1/generate`, and the teacher's
+greedy answer becomes the record's last assistant turn (a record that had one gets it replaced;
+one that ended with the user's turn is a prompt). The output loads with `sopd student train
+--data`: image paths are rewritten relative to the output file's folder, the record's other
+fields (`id`, `action`, ...) are kept, and a `teacher` field records the model, the answer's
+mean log-prob and why it ended.
+
+Filters: `--min-confidence` drops answers whose mean log-prob (untempered) is below it;
+`--require-parse navigation` drops answers the task's parser (task/answer.py) cannot read an
+action from. An empty answer (EOS first) is always dropped: a record needs a reference.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+from protocol.auth import read_token
+from protocol.client import RetryPolicy, TeacherClient, TeacherUnavailable
+from protocol.errors import SopdError
+from protocol.schema import GeneratedAnswer
+from sopd.query import add_token_flag
+from student_worker.data import DataError, Record, parse_record, read_objects
+from student_worker.rollout import teacher_messages
+from task.answer import parse_answer
+
+EXIT_CODES = {0: "labelled (some records may have been dropped by the filters: the summary says how many)",
+              2: "a wrong argument or data file, or the teacher refused a request (the message says which)",
+              3: "the teacher was unreachable past --timeout"}
+
+
+@dataclass
+class Summary:
+    records: int = 0
+    labelled: int = 0
+    low_confidence: int = 0  # below --min-confidence
+    unparseable: int = 0  # --require-parse found no action
+    empty: int = 0  # the answer was its EOS alone
+
+    def line(self, out: Path) -> str:
+        return (f"labelled {self.labelled} of {self.records} records into {out} (dropped: {self.low_confidence} below "
+                f"--min-confidence, {self.unparseable} unparseable, {self.empty} empty)")
+
+
+def read_records(path: Path) -> list[tuple[dict, Record]]:
+    """Every record of the data (a file, or the *.jsonl under a folder) as (its JSON object, its parse)."""
+    out = [(obj, parse_record(obj, base_dir=base, index=i, source=source)) for i, (obj, base, source) in enumerate(read_objects(path))]
+    if not out:
+        raise DataError(f"{path}: no records")
+    return out
+
+
+def labelled_record(obj: dict, record: Record, answer: GeneratedAnswer, model: str, out_dir: Path) -> dict:
+    """The record with the teacher's answer as its last assistant turn, its images relative to `out_dir`."""
+    messages = record.prompt + [{"role": "assistant", "content": [{"type": "text", "text": answer.text}]}]
+    images = [os.path.relpath(p, out_dir.resolve()) for p in record.images]
+    teacher = {"model": model, "mean_logprob": answer.mean_logprob, "finish_reason": answer.finish_reason}
+    return {**obj, "messages": messages, "images": images, "teacher": teacher}
+
+
+def label(teacher: str, data: Path, out: Path, *, max_new_tokens: int | None = None, min_confidence: float | None = None,
+          require_parse: str | None = None, workers: int = 4, timeout: float = 300.0, token: str | None = None) -> Summary:
+    """Label every record of `data` with the teacher's greedy answer into `out` (written atomically)."""
+    records = read_records(data)
+    summary = Summary(records=len(records))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    with TeacherClient(teacher, timeout=timeout, retry=RetryPolicy(deadline_s=timeout), token=token) as client:
+        model = client.info().model
+
+        def answer(item: tuple[dict, Record]) -> GeneratedAnswer:
+            messages, images = teacher_messages(item[1])
+            return client.generate(messages, images=images, max_new_tokens=max_new_tokens).answers[0]
+
+        pool = ThreadPoolExecutor(max(1, workers), thread_name_prefix="label")
+        try:
+            with tmp.open("w", encoding="utf-8") as fh:
+                for (obj, record), ans in zip(records, pool.map(answer, records)):  # in the data's order
+                    if not ans.text.strip():
+                        summary.empty += 1
+                    elif min_confidence is not None and ans.mean_logprob < min_confidence:
+                        summary.low_confidence += 1
+                    elif require_parse == "navigation" and parse_answer(ans.text).action is None:
+                        summary.unparseable += 1
+                    else:
+                        fh.write(json.dumps(labelled_record(obj, record, ans, model, out.parent), ensure_ascii=False) + "\n")
+                        summary.labelled += 1
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+        finally:
+            pool.shutdown(cancel_futures=True)  # after a failure, the requests not sent yet are not sent
+    tmp.replace(out)
+    return summary
+
+
+def add_cli(subparsers) -> None:
+    epilog = "exit codes:\n" + "\n".join(f"  {code}  {why}" for code, why in EXIT_CODES.items())
+    p = subparsers.add_parser("label", help="write the teacher's answers to prompts as chat JSONL (sequence-level KD data)",
+                              description=__doc__, epilog=epilog, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--teacher", required=True, help="teacher address: http://127.0.0.1:8000 or zenoh:tcp/127.0.0.1:7447 (comma-separated for several)")
+    p.add_argument("--data", type=Path, required=True, help="chat JSONL (a file or a folder of *.jsonl): the prompts")
+    p.add_argument("--out", type=Path, required=True, help="the labelled chat JSONL to write")
+    p.add_argument("--max-new-tokens", type=int, default=None, help="longest answer (default: the teacher's --max-new-tokens)")
+    p.add_argument("--min-confidence", type=float, default=None, metavar="LOGPROB",
+                   help="drop answers whose mean token log-prob (the teacher's, untempered) is below this, e.g. -0.5")
+    p.add_argument("--require-parse", choices=["navigation"], default=None,
+                   help="drop answers the task's parser reads no action from (task/answer.py)")
+    p.add_argument("--workers", type=int, default=4, help="requests in flight at once")
+    p.add_argument("--timeout", type=float, default=300.0, help="seconds to wait for the teacher per request, retries included")
+    add_token_flag(p)
+    p.set_defaults(func=_main)
+
+
+def _main(args: argparse.Namespace) -> int:
+    try:
+        summary = label(args.teacher, args.data, args.out, max_new_tokens=args.max_new_tokens, min_confidence=args.min_confidence,
+                        require_parse=args.require_parse, workers=args.workers, timeout=args.timeout, token=read_token(args.teacher_token_file))
+    except TeacherUnavailable as e:
+        print(f"error: {e.message}", file=sys.stderr)
+        return 3
+    except SopdError as e:
+        print(f"error: {e.message}" + (f" (param: {e.param})" if e.param else ""), file=sys.stderr)
+        return 2
+    except (OSError, ValueError) as e:  # DataError is a ValueError
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(summary.line(args.out))
+    return 0

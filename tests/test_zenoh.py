@@ -154,6 +154,17 @@ def test_a_20mb_reply_over_zenoh_equals_the_http_reply_byte_for_byte(pool):
     assert frame == codec.encode_reply(over_http.model_copy(update=untimed))
 
 
+def test_generate_over_zenoh_equals_http_and_refuses_alike(pool):
+    with TeacherClient(pool.address) as z:
+        over_zenoh = z.generate(MESSAGES, max_new_tokens=6, temperature=1.0, seed=5, n=2)
+        with pytest.raises(SopdError) as e:
+            z.generate(MESSAGES, max_new_tokens=z.info().limits.max_new_tokens + 1)
+    assert (e.value.status, e.value.code, e.value.param) == (400, ErrorCode.INVALID_REQUEST, "max_new_tokens")
+    with TeacherClient(pool.urls["r1"]) as h:
+        over_http = h.generate(MESSAGES, max_new_tokens=6, temperature=1.0, seed=5, n=2)
+    assert [a.token_ids for a in over_zenoh.answers] == [a.token_ids for a in over_http.answers]
+
+
 def test_a_reply_over_the_clients_message_size_is_a_clear_error(pool, tmp_path):
     config = tmp_path / "small.json5"
     config.write_text(json.dumps({"scouting": {"multicast": {"enabled": False}}, "transport": {"link": {"rx": {"max_message_size": 1_000_000}}}}))

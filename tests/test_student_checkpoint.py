@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 import random
 
 import numpy as np
@@ -44,7 +46,7 @@ def test_round_trip(state, tiny_student, tmp_path):
 
     assert path == out / "step_000003" and (out / "latest").read_text().strip() == "step_000003"
     assert sorted(p.name for p in path.iterdir()) == [
-        "config.yaml", "model", "optimizer.pt", "rng_rank0.pt", "scheduler.pt", "trainer_state.json"]
+        "config.yaml", "manifest.json", "model", "optimizer.pt", "rng_rank0.pt", "scheduler.pt", "trainer_state.json"]
     assert "# launched with: sopd student train" in (path / "config.yaml").read_text()
     assert TrainConfig.load(path / "config.yaml") == cfg
 
@@ -99,6 +101,26 @@ def test_keep_last_and_saving_a_step_twice(state, tmp_path):
     assert [p.name for p in checkpoint.list_checkpoints(out)] == ["step_000002", "step_000003"]
     _save(state, out, 3, keep_last=2)  # e.g. SIGTERM right after a periodic save
     assert [p.name for p in checkpoint.list_checkpoints(out)] == ["step_000002", "step_000003"]
+
+
+def test_a_checkpoint_from_before_manifests_resumes_with_a_note(state, tmp_path, capsys):
+    out = tmp_path / "out"
+    path = _save(state, out, 1)
+    (path / checkpoint.MANIFEST).unlink()
+    trainer_state = checkpoint.read_trainer_state(path)
+    del trainer_state["manifest"]  # what a save before manifests wrote
+    (path / checkpoint.STATE_FILE).write_text(json.dumps(trainer_state))
+    assert checkpoint.resolve(out) == path
+    assert capsys.readouterr().out.count("has no manifest.json") == 1
+
+
+def test_the_manifest_lists_every_file_with_its_sha256(state, tmp_path):
+    path = _save(state, tmp_path / "out", 1)
+    files = json.loads((path / checkpoint.MANIFEST).read_text())["files"]
+    on_disk = sorted(p.relative_to(path).as_posix() for p in path.rglob("*") if p.is_file() and p.name != checkpoint.MANIFEST)
+    assert sorted(files) == on_disk and "model/model.safetensors" in files
+    want = hashlib.sha256((path / "optimizer.pt").read_bytes()).hexdigest()
+    assert files["optimizer.pt"] == {"sha256": want, "bytes": (path / "optimizer.pt").stat().st_size}
 
 
 def test_resolve_errors(tmp_path):

@@ -41,7 +41,7 @@ import torch
 from protocol.client import TeacherUnavailable
 from protocol.errors import SopdError
 from models.special_tokens import forbidden_answer_ids
-from student_worker import checkpoint, teacher
+from student_worker import checkpoint, run_folder, teacher
 from student_worker import distributed as dist_utils
 from student_worker.config import ConfigError, TrainConfig, from_args, launch_command
 from student_worker.collapse import CollapseGuard, RolloutStats, rollout_sums, sampled_nll
@@ -65,11 +65,12 @@ from student_worker.speculative import speculative_generate
 from student_worker.student import build_optimizer, clip_grad_norm, eos_and_pad, load_student, lr_factor, no_sync, unsharded, wrap_student
 from student_worker.teacher import AttachError, StepAborted, TeacherScorer
 
-EXIT_OK, EXIT_USAGE, EXIT_TEACHER, EXIT_COLLAPSE, EXIT_SIGNAL = 0, 2, 3, 4, 143
+EXIT_OK, EXIT_USAGE, EXIT_TEACHER, EXIT_COLLAPSE, EXIT_SAVE, EXIT_SIGNAL = 0, 2, 3, 4, 5, 143
 
 EXIT_CODES = f"""exit codes:
   {EXIT_OK}    done: every step ran; the last checkpoint is in OUT
-  {EXIT_USAGE}    usage: a wrong flag, config, data file or checkpoint; a teacher that cannot score this
+  {EXIT_USAGE}    usage: a wrong flag, config, data file or checkpoint (none in OUT passes its manifest);
+       an OUT that already holds a run, without --resume or --overwrite; a teacher that cannot score this
        student (tokenizer, vocabulary, limits); or a teacher that refused a request (a 4xx:
        invalid_answer_token, too_long, unauthorized, a bad request) or sent replies that do not
        match the answers. Mid-run, a checkpoint of the last completed step is written first and
@@ -78,6 +79,8 @@ EXIT_CODES = f"""exit codes:
        a checkpoint of the last completed step is written: --resume OUT once the teacher is back
   {EXIT_COLLAPSE}    --collapse-guard stop: the rollouts degenerated for several steps in a row; a
        checkpoint is written
+  {EXIT_SAVE}    a checkpoint could not be written (disk full, a lost mount): the run stops at once; the
+       previous checkpoint is intact and `latest` names it. Free the space, then --resume OUT
   {EXIT_SIGNAL}  SIGTERM or a first Ctrl-C: the current step finished and a checkpoint is written"""
 """The `--help` epilog of `sopd student train`: every exit code and what to do about it."""
 
@@ -90,9 +93,10 @@ EXIT_CODES = f"""exit codes:
 class Recipe:
     """One training job: `setup()` (numbered steps), `train()` (the loop), `cleanup()` (always)."""
 
-    def __init__(self, cfg: TrainConfig, command: list[str] | None = None):
+    def __init__(self, cfg: TrainConfig, command: list[str] | None = None, overwrite: bool = False):
         self.cfg = cfg
         self.command = command
+        self.overwrite = overwrite
         self.out = Path(cfg.out)
         self.dist = dist_utils.info()
         self.stop_requested = False
@@ -107,7 +111,8 @@ class Recipe:
     def setup(self) -> None:
         """Each step fails fast, with a message saying what to fix, before the costlier next one:
 
-        1. ranks, devices, seeds;
+        1. ranks, devices, seeds; the checkpoint to resume from (verified) and the run folder
+           (`run_folder.prepare`: a folder holding another run refuses, --overwrite clears it);
         2. data (a bad file fails before any model loads);
         3. the student's processor (the tokenizer the attach check compares);
         4. the teacher: connect and attach check, before the student's weights load;
@@ -134,7 +139,8 @@ class Recipe:
         # the same seed on every rank, so LoRA init agrees across ranks
         torch.manual_seed(cfg.seed)
         np.random.seed(cfg.seed)
-        self.ckpt = checkpoint.resolve(cfg.resume) if cfg.resume else None
+        self.ckpt = run_folder.resume_point(cfg.resume, cfg.out)
+        run_folder.prepare(self.out, resume=cfg.resume, ckpt=self.ckpt, overwrite=self.overwrite)
         self.fsdp = cfg.parallel == "fsdp" and self.dist.is_distributed
 
     def _setup_data(self) -> None:
@@ -468,7 +474,7 @@ class Recipe:
         if self.scorer is not None:
             self.scorer.close()
         self.log.close()
-        if self.dist.is_main and (self.out / "metrics.jsonl").exists():
+        if isinstance(self.log, MetricsLogger):  # not when setup refused the folder: it is not ours
             plot_curves(self.out / "metrics.jsonl", self.out / "curves.png")
         dist_utils.cleanup()
 
@@ -493,18 +499,22 @@ def _check_shared(answers, suppress: set[int]) -> None:
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
     """The run's config: on --resume the checkpoint's own config is the base, under a named preset,
-    --config and the flags (`config.from_args`)."""
+    --config and the flags (`config.from_args`). `--resume auto` without a checkpoint in --out
+    stays `auto` (the recipe then starts the run)."""
     base = None
-    if getattr(args, "resume", None):
-        ckpt = checkpoint.resolve(args.resume)
+    resume = getattr(args, "resume", None)
+    out = from_args(args).out if resume == run_folder.AUTO else None  # --out from the flags or --config
+    ckpt = run_folder.resume_point(resume, out)
+    if ckpt is not None:
         base = TrainConfig.load(ckpt / "config.yaml")
         args.resume = str(ckpt)
     return from_args(args, base).validate()
 
 
-def train(cfg: TrainConfig, command: list[str] | None = None) -> int:
-    """Run one training job; returns the exit code (`EXIT_CODES`)."""
-    recipe = Recipe(cfg.validate(), command)
+def train(cfg: TrainConfig, command: list[str] | None = None, overwrite: bool = False) -> int:
+    """Run one training job; returns the exit code (`EXIT_CODES`). overwrite: delete the run
+    already in `cfg.out` first (else a folder holding a run refuses unless resuming it)."""
+    recipe = Recipe(cfg.validate(), command, overwrite)
     try:
         recipe.setup()
         return recipe.train()
@@ -515,8 +525,11 @@ def train(cfg: TrainConfig, command: list[str] | None = None) -> int:
 def run_cli(args: argparse.Namespace) -> int:
     try:
         cfg = config_from_args(args)
-        return train(cfg, launch_command())
-    except (ConfigError, DataError, AttachError, checkpoint.CheckpointError) as e:
+        return train(cfg, launch_command(), overwrite=getattr(args, "overwrite", False))
+    except checkpoint.SaveError as e:
+        dist_utils.print0(f"error: {e}; free the space, then resume with --resume auto", file=sys.stderr)
+        return EXIT_SAVE
+    except (ConfigError, DataError, AttachError, checkpoint.CheckpointError, run_folder.RunFolderError) as e:
         dist_utils.print0(f"error: {e}", file=sys.stderr)
         return EXIT_USAGE
     except TeacherUnavailable as e:  # no teacher answered at start-up within --teacher-deadline
@@ -531,6 +544,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     from student_worker import config as config_module
 
     config_module.add_arguments(parser)
+    # not a config field: deleting a folder is this launch's decision, not the run's (a resumed
+    # run would inherit it from the checkpoint's config)
+    parser.add_argument("--overwrite", action="store_true",
+                        help="--out holds a run: delete its metrics, checkpoints, latest and curves first, and start afresh")
     return parser
 
 

@@ -84,11 +84,12 @@ services:
       teacher-1: { condition: service_healthy }
     # The trainer waits (retrying) until a replica has loaded its model and announced itself.
     # `--nproc-per-node gpu`: one rank per GPU the container sees, i.e. per id in SOPD_STUDENT_GPUS,
-    # so the rank count and the reservation below cannot disagree.
+    # so the rank count and the reservation below cannot disagree. `--resume auto`: a restarted
+    # container continues the run in --out from its last good checkpoint (or starts it).
     command: ["torchrun", "--standalone", "--nproc-per-node", "gpu",
               "-m", "sopd.cli", "student", "train", "--teacher", "zenoh:tcp/router:7447",
               "--model", "${SOPD_STUDENT_MODEL:-Qwen/Qwen2.5-VL-3B-Instruct}", "--data", "/data/${SOPD_DATA:-train.jsonl}",
-              "--out", "/checkpoints/${SOPD_RUN:-sopd}", "--method", "${SOPD_METHOD:-sopd}", "--save-every", "${SOPD_SAVE_EVERY:-200}",
+              "--out", "/checkpoints/${SOPD_RUN:-sopd}", "--resume", "auto", "--method", "${SOPD_METHOD:-sopd}", "--save-every", "${SOPD_SAVE_EVERY:-200}",
               "--teacher-deadline", "1800"]
     environment:
       ZENOH_CONFIG: /run/secrets/zenoh_client.json5

@@ -246,7 +246,7 @@ def test_compose_file_parses_and_its_commands_parse(monkeypatch):
         assert devices[0]["capabilities"] == ["gpu"] and devices[0]["driver"] == "nvidia"
         assert "teacher_token" in services[name]["secrets"]
     assert seen["teacher-0"][1].replica_id != seen["teacher-1"][1].replica_id
-    assert seen["student"][0] == "student train"
+    assert seen["student"][0] == "student train" and seen["student"][1].resume == "auto"  # a restart continues the run
     assert services["student"]["deploy"]["resources"]["reservations"]["devices"]
     assert {"models", "checkpoints"} <= set(compose["volumes"])
     assert all(Path(s["file"]).parts[0] == "secrets" for s in compose["secrets"].values())  # ./secrets/, ignored by git
@@ -309,7 +309,7 @@ def test_kubernetes_manifests_parse_and_their_commands_parse(monkeypatch):
     assert teacher["readinessProbe"]["httpGet"]["path"] == "/readyz" and teacher["livenessProbe"]["httpGet"]["path"] == "/healthz"
     assert parsed["sopd-router"][0][0] == "router"
     (sub, args), trainer = parsed["sopd-student"]
-    assert sub == "student train" and args.teacher == "zenoh:tcp/sopd-router:7447"
+    assert sub == "student train" and args.teacher == "zenoh:tcp/sopd-router:7447" and args.resume == "auto"
     job = by[("Job", "sopd-student")]
     assert job["spec"]["completionMode"] == "Indexed" and job["spec"]["completions"] == int(container_env(trainer, configmaps)["NNODES"])
     assert ("Service", "sopd-teacher") in by and ("Service", "sopd-router") in by
@@ -332,7 +332,7 @@ def test_sbatch_script_commands_parse(monkeypatch):
     assert subs == ["router", "teacher serve", "teacher info", "student train"], subs
     serve = commands[1][1]
     assert serve.zenoh_connect == ["tcp/gpu001:7447"] and serve.port == 8003 and serve.replica_id == "gpu001-gpu3"
-    assert commands[3][1].teacher == "zenoh:tcp/gpu001:7447"
+    assert commands[3][1].teacher == "zenoh:tcp/gpu001:7447" and commands[3][1].resume == "auto"
 
 
 # ---------------------------------------------------------------------------------------------

@@ -20,7 +20,7 @@ spec:
   completionMode: Indexed
   completions: 2                                # = NNODES below
   parallelism: 2
-  backoffLimit: 0                               # a failed rank fails the job; resume with --resume (checkpoints)
+  backoffLimit: 0                               # a failed rank fails the job; run it again and --resume auto continues it
   # Created suspended (kustomization.yaml creates it with the rest): start it once the sopd-data
   # claim is filled and the replicas are ready, with
   #   kubectl patch job sopd-student --type=merge -p '{"spec":{"suspend":false}}'
@@ -46,7 +46,7 @@ spec:
                     "--master-addr", "sopd-student-0.sopd-student", "--master-port", "29500",
                     "-m", "sopd.cli", "student", "train", "--teacher", "zenoh:$(SOPD_ROUTER)",
                     "--model", "$(SOPD_STUDENT_MODEL)", "--data", "/data/train.jsonl", "--out", "/checkpoints/sopd",
-                    "--method", "$(SOPD_METHOD)", "--save-every", "200", "--teacher-deadline", "1800"]
+                    "--resume", "auto", "--method", "$(SOPD_METHOD)", "--save-every", "200", "--teacher-deadline", "1800"]
           envFrom: [{ configMapRef: { name: sopd-config } }]
           env:
             - { name: NNODES, value: "2" }

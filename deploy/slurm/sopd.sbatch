@@ -111,12 +111,13 @@ done
 echo "$N_TEACHERS teacher replicas ready behind zenoh:$ROUTER"
 
 # 3. the students: one torchrun per student node, 8 ranks each, rendezvous on the first student node;
-#    the job's exit code is theirs
+#    the job's exit code is theirs. `--resume auto`: a requeued or resubmitted job continues the run
+#    in $OUT/train from its last good checkpoint (the first one starts it)
 srun --nodes="$STUDENT_NODES" --ntasks-per-node=1 --nodelist="$(echo $STUDENT_HOSTS | tr ' ' ,)" --gpus-per-node="$GPUS_PER_NODE" \
     --cpus-per-task=64 --kill-on-bad-exit=1 \
     torchrun --nnodes "$STUDENT_NODES" --nproc-per-node "$GPUS_PER_NODE" --rdzv-backend c10d \
     --rdzv-endpoint "$STUDENT_HEAD:29500" --rdzv-id "$SLURM_JOB_ID" \
     -m sopd.cli student train --teacher "zenoh:$ROUTER" --model "$STUDENT_MODEL" --data "$DATA" --out "$OUT/train" \
-    --save-every 200 --teacher-deadline 1800 &
+    --resume auto --save-every 200 --teacher-deadline 1800 &
 STUDENTS=$!
 wait "$STUDENTS"   # in the background + wait, so that SIGTERM runs on_term at once (bash defers traps during a foreground command)

@@ -91,7 +91,8 @@ def latest(run: Path) -> Path:
 def train(model: Path, out: Path, data: Path, steps: int, flags: list[str], seed: int = 0) -> Path:
     if not (out / "latest").exists():
         out.mkdir(parents=True, exist_ok=True)
-        sopd("student", "train", "--model", str(model), "--data", str(data / "train.jsonl"), "--out", str(out),
+        # no `latest`: nothing finished there, so what an interrupted attempt left is replaced
+        sopd("student", "train", "--model", str(model), "--data", str(data / "train.jsonl"), "--out", str(out), "--overwrite",
              "--max-steps", str(steps), "--batch-size", "8", "--warmup", "0.05", "--no-progress",
              "--max-new-tokens", "40", "--seed", str(seed), *flags, log=out.with_suffix(".log"))
     return latest(out)

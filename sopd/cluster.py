@@ -290,9 +290,10 @@ def _run(args, cluster: Cluster, interrupt: _Interrupt, env: dict[str, str], end
         return code
     cluster.say("cluster", f"{args.teachers} teacher replicas ready behind zenoh:{endpoint}")
 
-    # 3. the trainers: one torchrun job of M local ranks
+    # 3. the trainers: one torchrun job of M local ranks; DIR is a scratch folder, so each
+    #    `cluster up` trains afresh (--overwrite: the run folder's own refusal would stop a second one)
     trainer = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={args.students}", "-m", "sopd.cli", "student", "train",
-               "--teacher", ZENOH_PREFIX + endpoint, "--model", str(student_model), "--data", str(data), "--out", str(out),
+               "--teacher", ZENOH_PREFIX + endpoint, "--model", str(student_model), "--data", str(data), "--out", str(out), "--overwrite",
                "--max-steps", str(args.steps), "--method", args.method, "--batch-size", "1", "--samples-per-prompt", "2",
                "--max-new-tokens", "16", "--lr", "1e-3", "--no-progress", *shlex.split(args.trainer_args)]
     students = cluster.start("students", trainer, env)

@@ -142,7 +142,7 @@ class TrainConfig:
     # ---- checkpoints and logs -------------------------------------------------------------------
     save_every: int = _f(0, "checkpoint every N optimizer steps (0 = only at the end and on SIGTERM)")
     keep_last: int = _f(2, "checkpoints kept (older ones are deleted; 0 = keep all)")
-    resume: str | None = _f(None, "resume from a checkpoint folder (or an out folder: its latest checkpoint)", metavar="DIR")
+    resume: str | None = _f(None, "resume from a checkpoint folder, or a run folder (its latest checkpoint that passes its manifest); auto: the run in --out if it has a checkpoint, else start it (what a launcher that restarts jobs passes)", metavar="DIR|auto")
     log_every: int = _f(1, "write a metrics line every N optimizer steps")
     progress: bool = _f(True, "tqdm progress bar on rank 0")
 

@@ -223,17 +223,21 @@ def _prune(out: Path, keep_last: int, keep: Path) -> None:
 # ---------------------------------------------------------------------------------------------
 
 
-def _sha256(path: Path) -> str:
+def _sha256(path: Path, sync: bool = False) -> str:
+    """sync: also flush the file to disk (at save: the bytes hashed are the bytes committed)."""
+    digest = hashlib.sha256()  # (hashlib.file_digest is Python 3.11+; the package supports 3.10)
     with path.open("rb") as fh:
-        digest = hashlib.file_digest(fh, "sha256").hexdigest()
-        os.fsync(fh.fileno())  # the bytes hashed are the bytes on disk before the commit
-    return digest
+        while chunk := fh.read(1 << 20):
+            digest.update(chunk)
+        if sync:
+            os.fsync(fh.fileno())
+    return digest.hexdigest()
 
 
 def write_manifest(folder: Path) -> None:
     """`folder/manifest.json`: {"files": {relative path: {"sha256", "bytes"}}}, via a temp file."""
     files = sorted(p for p in folder.rglob("*") if p.is_file() and not p.name.startswith(MANIFEST))
-    entries = {p.relative_to(folder).as_posix(): {"sha256": _sha256(p), "bytes": p.stat().st_size} for p in files}
+    entries = {p.relative_to(folder).as_posix(): {"sha256": _sha256(p, sync=True), "bytes": p.stat().st_size} for p in files}
     tmp = folder / f"{MANIFEST}.tmp"
     with tmp.open("w") as fh:
         json.dump({"files": entries}, fh, indent=1)

@@ -502,9 +502,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     --config and the flags (`config.from_args`). `--resume auto` without a checkpoint in --out
     stays `auto` (the recipe then starts the run)."""
     base = None
-    resume = getattr(args, "resume", None)
-    out = from_args(args).out if resume == run_folder.AUTO else None  # --out from the flags or --config
-    ckpt = run_folder.resume_point(resume, out)
+    given = from_args(args)  # --resume and --out from the flags or --config, before the checkpoint's config
+    ckpt = run_folder.resume_point(given.resume, given.out)
     if ckpt is not None:
         base = TrainConfig.load(ckpt / "config.yaml")
         args.resume = str(ckpt)

@@ -49,7 +49,7 @@ def run(folder: Path, args: list[str], *, key: list[str] | None = None, log: Pat
         return {**done, "cached": True}
     shutil.rmtree(folder, ignore_errors=True)
     folder.mkdir(parents=True)
-    log = Path(log) if log else folder.with_suffix(".log")
+    log = Path(log) if log else folder.parent / f"{folder.name}.log"  # not with_suffix: "tau-0.5" has a dot
     # Plain lines only (no weight-loading bars): the output is read line by line and re-indented.
     env = {"OMP_NUM_THREADS": "1", "HF_HUB_DISABLE_PROGRESS_BARS": "1", **os.environ, "PYTHONUNBUFFERED": "1"}
     t0 = time.monotonic()

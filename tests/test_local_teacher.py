@@ -194,6 +194,7 @@ def test_cli_trains_with_a_local_teacher(tiny_teacher, tiny_student, data_dir, t
     assert (out / "latest").exists() and (out / "curves.png").exists()
 
     bad = args[:3] + [f"local:{tmp_path / 'missing'}"] + args[4:]
+    bad[bad.index("--out") + 1] = str(tmp_path / "run2")  # a fresh folder: the teacher check is what fails
     assert cli.main(bad) == EXIT_USAGE
     assert "not a folder" in capsys.readouterr().err
 

@@ -7,7 +7,7 @@
 The issue-3 measurement "step time with the teacher over HTTP vs the same teacher in-process":
 the real trainer (`student_worker.train.train`, method sopd, on-policy rollouts) on the same
 models (tiny Qwen3-VL teacher and Qwen2.5-VL student, `--size`, tiny vocabulary), the same data
-(synthetic 224x224 scenes from `sopd.demo.scene`), the same batch and seed, two ways:
+(synthetic 224x224 scenes of the navigation task, `task.synth.scene_at`), the same batch and seed, two ways:
 
 - *HTTP*: `--teacher http://127.0.0.1:PORT`, the `TeacherClient` (binary frame, retries, image
   hashes) against `sopd teacher serve` run as a **subprocess** (default). A subprocess, not a
@@ -64,7 +64,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-from sopd.demo import scene  # noqa: E402
+from task.answer import ACTIONS  # noqa: E402
+from task.render import png_bytes  # noqa: E402
+from task.synth import scene_at  # noqa: E402
 from models import tiny  # noqa: E402
 from student_worker.config import TrainConfig  # noqa: E402
 from student_worker.metrics import read_jsonl  # noqa: E402
@@ -106,7 +108,7 @@ def write_data(folder: Path, n: int) -> Path:
     (folder / "images").mkdir(parents=True, exist_ok=True)
     lines = []
     for i in range(n):
-        scene(folder / "images" / f"scene{i}.png", seed=i)
+        (folder / "images" / f"scene{i}.png").write_bytes(png_bytes(scene_at(i, ACTIONS[i % len(ACTIONS)], seed=0), size=224))
         lines.append(json.dumps({
             "messages": [
                 {"role": "user", "content": [{"type": "image"}, {"type": "text", "text": QUESTIONS[i % 4]}]},

@@ -144,8 +144,15 @@ def teacher_process(
 # ---- CLI --------------------------------------------------------------------------------------
 
 
+EXIT_CODES = """exit codes:
+  0  stopped cleanly (SIGTERM or Ctrl-C: the queue drained first)
+  1  the model failed to load (the socket was up, /readyz never turned 200)
+  2  a wrong argument or an unreadable token file (the message says which)"""
+
+
 def add_cli(subparsers) -> None:
-    p = subparsers.add_parser("serve", help="serve a frozen teacher over HTTP", description=__doc__)
+    p = subparsers.add_parser("serve", help="serve a frozen teacher over HTTP", description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EXIT_CODES)
     p.add_argument("--model", required=True, help="model folder (Hugging Face format) or hub id")
     p.add_argument("--revision", default=None)
     p.add_argument("--host", default="127.0.0.1", help="bind address (default loopback; use 0.0.0.0 in a container)")

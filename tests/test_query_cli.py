@@ -153,13 +153,11 @@ def test_query_empty_answer_fails_clearly(server):
 
 
 def test_every_sopd_command_lists_its_exit_codes(monkeypatch):
-    """Every leaf command's --help ends with its exit codes (the teacher's `serve` is the teacher
-    side's, being reworked in parallel: PENDING_TEACHER_SIDE, removed after the merge)."""
+    """Every leaf command's --help ends with its exit codes."""
     import argparse
 
     from sopd import cli
 
-    PENDING_TEACHER_SIDE = {"sopd teacher serve"}
     monkeypatch.setattr("sys.argv", ["sopd"])  # no command named: every subcommand registers
 
     def leaves(parser):
@@ -172,5 +170,5 @@ def test_every_sopd_command_lists_its_exit_codes(monkeypatch):
 
     found = {p.prog: p for p in leaves(cli.build_parser())}
     assert {"sopd student train", "sopd eval", "sopd teacher query", "sopd cluster up"} <= set(found)
-    missing = [prog for prog, p in found.items() if "exit codes:" not in (p.epilog or "") and prog not in PENDING_TEACHER_SIDE]
+    missing = [prog for prog, p in found.items() if "exit codes:" not in (p.epilog or "")]
     assert not missing, missing

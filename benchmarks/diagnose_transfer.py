@@ -41,6 +41,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from sopd import stages  # noqa: E402
 from sopd.demo import DemoConfig, prepare_models, train_stage  # noqa: E402
+from compare_methods import write_section  # noqa: E402
 
 BEGIN, END = "<!-- diagnose_transfer:begin -->", "<!-- diagnose_transfer:end -->"
 SECTIONS = ("identity", "parts", "labels", "seqkd")
@@ -292,16 +293,6 @@ def seqkd_table(res: dict, reference: dict, steps: int) -> str:
     return "\n".join(lines)
 
 
-def write_section(path: Path, text: str) -> None:
-    old = path.read_text() if path.exists() else ""
-    block = f"{BEGIN}\n{text}\n{END}"
-    if BEGIN in old and END in old:
-        new = old[: old.index(BEGIN)] + block + old[old.index(END) + len(END):]
-    else:
-        new = old.rstrip() + "\n\n" + block + "\n"
-    path.write_text(new)
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=ROOT / "runs" / "demo", help="the demo's run folder (reused)")
@@ -341,7 +332,7 @@ def main(argv: list[str] | None = None) -> int:
         text += ["#### The upper reference: sequence-level KD", "", seqkd_table(b.results["seqkd"], reference, args.steps), ""]
     print("\n".join(text))
     if args.write:
-        write_section(args.write, "\n".join(text))
+        write_section(args.write, "\n".join(text), BEGIN, END)
         print(f"-> {args.write}")
     print(f"SUMMARY sections {','.join(todo)} in {time.monotonic() - t0:.0f} s")
     return 0

@@ -14,29 +14,20 @@ does the teacher pick, and is it right more often than the student's own?
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from models.distributions import tempered_logprobs
+from models.distributions import entropy, tempered_logprobs
 from student_worker.data import Record
 from student_worker.rollout import (SamplingConfig, answer_logits, build_answer_batch, generate, render_prompt,
                                     rollout_seed, tokenizer_of)
-from student_worker.loss import split_threshold
+from student_worker.loss import jsd, split_threshold
+from student_worker.student import eos_and_pad
 from task.answer import ACTIONS, PARTS, parse_answer
 
 HEADERS = {p: p.capitalize() + ":" for p in PARTS}
-
-
-def eos_and_pad(model, tokenizer) -> tuple[tuple[int, ...], int]:
-    ids = model.generation_config.eos_token_id
-    ids = [ids] if isinstance(ids, int) else list(ids or [])
-    if tokenizer.eos_token_id is not None and tokenizer.eos_token_id not in ids:
-        ids.insert(0, tokenizer.eos_token_id)
-    pad = model.generation_config.pad_token_id
-    return tuple(ids), int(pad if pad is not None else ids[0])
 
 
 def token_parts(tokenizer, ids: list[int]) -> list[str]:
@@ -100,29 +91,24 @@ class Positions:
     p_t_token: np.ndarray  # teacher probability of the answer token (lambda 1)
 
 
-def _entropy(logp: torch.Tensor) -> torch.Tensor:
-    return -(logp.exp() * logp).sum(-1)
-
-
-def positions(tokenizer, answers: list[list[int]], teacher_logits: list[torch.Tensor],
+def positions(parts: list[list[str]], answers: list[list[int]], teacher_logits: list[torch.Tensor],
               student_logits: list[torch.Tensor]) -> Positions:
+    """parts: `token_parts` of each answer (computed once per answer kind, by `run`)."""
     cols: dict[str, list] = {k: [] for k in Positions.__dataclass_fields__}
-    for ids, zt, zs in zip(answers, teacher_logits, student_logits):
+    for part, ids, zt, zs in zip(parts, answers, teacher_logits, student_logits):
         v = min(zt.shape[-1], zs.shape[-1])  # the teacher's head may be wider (Qwen3's extra ids)
         zt, zs = zt[:, :v], zs[:, :v]
         lt1, ls1 = tempered_logprobs(zt, 1.0), tempered_logprobs(zs, 1.0)
         lt2, ls2 = tempered_logprobs(zt, 2.0), tempered_logprobs(zs, 2.0)
-        m = torch.logsumexp(torch.stack([lt2, ls2]), 0) - math.log(2)
-        jsd = 0.5 * ((lt2.exp() * (lt2 - m)).sum(-1) + (ls2.exp() * (ls2 - m)).sum(-1))
         tok = torch.tensor(ids)
-        cols["part"] += token_parts(tokenizer, ids)
+        cols["part"] += part
         cols["token"] += ids
         cols["t_top1"] += zt.argmax(-1).tolist()
         cols["s_top1"] += zs.argmax(-1).tolist()
-        cols["h_t1"] += _entropy(lt1).tolist()
-        cols["h_t2"] += _entropy(lt2).tolist()
-        cols["h_s1"] += _entropy(ls1).tolist()
-        cols["jsd2"] += jsd.tolist()
+        cols["h_t1"] += entropy(lt1).tolist()
+        cols["h_t2"] += entropy(lt2).tolist()
+        cols["h_s1"] += entropy(ls1).tolist()
+        cols["jsd2"] += jsd(ls2, lt2).tolist()
         cols["p_t_token"] += lt1.gather(-1, tok[:, None])[:, 0].exp().tolist()
     return Positions(**{k: np.asarray(v) for k, v in cols.items()})
 
@@ -153,12 +139,11 @@ def part_table(pos: Positions, tau: float) -> list[dict]:
     return rows
 
 
-def gradient_shares(student, processor, records: list[Record], answers: list[list[int]],
+def gradient_shares(student, processor, records: list[Record], answers: list[list[int]], parts: list[list[str]],
                     teacher_logits: list[torch.Tensor], tokenizer, batch_size: int = 8) -> dict[str, float]:
     """Each part's share of the squared gradient norm of the summed lambda-2 JSD (all positions),
     accumulated over the records: which part the divergence actually moves the student on."""
     params = [p for p in student.parameters() if p.requires_grad]
-    parts = [token_parts(tokenizer, a) for a in answers]
     sq: dict[str, float] = {}
     pad = eos_and_pad(student, tokenizer)[1]
     for s in range(0, len(records), batch_size):
@@ -168,12 +153,11 @@ def gradient_shares(student, processor, records: list[Record], answers: list[lis
         zt = torch.cat(teacher_logits[s : s + batch_size])
         v = min(zt.shape[-1], zs.shape[-1])
         lt2, ls2 = tempered_logprobs(zt[:, :v], 2.0), tempered_logprobs(zs[:, :v], 2.0)
-        m = torch.logsumexp(torch.stack([lt2, ls2]), 0) - math.log(2)
-        jsd = 0.5 * ((lt2.exp() * (lt2 - m)).sum(-1) + (ls2.exp() * (ls2 - m)).sum(-1))
+        per_token = jsd(ls2, lt2)
         flat = np.asarray([p for ps in parts[s : s + batch_size] for p in ps])
         for part in np.unique(flat):
             mask = torch.from_numpy(flat == part)
-            grads = torch.autograd.grad(jsd[mask].sum(), params, retain_graph=True, allow_unused=True)
+            grads = torch.autograd.grad(per_token[mask].sum(), params, retain_graph=True, allow_unused=True)
             sq[part] = sq.get(part, 0.0) + sum(float((g ** 2).sum()) for g in grads if g is not None)
     total = sum(sq.values())
     return {k: v / total for k, v in sq.items()} if total else {}
@@ -247,18 +231,20 @@ def run(teacher_dir, student_dir, records: list[Record], *, max_new_tokens: int,
     }
     teacher_greedy = answers_of(teacher, t_proc, records, sample=False, max_new_tokens=max_new_tokens)
     out: dict = {"parts": {}, "tau": None}
+    parts = {kind: [token_parts(tok, a) for a in answers] for kind, answers in kinds.items()}
     scored = {}
     for kind, answers in kinds.items():
         scored[kind] = (score(teacher, t_proc, records, answers), score(student, s_proc, records, answers))
     # tau as the trainer's automatic rule would set it on the student's own samples
-    samples = positions(tok, kinds["student sample (T=1)"], *scored["student sample (T=1)"])
+    sample = "student sample (T=1)"
+    samples = positions(parts[sample], kinds[sample], *scored[sample])
     tau = float(split_threshold(samples.h_t2))
     out["tau"] = tau
     for kind, answers in kinds.items():
-        out["parts"][kind] = part_table(positions(tok, answers, *scored[kind]), tau)
+        out["parts"][kind] = part_table(positions(parts[kind], answers, *scored[kind]), tau)
     student.train()
     n = min(grad_records, len(records))
-    out["gradient_share"] = {kind: gradient_shares(student, s_proc, records[:n], kinds[kind][:n],
+    out["gradient_share"] = {kind: gradient_shares(student, s_proc, records[:n], kinds[kind][:n], parts[kind][:n],
                                                    scored[kind][0][:n], tok)
                              for kind in ("reference", "student sample (T=1)")}
     student.eval()

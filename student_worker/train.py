@@ -335,6 +335,7 @@ class Recipe:
                 with self.autocast():
                     logits = answer_logits(self.model, batch)
                 n_roll = sum(len(a) for answers in mb.answers for a in answers)
+                n_answers = sum(len(answers) for answers in mb.answers)
                 # 4. join the teacher, then the summed per-token divergence
                 try:
                     targets = self.scorer.join(mb, totals) if self.scorer is not None else None
@@ -347,7 +348,6 @@ class Recipe:
                     result = sft_loss(logits, batch.targets)
                     loss_sum = result.loss_sum
                 else:
-                    n_answers = sum(len(answers) for answers in mb.answers)
                     result = self.objective.distill(logits[:n_roll], targets, lengths=batch.lengths[:n_answers])
                     loss_sum = result.loss_sum
                     if mb.refs:
@@ -365,7 +365,7 @@ class Recipe:
             totals.weighted_count += result.weighted_count
             totals.n_tokens += result.n_tokens
             totals.entropy_sum += (result.mean_teacher_entropy or 0.0) * result.n_tokens
-            totals.n_answers += sum(len(answers) for answers in mb.answers)
+            totals.n_answers += n_answers
             del logits, result, loss_sum
 
         # 5b. one all-reduce of every count and sum (and the stop flag), then divide once

@@ -33,6 +33,7 @@ import torch
 from student_worker import distributed as dist_utils
 from student_worker.loss.divergences import DistillationResult, DivergenceConfig, answer_prefix, distillation_loss, sft_loss
 from student_worker.loss.methods import METHODS
+from student_worker.loss.selection import TAU_RULES
 from student_worker.loss.targets import TeacherTargets
 from student_worker.loss.tau import AutoTau, split_threshold
 
@@ -73,14 +74,14 @@ class Objective:
             self.div = DivergenceConfig.for_method(
                 cfg.method, temperature=cfg.temperature, tau=tau if tau is not None else 0.0, rho=cfg.rho, beta=cfg.beta,
                 select=select, unselected_weight=cfg.effective_unselected_weight if select != "all" else 0.0)
-            if select in ("entropy", "entropy_or_disagree") and tau is None:
+            if select in TAU_RULES and tau is None:
                 self.auto_tau = AutoTau()
         self._step_entropies: list[np.ndarray] = []
 
     @property
     def tau(self) -> float | None:
         """The tau in use (None before the first automatic one, and when nothing selects by tau)."""
-        if self.div is None or self.div.select not in ("entropy", "entropy_or_disagree"):
+        if self.div is None or self.div.select not in TAU_RULES:
             return None
         return self.auto_tau.tau if self.auto_tau is not None else self.div.tau
 

@@ -19,6 +19,8 @@ from torch import Tensor
 
 SELECTIONS = ("all", "entropy", "quantile", "entropy_or_disagree")
 """The rules `select_tokens` knows (config.py adds "auto": the method's own)."""
+TAU_RULES = ("entropy", "entropy_or_disagree")
+"""The rules that read tau (and so the automatic one, when tau is auto)."""
 
 
 def select_tokens(rule: str, valid: Tensor, entropy: Tensor | None, *, tau: float, rho: float,

@@ -134,7 +134,7 @@ def identity(b: Bench, steps: int = 20) -> None:
 
 
 def identity_table(res: dict) -> str:
-    lines = ["| model | served vs local, max abs log-prob diff (lambda 2) | distilled into itself | loss, first step | loss, max over steps | Acc before | Acc after |",
+    lines = ["| model | served vs local, max abs log-prob diff (lambda 2) | distilled into itself | loss at step 10 (the first logged) | loss, max over logged steps | Acc before | Acc after |",
              "|---|---:|---|---:|---:|---:|---:|"]
     for who, name in (("warm", "student warm start (Qwen2.5-VL xs)"), ("teacher", "teacher (Qwen3-VL xs)")):
         for method, how in (("kd", "off-policy KD (reference answers)"), ("jsd", "on-policy JSD, all tokens")):

@@ -99,6 +99,7 @@ class TrainConfig:
     full_logprobs: bool = _f(False, "ask the teacher for full log-probs (exact divergence; small vocabularies only)")
 
     # ---- rollouts -------------------------------------------------------------------------------
+    on_policy_fraction: float = _f(1.0, "on-policy methods: the share of records with a reference answer (a label or a teacher's answer) that get the student's own samples; the others are trained on their reference, scored by the teacher (GKD's lmbda, drawn per record and epoch); unlabelled prompts are always sampled")
     samples_per_prompt: int = _f(1, "n: answers sampled per prompt (sent in one teacher request)")
     sample_temperature: float = _f(1.0, "sampling temperature of the student's rollouts")
     top_p: float = _f(1.0, "nucleus sampling of the rollouts (1 = off)")
@@ -186,7 +187,7 @@ class TrainConfig:
         for name in ("rho", "top_p", "distill_prefix"):
             if not 0 < getattr(self, name) <= 1:
                 raise ConfigError(f"{name}: must be in (0, 1], got {getattr(self, name)}")
-        for name in ("beta", "warmup", "min_lr_ratio"):
+        for name in ("beta", "warmup", "min_lr_ratio", "on_policy_fraction"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ConfigError(f"{name}: must be in [0, 1], got {getattr(self, name)}")
         if len(self.adam_betas) != 2 or not all(0 <= b < 1 for b in self.adam_betas):

@@ -42,6 +42,9 @@ class Record:
     reference: str | None  # text of the last assistant turn; None for an unlabelled prompt
     images: tuple[Path, ...]  # absolute paths, in the order of the image parts
     source: str = ""  # "file.jsonl:line" for error messages
+    # The reference is a teacher's answer (`sopd teacher label` wrote a `teacher` field): the
+    # divergence trains on it, the SFT term does not (a label is what the task's people wrote).
+    teacher_label: bool = False
 
 
 def _parts(content, where: str) -> list[dict]:
@@ -94,7 +97,8 @@ def parse_record(obj: dict, *, base_dir: Path, index: int, source: str) -> Recor
         if not path.is_file():
             raise DataError(f"{source}: image {p!r} not found (looked at {path}; paths are relative to the JSONL file)")
         images.append(path)
-    return Record(index=index, prompt=prompt, reference=reference, images=tuple(images), source=source)
+    return Record(index=index, prompt=prompt, reference=reference, images=tuple(images), source=source,
+                  teacher_label=reference is not None and "teacher" in obj)
 
 
 def require_references(records: list[Record], why: str) -> None:

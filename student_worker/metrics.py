@@ -25,6 +25,7 @@ class StepTotals:
     n_tokens: float = 0.0
     entropy_sum: float = 0.0
     n_answers: float = 0.0
+    n_sampled: float = 0.0  # of n_answers, the student's own samples (the rest: reference answers)
     teacher_ms: float = 0.0  # request latency, summed over requests
     n_requests: float = 0.0
     wait_ms: float = 0.0  # time the student sat idle waiting for the teacher
@@ -52,14 +53,15 @@ class StepTotals:
             "selected_frac": self.n_selected / max(self.n_tokens, 1.0),
             "teacher_entropy": self.entropy_sum / self.n_tokens if has_teacher and self.n_tokens else None,
             "answer_len": self.n_tokens / max(self.n_answers, 1.0),
+            "sampled_frac": self.n_sampled / self.n_answers if self.n_answers else None,
             "teacher_ms": self.teacher_ms / self.n_requests if self.n_requests else None,
             "teacher_wait_ms": self.wait_ms / world_size if self.n_requests else None,
             "rollout_ms": self.rollout_ms / world_size,
             "step_ms": elapsed_s * 1e3,
             "tokens_per_s": self.n_tokens / elapsed_s,
             "sft_loss": self.sft_sum / self.sft_tokens if self.sft_tokens else None,
-            "repetition": self.rep_sum / self.n_answers if self.n_answers else None,
-            "truncated": self.cut_sum / self.n_answers if self.n_answers else None,
+            "repetition": self.rep_sum / self.n_sampled if self.n_sampled else None,
+            "truncated": self.cut_sum / self.n_sampled if self.n_sampled else None,
             "student_nll": self.nll_sum / self.n_tokens if self.nll_sum and self.n_tokens else None,
             "skd_replaced_frac": self.skd_replaced / self.skd_drafted if self.skd_drafted else None,
             "skd_calls_per_answer": self.skd_calls / self.n_answers if self.skd_calls and self.n_answers else None,

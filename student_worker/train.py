@@ -61,6 +61,7 @@ from student_worker.rollout import (
     rollout_seed,
     tokenizer_of,
 )
+from models.sampling import mix_seed
 from student_worker.speculative import speculative_generate
 from student_worker.student import build_optimizer, clip_grad_norm, eos_and_pad, load_student, lr_factor, no_sync, unsharded, wrap_student
 from student_worker.teacher import AttachError, StepAborted, TeacherScorer
@@ -393,9 +394,9 @@ class Recipe:
                 "collapsed": collapsed, "stop": stop > 0}
 
     def _watch(self, g: StepTotals) -> tuple[list[str], bool]:
-        if self.guard is None or not g.n_answers:
+        if self.guard is None or not g.n_sampled:
             return [], False
-        health = RolloutStats.from_sums(g.n_answers, repetition=g.rep_sum, truncated=g.cut_sum,
+        health = RolloutStats.from_sums(g.n_sampled, repetition=g.rep_sum, truncated=g.cut_sum,
                                         nll=g.nll_sum / g.n_tokens if g.n_tokens else None,
                                         parsed=g.parse_sum if self.cfg.answer_format != "none" else None)
         reasons, collapsed = self.guard.check(health)
@@ -411,21 +412,23 @@ class Recipe:
         # Rendered each time, not cached: pixel values of a large dataset would not fit in memory,
         # and decoding a few images per step costs little next to sampling.
         prompts = [render_prompt(self.records[i], self.processor) for i in indices]
-        if self.cfg.on_policy:
-            seeds = [rollout_seed(self.cfg.seed, epoch, p.index) for p in prompts]
+        own = [p for p in prompts if self._samples_own(epoch, p.index)] if self.cfg.on_policy else []
+        if own:
+            seeds = [rollout_seed(self.cfg.seed, epoch, p.index) for p in own]
             with unsharded(self.hf) if self.fsdp else contextlib.nullcontext():
                 if self.cfg.method == "skd":
-                    vet = functools.partial(self.scorer.vet, self.records, prompts, k=self.cfg.skd_top_k)
-                    answers, skd = speculative_generate(self.hf, prompts, self.sampling, seeds, vet,
+                    vet = functools.partial(self.scorer.vet, self.records, own, k=self.cfg.skd_top_k)
+                    sampled, skd = speculative_generate(self.hf, own, self.sampling, seeds, vet,
                                                         k=self.cfg.skd_top_k, draft=self.cfg.skd_draft)
                     totals.skd_replaced += skd.replaced
                     totals.skd_drafted += skd.drafted
                     totals.skd_calls += skd.teacher_calls
                 else:
-                    answers = generate(self.hf, prompts, self.sampling, seeds)
+                    sampled = generate(self.hf, own, self.sampling, seeds)
             if self.suppress:
-                _check_shared(answers, self.suppress)
-            flat = [a for prompt_answers in answers for a in prompt_answers]
+                _check_shared(sampled, self.suppress)
+            flat = [a for prompt_answers in sampled for a in prompt_answers]
+            totals.n_sampled += len(flat)
             texts = parser = None
             if self.cfg.answer_format == "navigation":
                 from task.answer import parse_answer
@@ -436,16 +439,27 @@ class Recipe:
             totals.rep_sum += rep
             totals.cut_sum += cut
             totals.parse_sum += parsed or 0
-        else:
-            answers = [[reference_answer(self.records[i], self.tokenizer, self.eos_ids[0])] for i in indices]
+        by_index = dict(zip((p.index for p in own), sampled)) if own else {}
+        # the rest (all of them off-policy) train on their reference answer, one each
+        answers = [by_index.get(p.index) or [reference_answer(self.records[p.index], self.tokenizer, self.eos_ids[0])]
+                   for p in prompts]
         mb = MicroBatch(prompts, answers)
         if self.objective.sft_weight > 0:
             for p in prompts:
-                if self.records[p.index].reference:
+                if self.records[p.index].reference and not self.records[p.index].teacher_label:
                     mb.ref_prompts.append(p)
                     mb.refs.append([reference_answer(self.records[p.index], self.tokenizer, self.eos_ids[0])])
         totals.rollout_ms += (time.perf_counter() - t0) * 1e3
         return mb
+
+    def _samples_own(self, epoch: int, index: int) -> bool:
+        """Whether record `index` gets the student's own samples this epoch (else its reference):
+        always when it has none, else with probability on_policy_fraction, drawn from the seed so
+        that a resumed run draws alike."""
+        fraction = self.cfg.on_policy_fraction
+        if self.records[index].reference is None or fraction >= 1:
+            return True
+        return np.random.default_rng(mix_seed(self.cfg.seed, epoch, index, 0x6B64)).random() < fraction
 
     def autocast(self):
         """The context of every student forward: bf16 autocast on GPU (`autocast_bf16`), else none."""

@@ -8,6 +8,7 @@ batches of 2 prompts x 2 answers, so a step takes ~0.2 s on 2 CPU cores.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import signal
@@ -481,6 +482,32 @@ def test_methods_run_and_resume(tiny_student, teacher, data_dir, tmp_path, overr
         assert all(0.25 <= r["selected_frac"] < 0.5 for r in steps)
     if cfg.lora:
         assert (checkpoint.resolve(out) / "model" / "adapter_config.json").is_file()
+
+
+@pytest.mark.slow
+def test_on_policy_fraction_mixes_reference_and_own_answers(tiny_student, teacher, data_dir, tmp_path):
+    """GKD's lmbda per record: at 0 an on-policy method trains on the references (fkl equals kd
+    step for step); at 0.5 some of each, drawn alike in a rerun; a teacher's answer as the
+    reference (a `teacher` field, as `sopd teacher label` writes) gets no SFT term."""
+    runs = {}
+    for name, overrides in {"kd": dict(method="kd"), "fkl0": dict(method="fkl", on_policy_fraction=0.0),
+                            "half": dict(method="fkl", on_policy_fraction=0.5, max_steps=4),
+                            "half-again": dict(method="fkl", on_policy_fraction=0.5, max_steps=4)}.items():
+        overrides.setdefault("max_steps", 2)
+        assert train(make_config(tiny_student, teacher.url, data_dir, tmp_path / name, **overrides)) == 0
+        runs[name] = train_records(tmp_path / name)
+    assert [r["loss"] for r in runs["fkl0"]] == pytest.approx([r["loss"] for r in runs["kd"]], rel=1e-5)
+    assert all(r["sampled_frac"] == 0 for r in runs["fkl0"])
+    mixed = [r["sampled_frac"] for r in runs["half"]]
+    assert 0 < sum(mixed) < len(mixed) and mixed == [r["sampled_frac"] for r in runs["half-again"]]
+
+    labelled = [json.loads(x) for x in (data_dir / "train.jsonl").read_text().splitlines()]
+    (data_dir / "by_teacher.jsonl").write_text("".join(json.dumps({**r, "teacher": {"model": "t"}}) + "\n" for r in labelled))
+    for name, data in (("own-labels", "train.jsonl"), ("teacher-labels", "by_teacher.jsonl")):
+        cfg = make_config(tiny_student, teacher.url, data_dir, tmp_path / name, max_steps=1, on_policy_fraction=0.0)
+        assert train(dataclasses.replace(cfg, data=str(data_dir / data))) == 0
+        runs[name] = train_records(tmp_path / name)
+    assert runs["own-labels"][0]["sft_loss"] > 0 and runs["teacher-labels"][0]["sft_loss"] is None
 
 
 @pytest.mark.slow

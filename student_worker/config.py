@@ -361,7 +361,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     for name, spec in _fields().items():
         typ = _base_type(name)
         default = spec.default if spec.default is not dataclasses.MISSING else spec.default_factory()
-        help_text = f"{spec.metadata['help']} (default: {default})"
+        # argparse %-formats help text: a literal % (like "~30% slower") must be doubled
+        help_text = f"{spec.metadata['help'].replace('%', '%%')} (default: {default})"
         flag = "--" + _flag(name)
         if typ is bool:
             parser.add_argument(flag, dest=name, action=argparse.BooleanOptionalAction, default=None, help=help_text)

@@ -175,3 +175,12 @@ def test_the_old_superset_flag_and_key_are_accepted_and_ignored(tmp_path):
         assert TrainConfig.load(tmp_path / "old.yaml") == TrainConfig(model="m")
     assert from_args(_parse(["--strict-tokenizer"]), TrainConfig(**REQUIRED)).strict_tokenizer
 
+
+
+def test_every_flag_help_renders_as_written():
+    """argparse %-formats help: a literal % in a field's help must reach the screen as written
+    (once it printed the whole argparse action instead of "~30% slower")."""
+    parser = argparse.ArgumentParser(prog="t")
+    add_arguments(parser)
+    shown = parser.format_help()
+    assert "option_strings" not in shown and "~30% slower" in " ".join(shown.split())

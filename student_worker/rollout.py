@@ -321,6 +321,7 @@ class MicroBatch:
 
     prompts: list[StudentPrompt]
     answers: list[list[list[int]]]
+    sampled: list[bool] = field(default_factory=list)  # per prompt: the student's own samples (else its reference)
     futures: list = field(default_factory=list)
     # the SFT anchor: labelled records' prompts and reference answers (extra rows of the forward)
     ref_prompts: list[StudentPrompt] = field(default_factory=list)

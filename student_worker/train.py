@@ -349,7 +349,9 @@ class Recipe:
                     result = sft_loss(logits, batch.targets)
                     loss_sum = result.loss_sum
                 else:
-                    result = self.objective.distill(logits[:n_roll], targets, lengths=batch.lengths[:n_answers])
+                    # the mask is for the student's own samples: a reference answer counts whole
+                    is_ref = [not s for s, answers in zip(mb.sampled, mb.answers) for _ in answers] if self.cfg.on_policy else None
+                    result = self.objective.distill(logits[:n_roll], targets, lengths=batch.lengths[:n_answers], references=is_ref)
                     loss_sum = result.loss_sum
                     if mb.refs:
                         anchor, ce_sum, anchor_count, ce_tokens = self.objective.anchor(logits[n_roll:], batch.targets[n_roll:])
@@ -443,7 +445,7 @@ class Recipe:
         # the rest (all of them off-policy) train on their reference answer, one each
         answers = [by_index.get(p.index) or [reference_answer(self.records[p.index], self.tokenizer, self.eos_ids[0])]
                    for p in prompts]
-        mb = MicroBatch(prompts, answers)
+        mb = MicroBatch(prompts, answers, sampled=[p.index in by_index for p in prompts])
         if self.objective.sft_weight > 0:
             for p in prompts:
                 if self.records[p.index].reference and not self.records[p.index].teacher_label:

@@ -143,3 +143,24 @@ def test_distill_prefix_keeps_only_each_answers_first_share():
     per = whole.per_token
     assert float(early.loss_sum) == pytest.approx(float(per[early.mask].sum() + 0.1 * per[~early.mask].sum()), rel=1e-6)
     assert early.weighted_count == pytest.approx(4 + 0.1 * 3)
+
+
+def test_reference_answers_are_kept_whole_and_the_mask_is_for_samples():
+    """On an on-policy batch with references (`--on-policy-fraction` < 1), the entropy mask
+    selects among the sampled answers only; every position of a reference answer counts."""
+    import torch
+
+    from student_worker.loss import DivergenceConfig, TeacherTargets, distillation_loss
+
+    g = torch.Generator().manual_seed(1)
+    logprobs = torch.log_softmax(torch.randn(7, 5, generator=g), -1)
+    entropy = -(logprobs.exp() * logprobs).sum(-1)
+    targets = TeacherTargets(logprobs=logprobs, entropy=entropy, sampled_logprob=logprobs[:, 0], temperature=1.0)
+    student = torch.randn(7, 5, generator=g)
+    cfg = DivergenceConfig(divergence="jsd", select="entropy", tau=float(entropy.max()) + 1, temperature=1.0)
+    whole = torch.tensor([False] * 4 + [True] * 3)  # answer 1 sampled (4 tokens), answer 2 a reference (3)
+    assert distillation_loss(student, targets, cfg).n_selected == 0  # tau above every entropy
+    kept = distillation_loss(student, targets, cfg, whole=whole)
+    assert kept.mask.tolist() == whole.tolist() and kept.n_selected == 3
+    every = distillation_loss(student, targets, cfg, select="all")
+    assert float(kept.loss_sum) == pytest.approx(float(every.per_token[whole].sum()), rel=1e-6)

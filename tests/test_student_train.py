@@ -508,6 +508,8 @@ def test_on_policy_fraction_mixes_reference_and_own_answers(tiny_student, teache
         assert train(dataclasses.replace(cfg, data=str(data_dir / data))) == 0
         runs[name] = train_records(tmp_path / name)
     assert runs["own-labels"][0]["sft_loss"] > 0 and runs["teacher-labels"][0]["sft_loss"] is None
+    # sopd's mask is for its own samples: a reference answer is trained on at every position
+    assert runs["own-labels"][0]["selected_frac"] == 1.0
 
 
 @pytest.mark.slow

@@ -338,6 +338,7 @@ def distillation_loss(
     valid: Tensor | None = None,
     quantile_pool: Tensor | None = None,
     eligible: Tensor | None = None,
+    whole: Tensor | None = None,
     **overrides: Any,
 ) -> DistillationResult:
     """The masked distillation loss of one batch: its sum and its counts (`DistillationResult`).
@@ -347,7 +348,9 @@ def distillation_loss(
     quantile_pool [M]: for select="quantile", the entropies its fraction is taken over (the trainer
     passes every rank's, so the fraction is of the global batch); default this batch's own.
     eligible [N] bool: the positions the selection may keep (`answer_prefix`); the others count
-    like unselected ones, at ``unselected_weight``. ``overrides`` replace config fields:
+    like unselected ones, at ``unselected_weight``. whole [N] bool: positions kept whatever the
+    selection says (the reference answers of an on-policy batch: every token of a chosen answer is
+    the knowledge; the mask is for the student's own samples). ``overrides`` replace config fields:
     ``distillation_loss(logits, targets, tau=2.0)``.
 
     1. select positions (on the teacher only, so unselected rows are never computed);
@@ -380,6 +383,8 @@ def distillation_loss(
                          disagree=disagree)
     if eligible is not None:
         mask = mask & eligible.to(mask.device, torch.bool)
+    if whole is not None:
+        mask = mask | (whole.to(mask.device, torch.bool) & valid)
     rows = mask.nonzero().squeeze(1)  # host sync: the chunk loop needs the count anyway
 
     # 2. divergences

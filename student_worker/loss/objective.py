@@ -86,11 +86,13 @@ class Objective:
         return self.auto_tau.tau if self.auto_tau is not None else self.div.tau
 
     def distill(self, logits: torch.Tensor, targets: TeacherTargets, *, train: bool = True,
-                lengths: list[int] | None = None) -> DistillationResult:
+                lengths: list[int] | None = None, references: list[bool] | None = None) -> DistillationResult:
         """The divergence part. The automatic tau of a step is the EMA of the splits of the steps
         before it (`end_step`), so it does not depend on how the step is cut into micro-batches or
         ranks; the first step, with no history, counts every position (tau = 0). A held-out
-        evaluation reads it without moving it (before any step: that batch's own split)."""
+        evaluation reads it without moving it (before any step: that batch's own split).
+        `references` (one flag per answer, with `lengths`): the answers that are references, not
+        the student's samples (`--on-policy-fraction` < 1); every position of those is kept."""
         div, pool = self.div, None
         if div.select == "quantile" or (self.auto_tau is not None and not train and self.auto_tau.tau is None):
             # Every rank's entropies (their order does not matter), so DDP selects as one process.
@@ -105,8 +107,11 @@ class Objective:
         eligible = None
         if self.prefix < 1.0 and lengths is not None:
             eligible = answer_prefix(lengths, self.prefix, logits.device)
+        whole = None
+        if references is not None and any(references) and div.select != "all":
+            whole = torch.cat([torch.full((n,), bool(r), dtype=torch.bool) for n, r in zip(lengths, references)]).to(logits.device)
         return distillation_loss(logits, targets, div, quantile_pool=pool if div.select == "quantile" else None,
-                                 eligible=eligible)
+                                 eligible=eligible, whole=whole)
 
     def count(self, weighted_count: float, n_tokens: float, anchor_count: float = 0.0) -> float:
         """This run's normaliser of summed counts (see `normalizer`)."""

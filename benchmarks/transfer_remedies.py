@@ -1,0 +1,235 @@
+"""The remedies for distillation that does not transfer, each measured against SFT-only at one budget.
+
+Every row continues the demo's warm start (or, where it says, its teacher-labelled data) with one
+`sopd student train` command, for each seed, and is scored greedily on the test split. Each run and
+each evaluation is cached under WORK/diagnose/ (benchmarks/diagnose_transfer.py's folder, whose
+teacher labels it reuses), so a rerun redoes nothing that finished; `--rows` picks rows by regex.
+
+    .venv/bin/python benchmarks/transfer_remedies.py --work runs/demo --rows 'sft|kd' --seeds 0,1,2
+    .venv/bin/python benchmarks/transfer_remedies.py --work runs/demo --write docs/RESULTS.md
+
+The table gives mean ± sample sd over seeds and, for every row, its difference from the SFT-only row
+of the same budget in standard errors of the difference (SE = sqrt(sd_a^2/n_a + sd_b^2/n_b)).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import re
+import shlex
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from diagnose_transfer import Bench, fmt, teacher_labels  # noqa: E402
+from compare_methods import write_section  # noqa: E402
+
+BEGIN, END = "<!-- transfer_remedies:begin -->", "<!-- transfer_remedies:end -->"
+
+
+@dataclass(frozen=True)
+class Row:
+    """One continuation: its data (a key of `data_files`), its flags, and the SFT-only row it is
+    judged against (same updates)."""
+
+    name: str
+    data: str
+    flags: tuple[str, ...]
+    baseline: str | None = None  # slug of the SFT-only row with the same budget
+
+    @property
+    def needs_teacher(self) -> bool:
+        method = self.flags[self.flags.index("--method") + 1]
+        return method != "sft"
+
+
+def _flags(method: str, lr: float, steps: int, *more: str) -> tuple[str, ...]:
+    return ("--method", method, "--lr", str(lr), "--max-steps", str(steps), *more)
+
+
+ROWS: dict[str, Row] = {
+    # SFT-only, its learning rate searched at the demo's 100 updates
+    "sft-lr3e-4": Row("SFT-only, lr 3e-4", "labelled", _flags("sft", 3e-4, 100)),
+    "sft-lr1e-3": Row("SFT-only, lr 1e-3", "labelled", _flags("sft", 1e-3, 100)),
+    "sft-lr3e-3": Row("SFT-only, lr 3e-3", "labelled", _flags("sft", 3e-3, 100)),
+    # no labels: the teacher's greedy answers to the 1,000 unlabelled prompts, one pass = 125 updates
+    "kd-tanswers-lr1e-3": Row("KD on the teacher's answers (no labels), lr 1e-3", "teacher_answers",
+                              _flags("kd", 1e-3, 125), "sft-lr1e-3"),
+    "seqkd-tanswers-lr1e-3": Row("SFT on the teacher's answers (no labels), lr 1e-3", "teacher_answers",
+                                 _flags("sft", 1e-3, 125), "sft-lr1e-3"),
+    "kd-tanswers-lr3e-3": Row("KD on the teacher's answers (no labels), lr 3e-3", "teacher_answers",
+                              _flags("kd", 3e-3, 125), "sft-lr1e-3"),
+    "kd-tanswers-lr1e-3-250": Row("KD on the teacher's answers (no labels), lr 1e-3, two passes", "teacher_answers",
+                                  _flags("kd", 1e-3, 250), "sft-lr1e-3"),
+    "kd-tanswers-lr1e-3-t1": Row("KD on the teacher's answers (no labels), lr 1e-3, lambda 1", "teacher_answers",
+                                 _flags("kd", 1e-3, 125, "--temperature", "1"), "sft-lr1e-3"),
+    "kd-tanswers+labels-lr1e-3": Row("KD on the teacher's answers and the 200 labels, lr 1e-3", "teacher_answers+labelled",
+                                     _flags("kd", 1e-3, 150), "sft-lr1e-3"),
+    # three passes over the teacher's answers (375 updates), SFT-only at the same budget
+    "sft-lr3e-4-375": Row("SFT-only, lr 3e-4, 375 updates", "labelled", _flags("sft", 3e-4, 375)),
+    "sft-lr1e-3-375": Row("SFT-only, lr 1e-3, 375 updates", "labelled", _flags("sft", 1e-3, 375)),
+    "sft-lr3e-3-375": Row("SFT-only, lr 3e-3, 375 updates", "labelled", _flags("sft", 3e-3, 375)),
+    "kd-tanswers-lr3e-3-375": Row("KD on the teacher's answers (no labels), lr 3e-3, 375 updates", "teacher_answers",
+                                  _flags("kd", 3e-3, 375), "sft-lr1e-3-375"),
+    "sopd-mixed-f0.25-lr1e-3-375": Row("SOPD, a quarter on-policy, on the labels x5 + the teacher's answers, lr 1e-3, 375 updates "
+                                       "(run before references were kept whole: the mask applied to them too)",
+                                       "mixed", _flags("sopd", 1e-3, 375, "--on-policy-fraction", "0.25"), "sft-lr3e-3-375"),
+    "sopd-mixed-f0.25-lr3e-3-375": Row("SOPD, a quarter on-policy, on the labels x5 + the teacher's answers, lr 3e-3, 375 updates",
+                                       "mixed", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25"), "sft-lr1e-3-375"),
+    # on-policy, the demo's data (labelled x5 + unlabelled)
+    "sopd-lr1e-3": Row("SOPD (defaults), lr 1e-3", "distil", _flags("sopd", 1e-3, 100), "sft-lr1e-3"),
+}
+
+
+def mixed_data(b: Bench, every: Path) -> Path:
+    """The demo's labelled copies (its distillation data without the unlabelled prompts) beside
+    the teacher's greedy answers to those prompts, each marked with the `teacher` field that
+    `sopd teacher label` writes (the divergence trains on them, the SFT term does not)."""
+    folder = b.work / "data" / "mixed"
+    if not (folder / "teacher.jsonl").exists():
+        folder.mkdir(parents=True, exist_ok=True)
+        rows = []
+        for line in (every / "answers.jsonl").read_text().splitlines():
+            r = json.loads(line)
+            r["teacher"] = {"model": "demo teacher (greedy)", "via": "benchmarks/diagnose_transfer.py teacher_labels"}
+            r["images"] = [p.replace("../../synth", "../synth") for p in r["images"]]
+            rows.append(json.dumps(r))
+        (folder / "labelled.jsonl").write_text((b.files["distil"] / "student.jsonl").read_text())
+        (folder / "teacher.jsonl").write_text("\n".join(rows) + "\n")
+    return folder
+
+
+def data_files(b: Bench) -> dict[str, Path]:
+    every, confident = teacher_labels(b)
+    return {"labelled": b.files["student"], "distil": b.files["distil"], "unlabelled": b.files["unlabelled"],
+            "teacher_answers": every / "answers.jsonl", "teacher_answers+labelled": every,
+            "teacher_confident": confident / "answers.jsonl", "teacher_confident+labelled": confident,
+            "mixed": mixed_data(b, every)}
+
+
+def run_rows(b: Bench, slugs: list[str], seeds: list[int]) -> None:
+    out = b.results.setdefault("remedies", {})
+    files = data_files(b)
+    todo = [(s, seed) for s in slugs for seed in seeds if f"{s}|{seed}" not in out]
+    if not todo:
+        return
+    teacher = None
+    if any(ROWS[s].needs_teacher for s, _ in todo):
+        from teacher_server.serve import teacher_process
+
+        teacher = teacher_process(b.models["teacher"], log=b.root / "serve-teacher-remedies.log", timeout=300)
+    url = teacher.__enter__() if teacher else None
+    try:
+        for slug, seed in todo:
+            row = ROWS[slug]
+            run = f"remedy-{slug}-seed{seed}"
+            t0 = time.monotonic()
+            model = b.train(run, b.models["warm"], files[row.data], list(row.flags), seed=seed,
+                            teacher=url if row.needs_teacher else None)
+            out[f"{slug}|{seed}"] = {**b.eval(run, model), "seconds": round(time.monotonic() - t0)}
+            b.save()
+            print(f"{slug} seed {seed}: Acc {out[f'{slug}|{seed}']['accuracy']:.3f}", flush=True)
+    finally:
+        if teacher:
+            teacher.__exit__(None, None, None)
+
+
+def fresh_split(b: Bench, test: Path, slugs: list[str], seeds: list[int]) -> tuple[dict, dict]:
+    """The same students scored on another test split (a `sopd data synth` from a seed the
+    project never used): (results like `remedies`, the teacher's and warm start's)."""
+    from sopd import stages
+
+    evaluator = stages.Evaluator(test, limit=b.evaluator.limit, max_new_tokens=b.cfg.max_new_tokens)
+    keep = ("accuracy", "macro_f1", "per_cos", "rea_cos", "unparseable", "n")
+    root = b.root / "eval-fresh" / test.parent.name
+    out = b.results.setdefault("remedies_fresh", {}).setdefault(test.parent.name, {})
+    reference = {}
+    for name in ("teacher", "warm"):
+        r = evaluator(root / name, b.models[name])
+        reference[name] = {k: r[k] for k in keep}
+    for slug in slugs:
+        for seed in seeds:
+            run = b.root / "runs" / f"remedy-{slug}-seed{seed}"
+            if f"{slug}|{seed}" not in out and (run / "stage.json").exists():
+                r = evaluator(root / run.name, stages.model_of(run))
+                out[f"{slug}|{seed}"] = {k: r[k] for k in keep}
+                b.save()
+    return out, reference
+
+
+def table(res: dict, reference: dict) -> str:
+    lines = ["| row | data | flags | seeds | Acc | vs the warm start (SE) | vs its SFT-only (SE of diff) | macro-F1 | Per-cos |",
+             "|---|---|---|---:|---:|---:|---:|---:|---:|"]
+    for name in ("teacher", "warm"):
+        r = reference[name]
+        lines.append(f"| ({'the teacher' if name == 'teacher' else 'the warm start'}) | | | | {r['accuracy']:.3f} | | | "
+                     f"{r['macro_f1']:.3f} | {r['per_cos']:.3f} |")
+    warm = reference["warm"]["accuracy"]
+
+    def accs(slug):
+        return [v["accuracy"] for k, v in res.items() if k.rsplit("|", 1)[0] == slug]
+
+    for slug, row in ROWS.items():
+        rs = [v for k, v in res.items() if k.rsplit("|", 1)[0] == slug]
+        if not rs:
+            continue
+        a, diff = accs(slug), ""
+        base = accs(row.baseline) if row.baseline else []
+        if len(a) > 1 and len(base) > 1:
+            se = np.sqrt(np.var(a, ddof=1) / len(a) + np.var(base, ddof=1) / len(base))
+            d = np.mean(a) - np.mean(base)
+            diff = f"{d:+.3f} ({d / se:+.1f} SE)" if se > 0 else f"{d:+.3f}"
+        elif base:
+            diff = f"{np.mean(a) - np.mean(base):+.3f} (1 seed)"
+        lift = f"{np.mean(a) - warm:+.3f}"
+        if len(a) > 1 and np.std(a, ddof=1) > 0:  # the warm start is one fixed model: only the seeds vary
+            lift += f" ({(np.mean(a) - warm) / (np.std(a, ddof=1) / np.sqrt(len(a))):+.1f} SE)"
+        lines.append(f"| {row.name} | {row.data} | `{' '.join(row.flags)}` | {len(rs)} | {fmt(a)} | {lift} | {diff} | "
+                     f"{fmt([r['macro_f1'] for r in rs])} | {fmt([r['per_cos'] for r in rs])} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--work", type=Path, default=ROOT / "runs" / "demo", help="the demo's run folder (reused)")
+    ap.add_argument("--rows", default="", help="regex on the row slugs to run (default: none, only the table)")
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--eval-records", type=int, default=300, help="test scenes scored (default 300)")
+    ap.add_argument("--fresh-test", type=Path, default=None,
+                    help="also score the rows' students on this test file (a split from an unused seed)")
+    ap.add_argument("--write", type=Path, default=None, help="markdown file to write the table into (between markers)")
+    args = ap.parse_args(argv)
+    os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
+    from sopd.demo import DemoConfig
+
+    b = Bench(args.work, args.eval_records, DemoConfig().steps, DemoConfig().lr)
+    reference = {n: b.eval(n, b.models[n]) for n in ("teacher", "warm")}
+    slugs = [s for s in ROWS if args.rows and re.search(args.rows, s)]
+    run_rows(b, slugs, [int(s) for s in args.seeds.split(",")])
+    text = (f"Produced by `benchmarks/transfer_remedies.py` on {platform.machine()} ({os.cpu_count()} cores, CPU "
+            f"only), {time.strftime('%Y-%m-%d')}, from the demo's teacher and warm start; "
+            f"{reference['teacher']['n']} test scenes, greedy answers; mean ± sample sd over seeds.\n\n"
+            + table(b.results.get("remedies", {}), reference))
+    if args.fresh_test:
+        fresh, fresh_ref = fresh_split(b, args.fresh_test.resolve(), slugs or list(ROWS), [int(s) for s in args.seeds.split(",")])
+        text += (f"\n\nThe same students on a fresh test split (`{args.fresh_test.parent.name}`, "
+                 f"{fresh_ref['teacher']['n']} scenes):\n\n" + table(fresh, fresh_ref))
+    print(text)
+    if args.write:
+        write_section(args.write, text, BEGIN, END)
+        print(f"-> {args.write}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -45,6 +45,9 @@ from compare_methods import write_section  # noqa: E402
 
 BEGIN, END = "<!-- diagnose_transfer:begin -->", "<!-- diagnose_transfer:end -->"
 SECTIONS = ("identity", "parts", "labels", "seqkd")
+# The continuations' budget: the demo's before the remedies (benchmarks/transfer_remedies.py), kept
+# so that the diagnosis's tables stay what they measured.
+DIAGNOSIS_STEPS, DIAGNOSIS_LR = 100, 3e-4
 
 
 def fmt(values, digits: int = 3) -> str:
@@ -299,7 +302,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sections", default=",".join(SECTIONS), help=f"comma-separated, of {', '.join(SECTIONS)}")
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--eval-records", type=int, default=300, help="test scenes scored (default 300)")
-    ap.add_argument("--steps", type=int, default=DemoConfig().steps, help="updates of each continuation")
+    ap.add_argument("--steps", type=int, default=DIAGNOSIS_STEPS, help="updates of each continuation")
     ap.add_argument("--parts-records", type=int, default=96, help="test scenes of the per-part analysis")
     ap.add_argument("--labels", default="200,500,1000,1900", help="label counts of the plateau section")
     ap.add_argument("--label-steps", type=int, default=800, help="SFT steps of each label count")
@@ -307,7 +310,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
     t0 = time.monotonic()
-    b = Bench(args.work, args.eval_records, args.steps, DemoConfig().lr)
+    b = Bench(args.work, args.eval_records, args.steps, DIAGNOSIS_LR)
     reference = {n: b.eval(n, b.models[n]) for n in ("teacher", "warm")}
     todo = args.sections.split(",")
     seeds = [int(s) for s in args.seeds.split(",")]

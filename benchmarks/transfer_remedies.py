@@ -212,7 +212,7 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
     from sopd.demo import DemoConfig
 
-    b = Bench(args.work, args.eval_records, DemoConfig().steps, DemoConfig().lr)
+    b = Bench(args.work, args.eval_records, DemoConfig().steps, DemoConfig().lr)  # every row names its own
     reference = {n: b.eval(n, b.models[n]) for n in ("teacher", "warm")}
     slugs = [s for s in ROWS if args.rows and re.search(args.rows, s)]
     run_rows(b, slugs, [int(s) for s in args.seeds.split(",")])

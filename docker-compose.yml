@@ -42,7 +42,7 @@ services:
     build: { context: ., dockerfile: deploy/teacher.Dockerfile }
     init: true
     restart: unless-stopped
-    command: ["sopd", "router", "--listen", "tcp/0.0.0.0:7447", "--config", "/etc/sopd/router.json5"]
+    command: ["sopd", "router", "--listen", "tcp/0.0.0.0:7447", "--zenoh-config", "/etc/sopd/router.json5"]
     volumes:
       - ./deploy/zenoh/router.json5:/etc/sopd/router.json5:ro
     secrets: [zenoh_users]

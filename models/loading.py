@@ -100,6 +100,14 @@ def _torch_dtype(dtype: str):
     return "auto" if dtype == "auto" else getattr(torch, dtype)
 
 
+def resolve_device(device: str) -> str:
+    """`auto` -> `cuda` when CUDA is available, else `cpu`; any other name as given (cpu, cuda, cuda:1).
+    The default of every command's --device (serve, train, eval)."""
+    import torch
+
+    return ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
+
+
 def load_model(path: str | Path, dtype: str = "auto", device: str = "cpu", revision: str | None = None):
     """The model of a Qwen-VL or causal-LM folder, in eval mode, on `device`.
 

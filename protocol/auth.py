@@ -3,8 +3,9 @@
 The same two environment variables serve both sides, so one Kubernetes / compose secret configures
 a replica and its students alike:
 
-- `SOPD_TEACHER_TOKEN_FILE`: a file holding the token (a mounted secret); what `--token-file`
-  (`sopd teacher serve`) and `--teacher-token-file` (clients, the trainer) default to;
+- `SOPD_TEACHER_TOKEN_FILE`: a file holding the token (a mounted secret); what
+  `--teacher-token-file` defaults to, on `sopd teacher serve` and on its clients alike
+  (protocol/flags.py);
 - `SOPD_TEACHER_TOKEN`: the token itself, used when no file is named.
 
 A file wins over the variable. Surrounding whitespace (the newline `echo` leaves) is stripped; an

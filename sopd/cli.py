@@ -11,6 +11,7 @@ def build_parser() -> argparse.ArgumentParser:
                                      epilog="Each command's --help lists its exit codes. 2 is always a usage error (a wrong "
                                             "flag, file or request); `sopd student train` and `sopd teacher label` exit 3 only "
                                             "when the teacher is unreachable past their deadline.")
+    parser.add_argument("--version", action="version", version=f"sopd {_version()}")
     groups = parser.add_subparsers(dest="group", required=True)
 
     models = groups.add_parser("models", help="model presets").add_subparsers(dest="cmd", required=True)
@@ -57,9 +58,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _version() -> str:
+    """The installed distribution's version (pyproject.toml); a source tree that was never installed says so."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("sopd")
+    except PackageNotFoundError:
+        return "unknown (not installed: pip install -e .)"
+
+
 def _wants(prefix: tuple[str, ...]) -> bool:
     """Register heavy subcommands only when asked for (or for --help listings)."""
     argv = [a for a in sys.argv[1:] if not a.startswith("-")]
+    if not argv and "--version" in sys.argv[1:]:  # prints and exits: registers nothing, imports no torch
+        return False
     return not argv or tuple(argv[: len(prefix)]) == prefix or argv[:1] == [prefix[0]] and len(argv) == 1
 
 

@@ -39,6 +39,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from protocol.flags import DeprecatedAlias
+
 EXIT_FAILED = 1
 PR_SET_CHILD_SUBREAPER = 36
 
@@ -216,7 +218,7 @@ def up(args: argparse.Namespace) -> int:
     from models.tiny import cached_tiny
     from protocol.zenoh_transport import free_endpoint
 
-    work = Path(args.dir).resolve()
+    work = Path(args.out).resolve()
     work.mkdir(parents=True, exist_ok=True)
     teacher_model = Path(args.teacher_model or cached_tiny("teacher", args.size))
     student_model = Path(args.student_model or cached_tiny("student", args.size))
@@ -336,7 +338,8 @@ def add_cli(groups) -> None:
     p.add_argument("--teacher-model", default=None, metavar="DIR", help="a teacher model folder instead of the tiny preset")
     p.add_argument("--student-model", default=None, metavar="DIR", help="a student model folder instead of the tiny preset")
     p.add_argument("--data", default=None, metavar="DATA", help="training JSONL (default: 16 synthetic scenes in DIR/data)")
-    p.add_argument("--dir", default="runs/cluster", help="working folder: data, the trainers' --out (DIR/train)")
+    p.add_argument("--out", default="runs/cluster", metavar="DIR", help="working folder: data, the trainers' --out (DIR/train)")
+    p.add_argument("--dir", dest="out", action=DeprecatedAlias, new="--out", metavar="DIR")
     p.add_argument("--router", default=None, metavar="ENDPOINT", help="the router's endpoint (default a free tcp/127.0.0.1 port)")
     p.add_argument("--teacher-args", default="", metavar="ARGS", help="more `sopd teacher serve` flags, one string")
     p.add_argument("--trainer-args", default="", metavar="ARGS", help="more trainer flags, one string (they override the defaults)")

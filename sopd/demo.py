@@ -32,6 +32,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from protocol.flags import DeprecatedAlias
 from sopd import stages
 
 METRICS = (("accuracy", "Acc"), ("macro_f1", "macro-F1"), ("per_cos", "Per-cos"), ("rea_cos", "Rea-cos"))
@@ -340,7 +341,7 @@ def run_cli(args: argparse.Namespace) -> int:
     cfg = QUICK if args.quick else DemoConfig()
     cfg = dataclasses.replace(cfg, seed=args.seed)
     # Absolute, so a stage's cache key (its command line) is the same from any working directory.
-    root = (args.dir or Path("runs") / ("demo-quick" if args.quick else "demo")).resolve()
+    root = (args.out or Path("runs") / ("demo-quick" if args.quick else "demo")).resolve()
     if args.fresh:
         import shutil
 
@@ -369,7 +370,8 @@ def add_cli(groups) -> argparse.ArgumentParser:
                           description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
                           epilog="exit codes:\n  0  every stage ran; the report is written\n"
                                  "  1  a stage failed (the message names it and its log)")
-    p.add_argument("--dir", type=Path, default=None, help="run folder (default runs/demo, or runs/demo-quick)")
+    p.add_argument("--out", type=Path, default=None, metavar="DIR", help="run folder (default runs/demo, or runs/demo-quick)")
+    p.add_argument("--dir", dest="out", type=Path, action=DeprecatedAlias, new="--out", metavar="DIR")
     p.add_argument("--quick", action="store_true", help="the same pipeline at smoke-test size (under 3 minutes)")
     p.add_argument("--fresh", action="store_true", help="redo every stage (default: reuse finished ones)")
     p.add_argument("--seed", type=int, default=0, help="seed of the data and every run (default 0)")

@@ -10,7 +10,7 @@ import sys
 
 from protocol.auth import read_token
 from protocol.client import RetryPolicy, TeacherClient
-from sopd.query import add_token_flag
+from protocol.flags import add_token_file_flag
 
 
 def survey(teacher: str, timeout: float = 10.0, token: str | None = None) -> list[dict]:
@@ -48,7 +48,7 @@ def add_cli(subparsers) -> None:
     p.add_argument("--teacher", required=True, help="http://HOST:PORT or zenoh:ENDPOINT, comma-separated for several")
     p.add_argument("--json", action="store_true", help="print one JSON list")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds per replica")
-    add_token_flag(p)
+    add_token_file_flag(p)
     p.set_defaults(func=_main)
 
 

@@ -26,8 +26,8 @@ from pathlib import Path
 from protocol.auth import read_token
 from protocol.client import RetryPolicy, TeacherClient, TeacherUnavailable
 from protocol.errors import SopdError
+from protocol.flags import add_token_file_flag
 from protocol.schema import GeneratedAnswer
-from sopd.query import add_token_flag
 from student_worker.data import DataError, Record, parse_record, read_objects
 from student_worker.rollout import teacher_messages
 from task.answer import parse_answer
@@ -116,7 +116,7 @@ def add_cli(subparsers) -> None:
                    help="drop answers the task's parser reads no action from (task/answer.py)")
     p.add_argument("--workers", type=int, default=4, help="requests in flight at once")
     p.add_argument("--timeout", type=float, default=300.0, help="seconds to wait for the teacher per request, retries included")
-    add_token_flag(p)
+    add_token_file_flag(p)
     p.set_defaults(func=_main)
 
 

@@ -12,9 +12,10 @@ import math
 import sys
 from pathlib import Path
 
-from protocol.auth import TOKEN_ENV, TOKEN_FILE_ENV, read_token
+from protocol.auth import read_token
 from protocol.client import RetryPolicy, TeacherClient
 from protocol.errors import ErrorCode, SopdError
+from protocol.flags import add_token_file_flag
 from protocol.schema import ImagePart, Message, TextPart, sha256_hex
 
 
@@ -74,14 +75,8 @@ def add_cli(subparsers) -> None:
     p.add_argument("--temperature", type=float, default=2.0)
     p.add_argument("--json", action="store_true", help="print exactly one JSON object")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the teacher, retries included")
-    add_token_flag(p)
+    add_token_file_flag(p)
     p.set_defaults(func=_main)
-
-
-def add_token_flag(p) -> None:
-    """`--teacher-token-file`, shared by the commands that talk to a teacher over HTTP."""
-    p.add_argument("--teacher-token-file", default=None, metavar="FILE",
-                   help=f"the teacher's bearer token (HTTP); default ${TOKEN_FILE_ENV}, else the token in ${TOKEN_ENV}")
 
 
 def _main(args: argparse.Namespace) -> int:

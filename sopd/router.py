@@ -2,7 +2,8 @@
 
 Replicas (`sopd teacher serve --zenoh-connect ENDPOINT`) and clients (`--teacher zenoh:ENDPOINT`)
 meet through it; the upstream `zenohd` (or the eclipse/zenoh image) does the same job with the
-same keys. `--config` passes a zenoh JSON5 file through (auth: `transport/auth/usrpwd`; TLS:
+same keys. `--zenoh-config` (the flag `sopd teacher serve` has; `--config` is its old spelling)
+passes a zenoh JSON5 file through (auth: `transport/auth/usrpwd`; TLS:
 `tls/...` endpoints and `transport/link/tls`). No torch is imported.
 """
 
@@ -13,6 +14,7 @@ import signal
 import sys
 import threading
 
+from protocol.flags import DeprecatedAlias
 from protocol.zenoh_transport import Router
 
 
@@ -21,7 +23,8 @@ def add_cli(groups) -> None:
                            epilog="exit codes:\n  0  stopped by SIGTERM or Ctrl-C\n  2  it could not listen (address in use, a wrong endpoint or config)",
                            formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--listen", action="append", required=True, metavar="ENDPOINT", help="e.g. tcp/0.0.0.0:7447 (repeatable)")
-    p.add_argument("--config", default=None, metavar="FILE", help="a zenoh JSON5 config, passed through")
+    p.add_argument("--zenoh-config", default=None, metavar="FILE", help="a zenoh JSON5 config, passed through")
+    p.add_argument("--config", dest="zenoh_config", action=DeprecatedAlias, new="--zenoh-config", metavar="FILE")
     p.set_defaults(func=_main)
 
 
@@ -30,7 +33,7 @@ def _main(args: argparse.Namespace) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     try:
-        router = Router(args.listen, config_file=args.config)
+        router = Router(args.listen, config_file=args.zenoh_config)
     except (ConnectionError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -217,16 +217,17 @@ def write_outputs(result: EvalResult, out: str | Path) -> None:
 
 
 def run_cli(args: argparse.Namespace) -> int:
-    from models.loading import load_model, load_processor
+    from models.loading import load_model, load_processor, resolve_device
 
     torch.manual_seed(0)
+    device = resolve_device(args.device)
     records = load_records(args.data, limit=args.limit)
     encoder = None
     if not args.no_cosine:
         from models.sentence import SentenceEncoder
 
-        encoder = SentenceEncoder(device=args.device)
-    model = load_model(args.model, device=args.device)
+        encoder = SentenceEncoder(device=device)
+    model = load_model(args.model, device=device)
     processor = load_processor(args.model)
     result = evaluate(model, processor, records, max_new_tokens=args.max_new_tokens, batch_size=args.batch_size,
                       encoder=encoder, progress=not args.no_progress)
@@ -258,7 +259,7 @@ def add_cli(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--max-new-tokens", type=int, default=256, help="answer budget; above the answers' length (default 256)")
     p.add_argument("--batch-size", type=int, default=8, help="prompts rendered and generated together (default 8)")
     p.add_argument("--limit", type=int, default=None, help="only the first N records")
-    p.add_argument("--device", default="cpu", help="cpu or cuda[:i] (default cpu)")
+    p.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1, ... (default auto: cuda when available)")
     p.add_argument("--no-cosine", action="store_true", help="skip Per-cos/Rea-cos (no Sentence-BERT load)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print one JSON object with every figure")

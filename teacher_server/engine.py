@@ -46,7 +46,7 @@ from protocol.schema import (
 from models import distributions
 from models.chat import template_chat
 from models.distributions import tempered_logprobs
-from models.loading import load_model, load_processor
+from models.loading import load_model, load_processor, resolve_device
 from models.sampling import RowSampler, cut_at_eos, eos_ids, generation_config, row_generators
 from models.special_tokens import forbidden_answer_ids
 from teacher_server.images import ImageCache, ProcessedImage, decode_image
@@ -59,6 +59,7 @@ class EngineConfig:
     """Everything that shapes the engine; the CLI flags of `sopd teacher serve` map onto it."""
 
     model: str
+    served_model_name: str | None = None  # the name in /v1/info and the pool's identity; default: the folder's name or the hub id
     dtype: str = "auto"  # auto = bfloat16 on CUDA, float32 on CPU
     device: str = "auto"  # auto = cuda if available
     revision: str | None = None
@@ -105,12 +106,6 @@ class PreparedGeneration:
         return self.request.n * (len(self.prompt_ids) + self.max_new_tokens)
 
 
-def _resolve_device(device: str) -> torch.device:
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(device)
-
-
 def _resolve_dtype(dtype: str, device: torch.device) -> torch.dtype:
     if dtype == "auto":
         return torch.bfloat16 if device.type == "cuda" else torch.float32
@@ -146,7 +141,7 @@ def reduce_logits(
 class TeacherEngine:
     def __init__(self, config: EngineConfig):
         self.config = config
-        self.device = _resolve_device(config.device)
+        self.device = torch.device(resolve_device(config.device))
         self.dtype = _resolve_dtype(config.dtype, self.device)
         if config.model.startswith(("/", ".", "~")) and not Path(config.model).expanduser().exists():
             raise FileNotFoundError(f"model folder {config.model} does not exist (build one with `sopd models tiny` or give a hub id)")
@@ -178,7 +173,9 @@ class TeacherEngine:
         self.fingerprint: TokenizerFingerprint = fingerprint(vocab, special)
         self.forbidden_answer_ids = forbidden_answer_ids(self.tokenizer)  # {id: token}, refused in answers
         self._forbidden_ids = np.fromiter(self.forbidden_answer_ids, dtype=np.int64)
-        self.name = Path(config.model).name if Path(config.model).exists() else config.model
+        # Clients admit a replica into a pool by (name, type, vocabulary, tokenizer): two checkpoints
+        # of one teacher share the last three, so only the name keeps them apart.
+        self.name = config.served_model_name or (Path(config.model).name if Path(config.model).exists() else config.model)
 
     # ---- info ------------------------------------------------------------------------------
 

@@ -79,6 +79,11 @@ class BearerAuth:
         await _error(error, {"WWW-Authenticate": challenge})(scope, receive, send)
 
 
+BEARER_SCHEME = "bearer"
+BEARER_DOC = (f"`Authorization: Bearer <token>` when the replica was started with a token (`sopd teacher serve "
+              f"--teacher-token-file`); clients: --teacher-token-file or ${auth.TOKEN_ENV}")
+
+
 def _reply_type(request: Request, request_type: str) -> str:
     accept = request.headers.get("accept", "")
     if codec.BINARY in accept:
@@ -88,9 +93,11 @@ def _reply_type(request: Request, request_type: str) -> str:
     return request_type
 
 
-def _openapi(app: FastAPI) -> dict:
+def _openapi(app: FastAPI, token_required: bool) -> dict:
     """FastAPI's schema plus the score and generate models: their routes read the raw body (binary
-    or JSON; counted against the body limit as it comes), so FastAPI cannot see them on its own."""
+    or JSON; counted against the body limit as it comes), so FastAPI cannot see them on its own.
+    The bearer scheme is declared always (a generated client knows how to send a token); with a
+    token configured every operation requires it except health and readiness (`BearerAuth.OPEN`)."""
     if app.openapi_schema is None:
         from fastapi.openapi.utils import get_openapi
 
@@ -103,6 +110,11 @@ def _openapi(app: FastAPI) -> dict:
             js = model.model_json_schema(ref_template=ref, mode=mode)
             comps.update(js.pop("$defs", {}))
             comps[model.__name__] = js
+        doc["components"]["securitySchemes"] = {BEARER_SCHEME: {"type": "http", "scheme": "bearer", "description": BEARER_DOC}}
+        if token_required:
+            for path, ops in doc["paths"].items():
+                for op in ops.values():
+                    op["security"] = [] if path in BearerAuth.OPEN else [{BEARER_SCHEME: []}]
         app.openapi_schema = doc
     return app.openapi_schema
 
@@ -233,7 +245,7 @@ def create_app(service: TeacherService, token: str | None = None) -> FastAPI:
         description="Scores student answers with a frozen teacher: per answer token, the tempered top-k, tail mass, exact entropy and sampled-token log-prob.",
     )
     app.state.service = service
-    app.openapi = lambda: _openapi(app)
+    app.openapi = lambda: _openapi(app, token_required=bool(token))
     app.include_router(router)
     app.add_exception_handler(SopdError, _sopd_error)
     app.add_exception_handler(RequestValidationError, _validation_error)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import errno
 import logging
 import os
 import signal
@@ -27,6 +28,7 @@ import httpx
 import uvicorn
 
 from protocol.auth import TOKEN_ENV, TOKEN_FILE_ENV, TokenError, read_token
+from protocol.flags import TOKEN_FILE_FLAG, DeprecatedAlias, add_token_file_flag
 from teacher_server.engine import EngineConfig
 from teacher_server.http import ServeConfig, create_app
 from teacher_server.service import TeacherService
@@ -147,13 +149,18 @@ def teacher_process(
 EXIT_CODES = """exit codes:
   0  stopped cleanly (SIGTERM or Ctrl-C: the queue drained first)
   1  the model failed to load (the socket was up, /readyz never turned 200)
-  2  a wrong argument or an unreadable token file (the message says which)"""
+  2  a wrong argument, an unreadable token file, or the port already in use (one line says which)"""
+
+LOG_LEVELS = ("critical", "error", "warning", "info", "debug")
 
 
 def add_cli(subparsers) -> None:
     p = subparsers.add_parser("serve", help="serve a frozen teacher over HTTP", description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EXIT_CODES)
     p.add_argument("--model", required=True, help="model folder (Hugging Face format) or hub id")
+    p.add_argument("--served-model-name", default=None, metavar="NAME",
+                   help="the model's name in /v1/info, the zenoh keys and a pool's identity (clients refuse a replica serving "
+                        "another name); default: the --model folder's name or the hub id. Name each checkpoint you serve")
     p.add_argument("--revision", default=None)
     p.add_argument("--host", default="127.0.0.1", help="bind address (default loopback; use 0.0.0.0 in a container)")
     p.add_argument("--port", type=int, default=8000, help="0 = any free port (see --port-file)")
@@ -173,9 +180,9 @@ def add_cli(subparsers) -> None:
     p.add_argument("--image-cache-mb", type=float, default=2048.0)
     p.add_argument("--share-prompt", default="auto", choices=["auto", "always", "never"],
                    help="compute a prompt once for its n answers (KV cache); auto = when it saves >20%% of tokens")
-    p.add_argument("--token-file", default=None, metavar="FILE",
-                   help=f"require this bearer token on HTTP (all but /healthz, /readyz); default ${TOKEN_FILE_ENV}, else the token in ${TOKEN_ENV}")
-    p.add_argument("--log-level", default="info")
+    add_token_file_flag(p, help=f"require the bearer token in FILE on HTTP (all but /healthz, /readyz); default ${TOKEN_FILE_ENV}, else the token in ${TOKEN_ENV}")
+    p.add_argument("--token-file", dest="teacher_token_file", action=DeprecatedAlias, new=TOKEN_FILE_FLAG, metavar="FILE")
+    p.add_argument("--log-level", default="info", type=str.lower, choices=LOG_LEVELS)
     z = p.add_argument_group("zenoh", "serve over zenoh too (protocol/zenoh_transport.py has the keys); any of these turns it on")
     z.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/0.0.0.0:7447 (repeatable)")
     z.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT", help="a router or peer, e.g. tcp/10.0.0.2:7447 (repeatable)")
@@ -203,9 +210,10 @@ def serve_main(args: argparse.Namespace) -> int:
         image_cache_bytes=int(args.image_cache_mb * 2**20),
         share_prompt=args.share_prompt,
         max_new_tokens=args.max_new_tokens,
+        served_model_name=args.served_model_name,
     )
     try:
-        token = read_token(args.token_file)
+        token = read_token(args.teacher_token_file)
     except TokenError as e:
         log.error("%s", e)
         return 2
@@ -214,14 +222,19 @@ def serve_main(args: argparse.Namespace) -> int:
     if token:
         log.info("HTTP requires a bearer token (all but /healthz and /readyz)")  # never the token itself
     elif not args.no_http and args.host not in ("127.0.0.1", "localhost", "::1"):
-        log.warning("serving on %s without a bearer token: anyone who reaches the port can use it (--token-file or $%s)", args.host, TOKEN_ENV)
+        log.warning("serving on %s without a bearer token: anyone who reaches the port can use it (%s or $%s)", args.host, TOKEN_FILE_FLAG, TOKEN_ENV)
     zenoh_on = bool(args.zenoh_listen or args.zenoh_connect or args.zenoh_config)
     if args.no_http and not zenoh_on:
         log.error("--no-http needs zenoh: give --zenoh-listen, --zenoh-connect or --zenoh-config")
         return 2
     if args.no_http:
         return _serve_zenoh(args, TeacherService(config), None)
-    sock = bind(config.host, config.port)
+    try:
+        sock = bind(config.host, config.port)
+    except OSError as e:  # in use, or not an address of this machine: one line, not a traceback
+        why = "is already in use (another teacher?)" if e.errno == errno.EADDRINUSE else f"cannot be bound: {e.strerror or e}"
+        log.error("port %d on %s %s; pick another --port, or --port 0 for any free one", config.port, config.host, why)
+        return 2
     port = sock.getsockname()[1]
     if args.port_file:
         tmp = args.port_file.with_suffix(".tmp")

@@ -23,7 +23,7 @@ from collections.abc import AsyncIterable, Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info, generate_latest
 from pydantic import ValidationError
 
 from protocol import codec
@@ -57,6 +57,12 @@ class ServiceConfig:
     max_queue: int = 1024  # requests queued or on the device before OVERLOADED
 
 
+SECONDS_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 20.0, 30.0, 60.0, 120.0)
+"""Latency buckets up to the clients' longest wait for one try (the trainer's --teacher-timeout, 60 s;
+TeacherClient's 120 s): prometheus_client's default stops at 10 s, where a loaded 8B teacher's
+requests sit, so every slow request would land in +Inf and no quantile could be read."""
+
+
 class Metrics:
     """The Prometheus registry `/metrics` exports and zenoh `stats` reads (protocol/load.py)."""
 
@@ -67,12 +73,14 @@ class Metrics:
         self.tokens = Counter("sopd_answer_tokens", "Answer tokens scored", registry=r)
         self.batch_size = Histogram("sopd_batch_requests", "Requests per device batch", buckets=(1, 2, 4, 8, 16, 32, 64), registry=r)
         self.batch_tokens = Histogram("sopd_batch_tokens", "Tokens per device batch", buckets=(256, 1024, 4096, 16384, 65536), registry=r)
-        self.batch_seconds = Histogram("sopd_batch_seconds", "Device time per batch", registry=r)
+        self.batch_seconds = Histogram("sopd_batch_seconds", "Device time per batch", buckets=SECONDS_BUCKETS, registry=r)
         self.queue_depth = Gauge("sopd_queue_depth", "Requests queued or on the device", registry=r)
-        self.latency = Histogram("sopd_request_seconds", "End-to-end /v1/score latency", registry=r)
+        self.latency = Histogram("sopd_request_seconds", "End-to-end /v1/score latency", buckets=SECONDS_BUCKETS, registry=r)
         self.image_cache = Gauge("sopd_image_cache_bytes", "Processed images held", registry=r)
         self.generate_requests = Counter("sopd_generate_requests", "Generate requests by outcome", ["code"], registry=r)
         self.generated_tokens = Counter("sopd_generated_tokens", "Tokens generated", registry=r)
+        # sopd_model_info{model=...,tokenizer=...} 1 (vLLM's *_info style): which model a scraped replica serves
+        self.model_info = Info("sopd_model", "The model this replica serves (its /v1/info identity)", registry=r)
 
 
 @dataclass(frozen=True)
@@ -129,6 +137,9 @@ class TeacherService:
         )
         batcher.start()
         self.batcher, self.engine = batcher, engine
+        info = engine.info()
+        m.model_info.info({"model": info.model, "model_type": info.model_type, "revision": info.revision or "", "dtype": info.dtype,
+                           "device": info.device, "vocab_size": str(info.vocab_size), "tokenizer": info.tokenizer.sha256})
 
     async def stop(self) -> None:
         """Let what is queued finish, stop the batcher (SIGTERM drains through this) and let the

@@ -73,6 +73,17 @@ def test_no_token_and_a_wrong_token_get_401_everywhere_but_health(server):
     assert httpx.get(server.url + "/metrics", headers=ok).text.startswith("# HELP")
 
 
+def test_openapi_requires_the_bearer_scheme_where_the_server_does(server):
+    """Every operation the middleware guards declares the bearer scheme; health and readiness declare none."""
+    spec = httpx.get(server.url + "/openapi.json", headers={"authorization": f"Bearer {TOKEN}"}).json()
+    assert spec["components"]["securitySchemes"]["bearer"]["type"] == "http" and spec["components"]["securitySchemes"]["bearer"]["scheme"] == "bearer"
+    required = {(m.upper(), path): op["security"] for path, ops in spec["paths"].items() for m, op in ops.items()}
+    served = set(endpoints(server)) - {("GET", "/openapi.json"), ("GET", "/docs"), ("GET", "/docs/oauth2-redirect"), ("GET", "/redoc")}
+    assert served <= set(required), served - set(required)
+    for (method, path), security in required.items():
+        assert security == ([] if path in OPEN else [{"bearer": []}]), (method, path, security)
+
+
 def test_the_clients_send_the_token(server):
     with TeacherClient(server.url, token=TOKEN) as c:
         reply = c.score(MESSAGES, [[10, 20, 30]], top_k=4)
@@ -133,7 +144,7 @@ def test_serve_with_token_file_never_logs_it_and_a_trainer_attaches_with_it(tiny
     from student_worker.train import train
 
     log = tmp_path / "serve.log"
-    with teacher_process(tiny_teacher, args=["--token-file", str(token_file), "--log-level", "info"], log=log, timeout=600) as url:
+    with teacher_process(tiny_teacher, args=["--teacher-token-file", str(token_file), "--log-level", "info"], log=log, timeout=600) as url:
         assert httpx.get(url + "/v1/info").status_code == 401
         cfg = make_config(tiny_student, url, data_dir, tmp_path / "run", max_steps=2, teacher_token_file=str(token_file))
         assert train(cfg) == 0

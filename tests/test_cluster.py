@@ -31,7 +31,7 @@ class Launch:
     def __init__(self, tmp: Path, *args: str):
         self.marker = uuid.uuid4().hex
         env = {**os.environ, MARKER: self.marker, "PYTHONUNBUFFERED": "1"}
-        cmd = [sys.executable, "-m", "sopd.cli", "cluster", "up", "--dir", str(tmp), "--stop-timeout", "60", *args]
+        cmd = [sys.executable, "-m", "sopd.cli", "cluster", "up", "--out", str(tmp), "--stop-timeout", "60", *args]
         self.proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         self.lines: list[str] = []
         self.seen: dict[int, float] = {}  # pid -> create time of every descendant observed

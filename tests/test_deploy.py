@@ -67,9 +67,10 @@ def shell_expand(text: str, env: dict[str, str], strict: bool) -> str:
     return re.sub(r"\$\(\(([^()]*)\)\)", arith, out)
 
 
-def shell_commands(script: str, env: dict[str, str]) -> list[list[str]]:
-    """The simple commands of a shell script that run `sopd` or `torchrun`, from that word on,
-    variables expanded; assignments (`: "${X:=d}"`, `X=...`, `export X=...`) update `env` in order."""
+def shell_commands(script: str, env: dict[str, str], programs: tuple[str, ...] | None = ("sopd", "torchrun")) -> list[list[str]]:
+    """The simple commands of a shell script that run one of `programs` (default `sopd` or
+    `torchrun`), from that word on; programs=None: every command. Variables are expanded;
+    assignments (`: "${X:=d}"`, `X=...`, `export X=...`) update `env` in order."""
     lines = re.sub(r"\\\n", " ", script).splitlines()
     found = []
     for line in lines:
@@ -102,10 +103,12 @@ def shell_commands(script: str, env: dict[str, str]) -> list[list[str]]:
             else:
                 command.append(tok)
         found.append(command)
+    if programs is None:
+        return [c for c in found if c]
     out = []
     for command in found:
         for start, word in enumerate(command):
-            if word in ("sopd", "torchrun"):
+            if word in programs:
                 out.append(command[start:])
                 break
     return out
@@ -113,14 +116,18 @@ def shell_commands(script: str, env: dict[str, str]) -> list[list[str]]:
 
 def parse_sopd(argv: list[str], monkeypatch) -> object:
     """The real `sopd` parser on argv (through sys.argv: the CLI registers heavy subcommands
-    only when sys.argv names them); a student run's flags are also built into a TrainConfig."""
+    only when sys.argv names them), with no old spelling of a flag (`DeprecatedAlias`); a student
+    run's flags are also built into a TrainConfig."""
+    from protocol.flags import DeprecatedAlias
     from sopd.cli import build_parser
 
     monkeypatch.setattr(sys, "argv", ["sopd", *argv])
+    monkeypatch.setattr(DeprecatedAlias, "warned", set())
     try:
         args = build_parser().parse_args(argv)
     except SystemExit as e:
         raise AssertionError(f"`sopd {shlex.join(argv)}` does not parse (exit {e.code})") from None
+    assert not DeprecatedAlias.warned, f"`sopd {shlex.join(argv)}` uses the old spelling {sorted(DeprecatedAlias.warned)}"
     assert callable(args.func)
     if argv[:2] == ["student", "train"]:
         from student_worker.config import from_args
@@ -304,7 +311,7 @@ def test_kubernetes_manifests_parse_and_their_commands_parse(monkeypatch):
                 parsed[d["metadata"]["name"]] = (check_command(argv, monkeypatch), c)
     assert secrets_used == {"sopd-teacher-token", "sopd-zenoh", "sopd-hf-token"}
     (sub, args), teacher = parsed["sopd-teacher"]
-    assert sub == "teacher serve" and args.token_file and args.zenoh_connect == ["tcp/sopd-router:7447"]
+    assert sub == "teacher serve" and args.teacher_token_file and args.zenoh_connect == ["tcp/sopd-router:7447"]
     assert teacher["resources"]["limits"]["nvidia.com/gpu"] == 1
     assert teacher["readinessProbe"]["httpGet"]["path"] == "/readyz" and teacher["livenessProbe"]["httpGet"]["path"] == "/healthz"
     assert parsed["sopd-router"][0][0] == "router"

@@ -6,6 +6,7 @@ serving, the service endpoints, and the real `sopd teacher serve` process shutti
 from __future__ import annotations
 
 import asyncio
+import inspect
 import json
 import os
 import signal
@@ -39,6 +40,7 @@ from teacher_fixtures import (
     user,
 )
 from teacher_server.engine import EngineConfig
+from teacher_server.http import BEARER_DOC
 from teacher_server.serve import BackgroundServer, ServeConfig
 
 MAX_SEQ = 192
@@ -167,6 +169,9 @@ def test_openapi_documents_score(server):
     assert not dangling, f"OpenAPI $refs with no schema: {dangling}"
     assert "temperature" in schemas["ScoreRequest"]["properties"]
     assert httpx.get(server.url + "/docs").status_code == 200
+    # the bearer scheme is declared (generated clients know how to send a token); this server has none, so no operation requires it
+    assert spec["components"]["securitySchemes"]["bearer"] == {"type": "http", "scheme": "bearer", "description": BEARER_DOC}
+    assert not [p for p, ops in spec["paths"].items() for op in ops.values() if op.get("security")]
 
 
 def test_tokenize_detokenize_use_the_teachers_tokenizer(server, tok):
@@ -198,6 +203,39 @@ def test_metrics_count_requests_tokens_batches(server):
     assert ("sopd_queue_depth", ()) in after and after[("sopd_request_seconds_count", ())] >= 2
     assert ("sopd_image_cache_bytes", ()) in after
     assert "sopd_requests_total" in httpx.get(server.url + "/metrics").text
+
+
+def test_latency_buckets_reach_the_clients_longest_wait_and_the_model_is_a_metric(server):
+    """A request as slow as a client waits for (the trainer's --teacher-timeout, TeacherClient's
+    timeout) lands in a finite bucket; sopd_model_info names what /v1/info names."""
+    from student_worker.config import TrainConfig
+
+    longest_wait = max(TrainConfig().teacher_timeout, inspect.signature(TeacherClient).parameters["timeout"].default)
+    families = {f.name: f for f in text_string_to_metric_families(httpx.get(server.url + "/metrics").text)}
+    for name in ("sopd_request_seconds", "sopd_batch_seconds"):
+        finite = [float(s.labels["le"]) for s in families[name].samples if s.name.endswith("_bucket") and s.labels["le"] != "+Inf"]
+        assert max(finite) >= longest_wait and min(finite) <= 0.01, (name, finite)
+    info = httpx.get(server.url + "/v1/info").json()
+    (sample,) = [s for f in families.values() for s in f.samples if s.name == "sopd_model_info"]
+    assert sample.value == 1
+    assert sample.labels["model"] == info["model"] and sample.labels["tokenizer"] == info["tokenizer"]["sha256"]
+    assert sample.labels["vocab_size"] == str(info["vocab_size"]) and sample.labels["model_type"] == info["model_type"]
+
+
+def test_two_checkpoints_of_one_teacher_are_kept_apart_by_their_served_names(server, tiny_teacher, tok):
+    """Same weights, tokenizer and vocabulary: only --served-model-name tells the pool they differ;
+    the replica serving another name is refused, never mixed in."""
+    engine = EngineConfig(model=str(tiny_teacher), served_model_name="teacher-ckpt-b", max_seq_len=MAX_SEQ)
+    with BackgroundServer(ServeConfig(engine, port=0)) as other:
+        info = httpx.get(other.url + "/v1/info").json()
+        assert info["model"] == "teacher-ckpt-b" and httpx.get(other.url + "/readyz").json()["model"] == "teacher-ckpt-b"
+        assert info["tokenizer"] == httpx.get(server.url + "/v1/info").json()["tokenizer"]
+        with TeacherClient([server.url, other.url]) as c:
+            for _ in range(4):
+                c.score([user("which one?")], [ids(tok, "good day")], top_k=2)
+            rows = {r["address"]: r for r in c.replicas()}
+    assert rows[server.url]["refused"] is None and rows[server.url]["served"] == 4, rows
+    assert "teacher-ckpt-b" in rows[other.url]["refused"] and rows[other.url]["served"] == 0, rows
 
 
 # ---------------------------------------------------------------------------------------------
@@ -606,7 +644,8 @@ def test_client_raises_4xx_at_once(server):
 def test_serve_cli_subprocess_scores_and_exits_on_sigterm(tiny_teacher, tmp_path, tok):
     port_file = tmp_path / "port"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "sopd.cli", "teacher", "serve", "--model", str(tiny_teacher), "--port", "0", "--port-file", str(port_file), "--log-level", "warning"],
+        [sys.executable, "-m", "sopd.cli", "teacher", "serve", "--model", str(tiny_teacher), "--port", "0", "--port-file", str(port_file), "--log-level", "warning",
+         "--served-model-name", "cli-named"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )
     try:
@@ -627,6 +666,7 @@ def test_serve_cli_subprocess_scores_and_exits_on_sigterm(tiny_teacher, tmp_path
             time.sleep(0.1)
         assert httpx.get(url + "/healthz").status_code == 200
         with TeacherClient(url) as c:
+            assert c.info().model == "cli-named"  # --served-model-name reaches the engine
             reply = c.score([user("hello")], [ids(tok, "good day")], top_k=3)
         assert reply.lengths == [len(ids(tok, "good day"))] and np.isfinite(reply.sampled_logprob).all()
         proc.send_signal(signal.SIGTERM)

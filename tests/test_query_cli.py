@@ -151,24 +151,3 @@ def test_query_empty_answer_fails_clearly(server):
     assert r.returncode != 0 and r.stdout.strip() == ""
     assert "answer" in r.stderr and "Traceback" not in r.stderr, r.stderr
 
-
-def test_every_sopd_command_lists_its_exit_codes(monkeypatch):
-    """Every leaf command's --help ends with its exit codes."""
-    import argparse
-
-    from sopd import cli
-
-    monkeypatch.setattr("sys.argv", ["sopd"])  # no command named: every subcommand registers
-
-    def leaves(parser):
-        subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]  # argparse has no public walk
-        if not subs:
-            yield parser
-        for action in subs:
-            for child in action.choices.values():
-                yield from leaves(child)
-
-    found = {p.prog: p for p in leaves(cli.build_parser())}
-    assert {"sopd student train", "sopd eval", "sopd teacher query", "sopd cluster up"} <= set(found)
-    missing = [prog for prog, p in found.items() if "exit codes:" not in (p.epilog or "")]
-    assert not missing, missing

@@ -12,3 +12,25 @@ def test_serve_exits_nonzero_when_the_model_cannot_load(tmp_path):
     )
     assert proc.returncode == 1
     assert f"model folder {missing} does not exist" in proc.stderr
+
+
+
+def test_serve_on_a_port_in_use_says_so_in_one_line_and_exits_2(caplog, monkeypatch):
+    """In this process (the model is never loaded: the socket is bound first); an exception would propagate here."""
+    import logging
+    import socket
+
+    from sopd import cli
+
+    monkeypatch.setattr(sys, "argv", list(sys.argv))  # cli.main sets sys.argv: put it back after the test
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        port = held.getsockname()[1]
+        with caplog.at_level(logging.INFO):
+            rc = cli.main(["teacher", "serve", "--model", "no-such-model", "--port", str(port)])
+    assert rc == 2
+    errors = [r for r in caplog.records if r.levelno >= logging.WARNING]
+    assert len(errors) == 1 and errors[0].exc_info is None, [r.getMessage() for r in errors]
+    line = errors[0].getMessage()
+    assert "\n" not in line and f"port {port}" in line and "in use" in line and "--port" in line, line

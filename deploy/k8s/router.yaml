@@ -20,7 +20,7 @@ spec:
       containers:
         - name: router
           image: sopd-teacher:0.1.0
-          command: ["sopd", "router", "--listen", "tcp/0.0.0.0:7447", "--config", "/etc/sopd/router.json5"]
+          command: ["sopd", "router", "--listen", "tcp/0.0.0.0:7447", "--zenoh-config", "/etc/sopd/router.json5"]
           ports: [{ name: zenoh, containerPort: 7447 }]
           readinessProbe: { tcpSocket: { port: zenoh }, periodSeconds: 5 }
           livenessProbe: { tcpSocket: { port: zenoh }, periodSeconds: 20 }

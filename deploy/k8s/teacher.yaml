@@ -33,7 +33,7 @@ spec:
           command: ["sopd", "teacher", "serve", "--model", "$(SOPD_TEACHER_MODEL)", "--host", "0.0.0.0", "--port", "8000",
                     "--dtype", "bfloat16", "--max-batch-tokens", "$(SOPD_MAX_BATCH_TOKENS)",
                     "--zenoh-connect", "$(SOPD_ROUTER)", "--zenoh-config", "/etc/sopd/zenoh/client.json5",
-                    "--replica-id", "$(POD_NAME)", "--token-file", "/run/secrets/sopd/token"]
+                    "--replica-id", "$(POD_NAME)", "--teacher-token-file", "/run/secrets/sopd/token"]
           envFrom: [{ configMapRef: { name: sopd-config } }]
           env:
             - name: POD_NAME

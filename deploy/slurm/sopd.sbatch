@@ -76,7 +76,7 @@ trap on_term TERM
 
 # 1. the router: a CPU-only step on the first node, beside a teacher replica
 srun --nodes=1 --ntasks=1 --nodelist="$ROUTER_HOST" --cpus-per-task=2 --gpus=0 --overlap --kill-on-bad-exit=1 \
-    sopd router --listen "tcp/0.0.0.0:$ZENOH_PORT" --config "$ROUTER_CONFIG" &
+    sopd router --listen "tcp/0.0.0.0:$ZENOH_PORT" --zenoh-config "$ROUTER_CONFIG" &
 SERVICES+=("$!")
 
 # 2. the teacher replicas: one job step per GPU (HTTP on 8000 + GPU index, for /metrics and curl)
@@ -85,7 +85,7 @@ for host in $TEACHER_HOSTS; do
         srun --nodes=1 --ntasks=1 --nodelist="$host" --gpus=1 --cpus-per-task=8 --exact --kill-on-bad-exit=1 \
             sopd teacher serve --model "$TEACHER_MODEL" --host 0.0.0.0 --port "$((8000 + gpu))" --dtype bfloat16 \
             --zenoh-connect "$ROUTER" --zenoh-config "$SECRETS/client.json5" --replica-id "$host-gpu$gpu" \
-            --token-file "$SECRETS/teacher_token" &
+            --teacher-token-file "$SECRETS/teacher_token" &
         SERVICES+=("$!")
     done
 done

@@ -1,10 +1,10 @@
-# Two commands: `make demo` and `make test`. Each creates .venv if missing.
+# `make install` (the .venv only), `make demo` and `make test`. Each creates .venv if missing.
 PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench clean
+.PHONY: install demo test bench clean
 
 # torch first, pinned to the CPU build that lies on this machine's disk (FIELD-NOTES): an open range
 # would pull a multi-GB CUDA build. On a GPU box, install your CUDA torch into .venv before `make`.
@@ -14,6 +14,9 @@ $(STAMP): pyproject.toml
 	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install -q torch==2.13.0
 	$(PY) -m pip install -q -e '.[dev]'
 	touch $(STAMP)
+
+install: $(STAMP)
+	@echo "installed: . $(VENV)/bin/activate, then sopd --help"
 
 demo: $(STAMP)
 	$(PY) -m sopd.cli demo

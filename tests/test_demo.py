@@ -8,8 +8,10 @@ import sys
 
 import pytest
 from student_fixtures import teacher  # noqa: F401 (fixture)
+from test_readme import commands, demo_paths, flag, run_teacher_and_query
 
 from sopd import stages
+from sopd.demo import QUICK
 from student_worker.config import TrainConfig
 from student_worker.metrics import read_jsonl
 from student_worker.train import train
@@ -20,7 +22,7 @@ NAMES = ("teacher", "warm", "sft", "sopd")
 
 def _demo(folder):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.run([sys.executable, "-m", "sopd.cli", "demo", "--quick", "--dir", str(folder)],
+    proc = subprocess.run([sys.executable, "-m", "sopd.cli", "demo", "--quick", "--out", str(folder)],
                           capture_output=True, text=True, timeout=600, env=env)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return proc.stdout
@@ -33,7 +35,7 @@ def _table(text: str) -> list[list[str]]:
 
 
 @pytest.mark.slow
-def test_quick_demo_from_a_clean_folder(tmp_path):
+def test_quick_demo_from_a_clean_folder(tmp_path, monkeypatch, capsys):
     run = tmp_path / "run"
     out = _demo(run)
     rows = _table(out)
@@ -53,6 +55,13 @@ def test_quick_demo_from_a_clean_folder(tmp_path):
     assert sopd[-1]["step"] == summary["config"]["steps"] and all(0 < r["selected_frac"] <= 1 for r in sopd)
     assert "teacher model (qwen3_vl" in (run / "runs" / "sopd.log").read_text()
     assert "highest tempered entropy" in out and f"report: {run / 'report.md'}" in out
+    # what the README's journeys read after `make demo` is here (the full demo's checkpoint steps as --quick's)
+    missing = [p for p in demo_paths(QUICK) if not (run / p).exists()]
+    assert demo_paths(QUICK) and not missing, missing
+    # the README's teacher and query journeys, as written, on this demo's teacher and scenes
+    query = run_teacher_and_query(run, QUICK, monkeypatch, capsys)
+    (serve,) = [a for a in commands("teacher") if a[:3] == ["sopd", "teacher", "serve"]]
+    assert f"model {flag(serve, '--served-model-name')} " in query and "top alternatives" in query, query
 
 
 

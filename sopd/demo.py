@@ -55,13 +55,8 @@ class DemoConfig:
     teacher_lr: float = 3e-3
     warm_steps: int = 400  # SFT to its plateau: a weak start's samples are mostly off the task's format
     warm_lr: float = 3e-3
-    # After the warm start, the same updates for SFT-only and SOPD: three passes over the teacher's
-    # answers to the unlabelled prompts at batch 8. Each row's learning rate is its best of
-    # 3e-4 / 1e-3 / 3e-3 at this budget (benchmarks/transfer_remedies.py, docs/RESULTS.md).
-    steps: int = 375
-    lr: float = 3e-3  # SOPD's
-    sft_lr: float = 1e-3  # SFT-only's: 3e-3 overfits its 200 labels
-    on_policy_fraction: float = 0.25  # SOPD: a labelled or teacher-labelled record gets the student's own samples
+    steps: int = 100  # updates after the warm start, the same for SFT-only and SOPD
+    lr: float = 3e-4
     batch_size: int = 8
     samples_per_prompt: int = 2
     max_new_tokens: int = 160  # above the longest reference answer (117 tokens): no cut answers
@@ -173,21 +168,6 @@ def prepare_models(cfg: DemoConfig, root: Path, *, quiet: bool = False) -> tuple
     return files, models
 
 
-def label_unlabelled(cfg: DemoConfig, root: Path, files: dict[str, Path], url: str) -> Path:
-    """`sopd teacher label` of the unlabelled prompts (the teacher's greedy answers, each marked
-    as the teacher's), next to the labelled copies: SOPD's data folder."""
-    folder = root / "data" / "sopd"
-    args = ["teacher", "label", "--teacher", url, "--data", str(files["distil"] / "unlabelled.jsonl"),
-            "--out", str(folder / "teacher.jsonl"), "--max-new-tokens", str(cfg.max_new_tokens)]
-    key = [a if a != url else "SERVED-TEACHER" for a in args]
-    _say(f"4/5 the teacher labels the {sum(1 for _ in open(files['distil'] / 'unlabelled.jsonl'))} unlabelled prompts "
-         f"({'cached, not redone' if stages.cached(root / 'runs' / 'label', key) else 'running'}):\n       {shlex.join(['sopd', *args])}")
-    folder.mkdir(parents=True, exist_ok=True)
-    stages.run(root / "runs" / "label", args, key=key, quiet=True)
-    (folder / "labelled.jsonl").write_text((files["distil"] / "student.jsonl").read_text())
-    return folder
-
-
 def _query(url: str, files: dict[str, Path]) -> None:
     """The ad hoc query, on one held-out scene with its reference answer: where the teacher is unsure."""
     from sopd.query import query
@@ -217,7 +197,7 @@ def run_demo(cfg: DemoConfig, root: Path) -> dict:
     n = {k: sum(1 for _ in open(v)) for k, v in files.items() if v.is_file()}
     runs = root / "runs"
     models["sft"] = train_stage(cfg, runs / "sft", models["warm"], files["student"],
-                                ["--method", "sft", "--lr", str(cfg.sft_lr), "--max-steps", str(cfg.steps)],
+                                ["--method", "sft", "--lr", str(cfg.lr), "--max-steps", str(cfg.steps)],
                                 f"3/5 SFT-only student: {cfg.steps} more steps on the same {n['student']} labelled scenes",
                                 curves=files["validation"])
 
@@ -227,14 +207,11 @@ def run_demo(cfg: DemoConfig, root: Path) -> dict:
     with teacher_process(models["teacher"], log=root / "teacher-serve.log", timeout=300) as url:
         _say(f"teacher ready at {url}")
         _query(url, files)
-        mixed = label_unlabelled(cfg, root, files, url)
         models["sopd"] = train_stage(
-            cfg, runs / "sopd", models["warm"], mixed,
-            ["--method", "sopd", "--lr", str(cfg.lr), "--max-steps", str(cfg.steps),
-             "--on-policy-fraction", str(cfg.on_policy_fraction)],
+            cfg, runs / "sopd", models["warm"], files["distil"],
+            ["--method", "sopd", "--lr", str(cfg.lr), "--max-steps", str(cfg.steps)],
             f"4/5 SOPD student: {cfg.steps} steps from the warm start against the live teacher, on "
-            f"{n['student']} labelled (x{cfg.labelled_repeat}) + {n['unlabelled']} teacher-labelled prompts, "
-            f"{cfg.on_policy_fraction:.0%} of them on the student's own samples", teacher=url, curves=files["validation"])
+            f"{n['student']} labelled (x{cfg.labelled_repeat}) + {n['unlabelled']} unlabelled prompts", teacher=url, curves=files["validation"])
 
     _say(f"5/5 evaluating on {min(cfg.eval_records, n['test'])} held-out test scenes (greedy answers)")
     evaluator = stages.Evaluator(files["test"], limit=cfg.eval_records, max_new_tokens=cfg.max_new_tokens)
@@ -309,10 +286,8 @@ def write_report(summary: dict, root: Path) -> Path:
         "## What ran", "",
         f"- teacher: {cfg['teacher_steps']} SFT steps at lr {cfg['teacher_lr']} on the labelled pool;",
         f"- student warm start: {cfg['warm_steps']} SFT steps at lr {cfg['warm_lr']} on {cfg['student_labelled']} labelled scenes;",
-        f"- then {cfg['steps']} steps each: SFT only on the same labelled scenes (lr {cfg['sft_lr']}), or SOPD "
-        f"(lr {cfg['lr']}) against the served teacher on them and on its own answers to {cfg['unlabelled']} unlabelled "
-        f"prompts (`sopd teacher label`); {cfg['on_policy_fraction']:.0%} of the records get the student's own samples "
-        f"({cfg['samples_per_prompt']} each), the rest are trained on their answer at every position.",
+        f"- then {cfg['steps']} steps at lr {cfg['lr']}: SFT only on the same labelled scenes, or SOPD against the "
+        f"served teacher on them and {cfg['unlabelled']} unlabelled prompts ({cfg['samples_per_prompt']} samples each).",
         "- each stage's exact command is in its `stage.json` and at the top of its log (`runs/*.log`).", "",
         "## Figures", "",
         "![curves](figures/curves.png)", "",

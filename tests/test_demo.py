@@ -54,11 +54,6 @@ def test_quick_demo_from_a_clean_folder(tmp_path, monkeypatch, capsys):
     sopd = [r for r in read_jsonl(run / "runs" / "sopd" / "metrics.jsonl") if r["kind"] == "train"]
     assert sopd[-1]["step"] == summary["config"]["steps"] and all(0 < r["selected_frac"] <= 1 for r in sopd)
     assert "teacher model (qwen3_vl" in (run / "runs" / "sopd.log").read_text()
-    # ... on the teacher's own answers to the unlabelled prompts (sopd teacher label), a share of
-    # the records on the student's own samples
-    labelled = [json.loads(x) for x in (run / "data" / "sopd" / "teacher.jsonl").read_text().splitlines()]
-    assert labelled and all(r["teacher"]["model"] and r["messages"][-1]["role"] == "assistant" for r in labelled)
-    assert any(r["sampled_frac"] < 1 for r in sopd)
     assert "highest tempered entropy" in out and f"report: {run / 'report.md'}" in out
     # what the README's journeys read after `make demo` is here (the full demo's checkpoint steps as --quick's)
     missing = [p for p in demo_paths(QUICK) if not (run / p).exists()]

@@ -5,8 +5,8 @@ Every row continues the demo's warm start (or, where it says, its teacher-labell
 each evaluation is cached under WORK/diagnose/ (benchmarks/diagnose_transfer.py's folder, whose
 teacher labels it reuses), so a rerun redoes nothing that finished; `--rows` picks rows by regex.
 
-    .venv/bin/python benchmarks/transfer_remedies.py --work runs/demo --rows 'sft|kd' --seeds 0,1,2
-    .venv/bin/python benchmarks/transfer_remedies.py --work runs/demo --write docs/RESULTS.md
+    .venv/bin/python benchmarks/transfer_remedies.py --work runs/demo --rows . --write docs/RESULTS.md \
+        --fresh-test runs/demo/data/fresh-seed424242/test.jsonl   # every row, each with its own seeds
 
 The table gives mean ± sample sd over seeds and, for every row, its difference from the SFT-only row
 of the same budget in standard errors of the difference (SE = sqrt(sd_a^2/n_a + sd_b^2/n_b)).
@@ -46,6 +46,7 @@ class Row:
     data: str
     flags: tuple[str, ...]
     baseline: str | None = None  # slug of the SFT-only row with the same budget
+    seeds: tuple[int, ...] = (0,)  # the seeds it was run with (--seeds overrides)
 
     @property
     def needs_teacher(self) -> bool:
@@ -58,36 +59,26 @@ def _flags(method: str, lr: float, steps: int, *more: str) -> tuple[str, ...]:
 
 
 ROWS: dict[str, Row] = {
-    # SFT-only, its learning rate searched at the demo's 100 updates
-    "sft-lr3e-4": Row("SFT-only, lr 3e-4", "labelled", _flags("sft", 3e-4, 100)),
+    # SFT-only, its learning rate searched at the demo's 100 updates (lr 3e-4: diagnose_transfer.py's
+    # sequence-level KD table, 3 seeds)
     "sft-lr1e-3": Row("SFT-only, lr 1e-3", "labelled", _flags("sft", 1e-3, 100)),
     "sft-lr3e-3": Row("SFT-only, lr 3e-3", "labelled", _flags("sft", 3e-3, 100)),
     # no labels: the teacher's greedy answers to the 1,000 unlabelled prompts, one pass = 125 updates
     "kd-tanswers-lr1e-3": Row("KD on the teacher's answers (no labels), lr 1e-3", "teacher_answers",
-                              _flags("kd", 1e-3, 125), "sft-lr1e-3"),
+                              _flags("kd", 1e-3, 125), "sft-lr1e-3", seeds=(0, 1, 2)),
     "seqkd-tanswers-lr1e-3": Row("SFT on the teacher's answers (no labels), lr 1e-3", "teacher_answers",
                                  _flags("sft", 1e-3, 125), "sft-lr1e-3"),
-    "kd-tanswers-lr3e-3": Row("KD on the teacher's answers (no labels), lr 3e-3", "teacher_answers",
-                              _flags("kd", 3e-3, 125), "sft-lr1e-3"),
-    "kd-tanswers-lr1e-3-250": Row("KD on the teacher's answers (no labels), lr 1e-3, two passes", "teacher_answers",
-                                  _flags("kd", 1e-3, 250), "sft-lr1e-3"),
-    "kd-tanswers-lr1e-3-t1": Row("KD on the teacher's answers (no labels), lr 1e-3, lambda 1", "teacher_answers",
-                                 _flags("kd", 1e-3, 125, "--temperature", "1"), "sft-lr1e-3"),
-    "kd-tanswers+labels-lr1e-3": Row("KD on the teacher's answers and the 200 labels, lr 1e-3", "teacher_answers+labelled",
-                                     _flags("kd", 1e-3, 150), "sft-lr1e-3"),
     # three passes over the teacher's answers (375 updates), SFT-only at the same budget
-    "sft-lr3e-4-375": Row("SFT-only, lr 3e-4, 375 updates", "labelled", _flags("sft", 3e-4, 375)),
-    "sft-lr1e-3-375": Row("SFT-only, lr 1e-3, 375 updates", "labelled", _flags("sft", 1e-3, 375)),
+    "sft-lr1e-3-375": Row("SFT-only, lr 1e-3, 375 updates", "labelled", _flags("sft", 1e-3, 375), seeds=(0, 1, 2)),
     "sft-lr3e-3-375": Row("SFT-only, lr 3e-3, 375 updates", "labelled", _flags("sft", 3e-3, 375)),
     "kd-tanswers-lr3e-3-375": Row("KD on the teacher's answers (no labels), lr 3e-3, 375 updates", "teacher_answers",
-                                  _flags("kd", 3e-3, 375), "sft-lr1e-3-375"),
+                                  _flags("kd", 3e-3, 375), "sft-lr1e-3-375", seeds=(0, 1, 2)),
     "sopd-mixed-f0.25-lr1e-3-375": Row("SOPD, a quarter on-policy, on the labels x5 + the teacher's answers, lr 1e-3, 375 updates "
                                        "(run before references were kept whole: the mask applied to them too)",
-                                       "mixed", _flags("sopd", 1e-3, 375, "--on-policy-fraction", "0.25"), "sft-lr3e-3-375"),
+                                       "mixed", _flags("sopd", 1e-3, 375, "--on-policy-fraction", "0.25"), "sft-lr1e-3-375"),
     "sopd-mixed-f0.25-lr3e-3-375": Row("SOPD, a quarter on-policy, on the labels x5 + the teacher's answers, lr 3e-3, 375 updates",
-                                       "mixed", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25"), "sft-lr1e-3-375"),
-    # on-policy, the demo's data (labelled x5 + unlabelled)
-    "sopd-lr1e-3": Row("SOPD (defaults), lr 1e-3", "distil", _flags("sopd", 1e-3, 100), "sft-lr1e-3"),
+                                       "mixed", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25"), "sft-lr1e-3-375",
+                                       seeds=(0, 1)),
 }
 
 
@@ -117,10 +108,11 @@ def data_files(b: Bench) -> dict[str, Path]:
             "mixed": mixed_data(b, every)}
 
 
-def run_rows(b: Bench, slugs: list[str], seeds: list[int]) -> None:
+def run_rows(b: Bench, slugs: list[str], seeds: list[int] | None) -> None:
+    """Each row for `seeds` (default: the row's own), skipping what results.json holds."""
     out = b.results.setdefault("remedies", {})
     files = data_files(b)
-    todo = [(s, seed) for s in slugs for seed in seeds if f"{s}|{seed}" not in out]
+    todo = [(s, seed) for s in slugs for seed in (seeds or ROWS[s].seeds) if f"{s}|{seed}" not in out]
     if not todo:
         return
     teacher = None
@@ -144,7 +136,7 @@ def run_rows(b: Bench, slugs: list[str], seeds: list[int]) -> None:
             teacher.__exit__(None, None, None)
 
 
-def fresh_split(b: Bench, test: Path, slugs: list[str], seeds: list[int]) -> tuple[dict, dict]:
+def fresh_split(b: Bench, test: Path, slugs: list[str], seeds: list[int] | None) -> tuple[dict, dict]:
     """The same students scored on another test split (a `sopd data synth` from a seed the
     project never used): (results like `remedies`, the teacher's and warm start's)."""
     from sopd import stages
@@ -158,7 +150,7 @@ def fresh_split(b: Bench, test: Path, slugs: list[str], seeds: list[int]) -> tup
         r = evaluator(root / name, b.models[name])
         reference[name] = {k: r[k] for k in keep}
     for slug in slugs:
-        for seed in seeds:
+        for seed in seeds or ROWS[slug].seeds:
             run = b.root / "runs" / f"remedy-{slug}-seed{seed}"
             if f"{slug}|{seed}" not in out and (run / "stage.json").exists():
                 r = evaluator(root / run.name, stages.model_of(run))
@@ -203,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=ROOT / "runs" / "demo", help="the demo's run folder (reused)")
     ap.add_argument("--rows", default="", help="regex on the row slugs to run (default: none, only the table)")
-    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--seeds", default=None, help="comma-separated (default: each row's own)")
     ap.add_argument("--eval-records", type=int, default=300, help="test scenes scored (default 300)")
     ap.add_argument("--fresh-test", type=Path, default=None,
                     help="also score the rows' students on this test file (a split from an unused seed)")
@@ -215,13 +207,14 @@ def main(argv: list[str] | None = None) -> int:
     b = Bench(args.work, args.eval_records, DemoConfig().steps, DemoConfig().lr)  # every row names its own
     reference = {n: b.eval(n, b.models[n]) for n in ("teacher", "warm")}
     slugs = [s for s in ROWS if args.rows and re.search(args.rows, s)]
-    run_rows(b, slugs, [int(s) for s in args.seeds.split(",")])
+    seeds = [int(s) for s in args.seeds.split(",")] if args.seeds else None
+    run_rows(b, slugs, seeds)
     text = (f"Produced by `benchmarks/transfer_remedies.py` on {platform.machine()} ({os.cpu_count()} cores, CPU "
             f"only), {time.strftime('%Y-%m-%d')}, from the demo's teacher and warm start; "
             f"{reference['teacher']['n']} test scenes, greedy answers; mean ± sample sd over seeds.\n\n"
             + table(b.results.get("remedies", {}), reference))
     if args.fresh_test:
-        fresh, fresh_ref = fresh_split(b, args.fresh_test.resolve(), slugs or list(ROWS), [int(s) for s in args.seeds.split(",")])
+        fresh, fresh_ref = fresh_split(b, args.fresh_test.resolve(), slugs or list(ROWS), seeds)
         text += (f"\n\nThe same students on a fresh test split (`{args.fresh_test.parent.name}`, "
                  f"{fresh_ref['teacher']['n']} scenes):\n\n" + table(fresh, fresh_ref))
     print(text)

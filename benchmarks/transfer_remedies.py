@@ -79,6 +79,14 @@ ROWS: dict[str, Row] = {
     "sopd-mixed-f0.25-lr3e-3-375": Row("SOPD, a quarter on-policy, on the labels x5 + the teacher's answers, lr 3e-3, 375 updates",
                                        "mixed", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25"), "sft-lr1e-3-375",
                                        seeds=(0, 1)),
+    # taking the last row apart: no on-policy share; no labels; the on-policy share without labels
+    "sopd-mixed-f0-lr3e-3-375": Row("SOPD's loss on the references only (no samples), labels x5 + the teacher's answers, lr 3e-3",
+                                    "mixed", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0"), "sft-lr1e-3-375"),
+    "kd-mixed-lr3e-3-375": Row("KD on the labels x5 + the teacher's answers, lr 3e-3", "mixed",
+                               _flags("kd", 3e-3, 375), "sft-lr1e-3-375"),
+    "sopd-tanswers-f0.25-lr3e-3-375": Row("SOPD, a quarter on-policy, on the teacher's answers only (no labels, no SFT term), lr 3e-3",
+                                          "teacher_answers", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--sft-weight", "0"),
+                                          "sft-lr1e-3-375"),
 }
 
 

@@ -211,7 +211,10 @@ def plot_curves(jsonl: str | Path, png: str | Path) -> Path | None:
         ax.set_title(title, fontsize=10)
         ax.set_xlabel("step")
         ax.grid(alpha=0.3)
-    fig.tight_layout()
+    # Fixed margins, not tight_layout: that measures every tick label first, a third of the
+    # plot's cost, paid at the end of every run (measured; the panels' sizes never change).
+    w, h = 4 * cols, 3 * rows  # margins in inches: 0.9 left for tick labels, 0.5 below for "step"
+    fig.subplots_adjust(left=0.9 / w, right=1 - 0.2 / w, bottom=0.5 / h, top=1 - 0.3 / h, wspace=0.3, hspace=0.5)
     fig.savefig(png, dpi=100)
     plt.close(fig)
     return Path(png)

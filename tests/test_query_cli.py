@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import socket
 import subprocess
@@ -14,6 +15,7 @@ from transformers import AutoTokenizer
 
 from protocol.client import TeacherClient
 from protocol.schema import ImagePart, Message, TextPart
+from sopd.query import add_cli
 from teacher_fixtures import Reference, png_bytes, sha
 from teacher_server.engine import EngineConfig
 from teacher_server.serve import BackgroundServer, ServeConfig
@@ -125,18 +127,23 @@ def test_query_table_shows_every_token(server, tok, tiny_teacher):
 
 
 def test_query_unreachable_teacher_fails_clearly(tmp_path):
+    """It gives up at --timeout (1 s here, so the test does not wait out the default's retries),
+    and the default itself gives up well within the 40 s this test allows."""
     with socket.socket() as s:  # a port nobody listens on
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     url = f"http://127.0.0.1:{port}"
     t0 = time.monotonic()
-    r = sopd("--teacher", url, "--prompt", "x", "--answer", "y", "--json", timeout=90)
+    r = sopd("--teacher", url, "--prompt", "x", "--answer", "y", "--json", "--timeout", "1", timeout=90)
     elapsed = time.monotonic() - t0
     assert r.returncode != 0
     assert r.stdout.strip() == ""
     assert "error" in r.stderr.lower() and url in r.stderr
     assert "Traceback" not in r.stderr
     assert elapsed < 40, f"took {elapsed:.1f}s to give up"
+    parser = argparse.ArgumentParser()
+    add_cli(parser.add_subparsers())
+    assert parser.parse_args(["query", "--teacher", url, "--prompt", "x", "--answer", "y"]).timeout <= 30
 
 
 def test_query_url_without_scheme_fails_clearly():

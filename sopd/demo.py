@@ -66,9 +66,11 @@ class DemoConfig:
     seed: int = 0
 
 
-QUICK = DemoConfig(scenes=120, validation=8, student_labelled=24, unlabelled=24, labelled_repeat=1, teacher_steps=8,
-                   warm_steps=4, steps=4, batch_size=4, max_new_tokens=48, eval_records=12,
-                   curve_records=0)  # no evaluation during training: the smoke test pays for process starts
+# The smoke test pays for process starts (~10 s of imports each), not for steps: no evaluation
+# during training, and no warm-start stage (its command is the SFT-only stage's with other numbers).
+QUICK = DemoConfig(scenes=60, validation=8, student_labelled=16, unlabelled=8, labelled_repeat=1, image_size=64,
+                   teacher_steps=4, warm_steps=0, steps=2, batch_size=4, max_new_tokens=24, eval_records=8,
+                   curve_records=0)
 
 
 def prepare_data(cfg: DemoConfig, root: Path) -> dict[str, Path]:
@@ -159,10 +161,11 @@ def prepare_models(cfg: DemoConfig, root: Path, *, quiet: bool = False) -> tuple
                                ["--method", "sft", "--lr", str(cfg.teacher_lr), "--max-steps", str(cfg.teacher_steps)],
                                f"1/5 teacher SFT: tiny Qwen3-VL ({cfg.teacher_size}) on {n['teacher']} labelled scenes",
                                curves=files["validation"], eval_every=cfg.teacher_eval_every, quiet=quiet),
+        # warm_steps 0 (QUICK): the initial student is the warm start
         "warm": train_stage(cfg, runs / "warm", student_init, files["student"],
                             ["--method", "sft", "--lr", str(cfg.warm_lr), "--max-steps", str(cfg.warm_steps)],
                             f"2/5 student warm start: tiny Qwen2.5-VL ({cfg.student_size}), SFT on {n['student']} labelled scenes",
-                            quiet=quiet),
+                            quiet=quiet) if cfg.warm_steps else student_init,
     }
     return files, models
 

@@ -17,7 +17,8 @@ architectures:
 
 Every stage is one real command, printed before it runs and cached in the run folder (a finished
 stage with the same command is not redone: a second run reuses data and teacher). `--quick` is
-the same pipeline at smoke-test size (its numbers mean nothing); `--fresh` redoes every stage.
+the same pipeline at smoke-test size, the initial student as its warm start (its numbers mean
+nothing); `--fresh` redoes every stage.
 """
 
 from __future__ import annotations

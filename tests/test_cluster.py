@@ -110,8 +110,11 @@ def test_cluster_up_runs_to_the_end_and_leaves_nothing(tmp_path):
 
 
 @pytest.mark.slow
-def test_cluster_up_stops_everything_on_ctrl_c_mid_run(tmp_path):
-    run = Launch(tmp_path, "--teachers", "2", "--students", "2", "--steps", "200")
+def test_cluster_up_stops_everything_on_ctrl_c_mid_run(tiny_teacher, tiny_student, tmp_path):
+    # The session's xs models (the presets `cluster up` would pick): the launcher then never
+    # imports torch to name its cache folder (~5 s); the test above runs the default path.
+    run = Launch(tmp_path, "--teachers", "2", "--students", "2", "--steps", "200",
+                 "--teacher-model", str(tiny_teacher), "--student-model", str(tiny_student))
     try:
         run.wait_for(r"\[cluster\] step 1/200")  # replicas up, training started
         run.watch()

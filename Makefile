@@ -21,8 +21,14 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(PY) -m sopd.cli demo
 
+# `make test` leaves out the few multi-process end-to-end runs marked slow (the quick demo, DDP,
+# FSDP, kill-and-resume, `cluster up`): about 5 minutes of process starts on 2 cores. CI runs
+# both (.ci/run); a plain `pytest` runs everything.
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -m "not slow"
+
+test-slow: $(STAMP)
+	$(PY) -m pytest -q -m slow
 
 bench: $(STAMP)
 	$(PY) benchmarks/serving_overhead.py

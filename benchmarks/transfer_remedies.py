@@ -73,6 +73,8 @@ ROWS: dict[str, Row] = {
     "sft-lr3e-3-375": Row("SFT-only, lr 3e-3, 375 updates", "labelled", _flags("sft", 3e-3, 375)),
     "kd-tanswers-lr3e-3-375": Row("KD on the teacher's answers (no labels), lr 3e-3, 375 updates", "teacher_answers",
                                   _flags("kd", 3e-3, 375), "sft-lr1e-3-375", seeds=(0, 1, 2)),
+    "kd-tanswers-lr3e-3-625": Row("KD on the teacher's answers (no labels), lr 3e-3, 625 updates (five passes)", "teacher_answers",
+                                  _flags("kd", 3e-3, 625), "sft-lr1e-3-375"),
     "sopd-mixed-f0.25-lr1e-3-375": Row("SOPD, a quarter on-policy, on the labels x5 + the teacher's answers, lr 1e-3, 375 updates "
                                        "(run before references were kept whole: the mask applied to them too)",
                                        "mixed", _flags("sopd", 1e-3, 375, "--on-policy-fraction", "0.25"), "sft-lr1e-3-375"),
@@ -87,6 +89,13 @@ ROWS: dict[str, Row] = {
     "sopd-tanswers-f0.25-lr3e-3-375": Row("SOPD, a quarter on-policy, on the teacher's answers only (no labels, no SFT term), lr 3e-3",
                                           "teacher_answers", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--sft-weight", "0"),
                                           "sft-lr1e-3-375"),
+    "sopd-tanswers-f0-lr3e-3-375": Row("SOPD's loss (JSD) on the teacher's answers only, no samples, lr 3e-3",
+                                       "teacher_answers", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0", "--sft-weight", "0"),
+                                       "sft-lr1e-3-375"),
+    "sopd-tanswers-f0.25-prefix0.4-lr3e-3-375": Row(
+        "SOPD, a quarter on-policy, the samples supervised on their first 40% only, on the teacher's answers, lr 3e-3",
+        "teacher_answers", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--sft-weight", "0", "--distill-prefix", "0.4"),
+        "sft-lr1e-3-375"),
 }
 
 

@@ -42,7 +42,6 @@ GRAD_FLOOR = {False: 5e-2, True: 1e-3}
 _REFERENCE: dict = {}  # (method, full) -> the student's first step against the other model
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("role,method,full", [
     ("student", "kd", False), ("student", "jsd", False), ("teacher", "kd", False), ("teacher", "jsd", False),
     ("teacher", "jsd", True),

@@ -102,7 +102,6 @@ def test_row_sampler_draws_the_tempered_nucleus():
     assert int(greedy.argmax()) == 0 and greedy[0, 5] == float("-inf")
 
 
-@pytest.mark.slow
 def test_an_image_pad_loving_student_trains_and_never_samples_it(tiny_student, teacher, data_dir, tmp_path):  # noqa: F811
     """Every token carries a constant direction that the tied head reads as a vote for
     `<|image_pad|>`: unconstrained, the student samples nothing else (and one such answer crashes

@@ -247,7 +247,6 @@ def test_superset_teacher_is_accepted_by_default_and_refused_when_strict(tiny_st
 # ---------------------------------------------------------------------------------------------
 
 
-@pytest.mark.slow
 def test_sopd_reduces_the_heldout_divergence(tiny_student, teacher, data_dir, tmp_path):
     out = tmp_path / "run"
     # The paper's loss (tau 1.5, no anchors): on random tiny models the SFT anchor pulls towards
@@ -269,7 +268,6 @@ def test_sopd_reduces_the_heldout_divergence(tiny_student, teacher, data_dir, tm
     assert [p.name for p in checkpoint.list_checkpoints(out)] == ["step_000015", "step_000030"]
 
 
-@pytest.mark.slow
 def test_gradient_accumulation_equals_one_big_batch(tiny_student, teacher, data_dir, tmp_path):
     """2 micro-batches of 2 prompts give the step of one batch of 4: the loss is normalised by the
     selected tokens of the whole step, once."""
@@ -366,7 +364,6 @@ def test_resume_after_a_kill_matches_the_uninterrupted_run(tiny_student, teacher
         assert a["lr"] == pytest.approx(b["lr"], rel=1e-9)
 
 
-@pytest.mark.slow
 def test_teacher_restart_mid_run_loses_no_step(tiny_student, tiny_teacher, data_dir, tmp_path):
     server = start_teacher(tiny_teacher)
     port, out, restarted = server.port, tmp_path / "run", []
@@ -393,7 +390,6 @@ def test_teacher_restart_mid_run_loses_no_step(tiny_student, tiny_teacher, data_
     assert checkpoint.read_trainer_state(checkpoint.resolve(out))["step"] == 10
 
 
-@pytest.mark.slow
 def test_teacher_gone_past_the_deadline_stops_with_a_checkpoint(tiny_student, tiny_teacher, data_dir, tmp_path, capsys):
     server = start_teacher(tiny_teacher)
     out = tmp_path / "run"
@@ -417,7 +413,6 @@ def test_teacher_gone_past_the_deadline_stops_with_a_checkpoint(tiny_student, ti
     assert state["data"] == batches.state_dict()
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("how", ["refused", "lengths"])
 def test_a_teacher_refusal_stops_with_a_checkpoint_and_exit_2(tiny_student, teacher, data_dir, tmp_path, monkeypatch,
                                                               capsys, how):
@@ -457,7 +452,6 @@ def test_every_exit_code_is_in_the_help(capsys):
     assert EXIT_CODES.splitlines()[1] in shown  # the epilog as written (RawDescriptionHelpFormatter)
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize(
     "overrides",
     [
@@ -484,7 +478,6 @@ def test_methods_run_and_resume(tiny_student, teacher, data_dir, tmp_path, overr
         assert (checkpoint.resolve(out) / "model" / "adapter_config.json").is_file()
 
 
-@pytest.mark.slow
 def test_on_policy_fraction_mixes_reference_and_own_answers(tiny_student, teacher, data_dir, tmp_path):
     """GKD's lmbda per record: at 0 an on-policy method trains on the references (fkl equals kd
     step for step); at 0.5 some of each, drawn alike in a rerun; a teacher's answer as the
@@ -512,7 +505,6 @@ def test_on_policy_fraction_mixes_reference_and_own_answers(tiny_student, teache
     assert runs["own-labels"][0]["selected_frac"] == 1.0
 
 
-@pytest.mark.slow
 def test_sopd_defaults_log_tau_anchor_and_rollout_health_and_resume_them(tiny_student, teacher, data_dir, tmp_path):
     """The default sopd: automatic tau (none before the first step's entropies, then a number),
     the SFT anchor on the labelled records, the rollouts' health; a resume continues the tau."""
@@ -530,7 +522,6 @@ def test_sopd_defaults_log_tau_anchor_and_rollout_health_and_resume_them(tiny_st
     assert state["objective"]["auto_tau"]["log_tau"] is not None and len(state["guard"]["history"]) == 3
 
 
-@pytest.mark.slow
 def test_collapse_guard_stops_with_a_checkpoint(tiny_student, teacher, data_dir, tmp_path, monkeypatch, capsys):
     """A guard whose band nothing fits (every step unhealthy) stops the run with exit 4 and a
     checkpoint after `patience` steps; the message says what to do."""

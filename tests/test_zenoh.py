@@ -255,7 +255,6 @@ def test_a_client_that_never_closes_still_exits(pool):
     assert out.stdout.strip() == pool.model.name
 
 
-@pytest.mark.slow
 def test_a_student_trains_over_zenoh_with_the_losses_of_http(pool, tiny_student, data_dir, tmp_path):  # noqa: F811
     from student_worker.train import train
 

@@ -20,16 +20,20 @@ from pathlib import Path
 
 TOKEN_ENV = "SOPD_TEACHER_TOKEN"
 TOKEN_FILE_ENV = "SOPD_TEACHER_TOKEN_FILE"
+# The student's server (`sopd student serve`) reads its own pair: a robot that may ask the student
+# for actions has no business scoring with the teacher, so the two secrets are kept apart.
+STUDENT_TOKEN_ENV = "SOPD_STUDENT_TOKEN"
+STUDENT_TOKEN_FILE_ENV = "SOPD_STUDENT_TOKEN_FILE"
 
 
 class TokenError(ValueError):
     """A token file that cannot be read, or a token that is empty."""
 
 
-def read_token(token_file: str | Path | None = None) -> str | None:
-    """The token from `token_file`, else $SOPD_TEACHER_TOKEN_FILE, else $SOPD_TEACHER_TOKEN; None if
-    none is set. Raises TokenError naming the file (never the token) when it is unusable."""
-    path = token_file or os.environ.get(TOKEN_FILE_ENV) or None
+def read_token(token_file: str | Path | None = None, *, env: str = TOKEN_ENV, file_env: str = TOKEN_FILE_ENV) -> str | None:
+    """The token from `token_file`, else $`file_env`, else $`env` (default the teacher's pair); None
+    if none is set. Raises TokenError naming the file (never the token) when it is unusable."""
+    path = token_file or os.environ.get(file_env) or None
     if path is not None:
         try:
             token = Path(path).read_text().strip()
@@ -38,11 +42,11 @@ def read_token(token_file: str | Path | None = None) -> str | None:
         if not token:
             raise TokenError(f"bearer token file {path} is empty")
         return token
-    token = os.environ.get(TOKEN_ENV)
+    token = os.environ.get(env)
     if token is None:
         return None
     if not token.strip():
-        raise TokenError(f"${TOKEN_ENV} is set but empty")
+        raise TokenError(f"${env} is set but empty")
     return token.strip()
 
 

@@ -46,6 +46,10 @@ def build_parser() -> argparse.ArgumentParser:
         from student_worker import train
 
         train.add_cli(student)
+    if _wants(("student", "serve")):  # the student as a policy over HTTP (composes both sides: sopd/)
+        from sopd import student_serve
+
+        student_serve.add_cli(student)
     if _wants(("eval",)):
         from student_worker import task_eval
 

@@ -65,12 +65,15 @@ def load_image(data: bytes) -> Image.Image:
         return img.convert("RGB")
 
 
-def render_prompt(record: Record, processor) -> StudentPrompt:
-    """Apply the student's chat template (with the generation prompt) and its image processor."""
+def render_prompt(record: Record, processor, image_bytes: Sequence[bytes] | None = None) -> StudentPrompt:
+    """Apply the student's chat template (with the generation prompt) and its image processor.
+    image_bytes: the images of the record's image parts, when they are not files (the student's
+    server gets them in a request); default: read from `record.images`."""
     vision = is_vision_processor(processor)
-    if record.images and not vision:
+    # read once: the teacher gets these bytes too
+    data = tuple(image_bytes) if image_bytes is not None else tuple(p.read_bytes() for p in record.images)
+    if data and not vision:
         raise DataError(f"{record.source}: the record has images but the student is a text-only model")
-    data = tuple(p.read_bytes() for p in record.images)  # read once: the teacher gets these bytes too
     messages, _ = teacher_messages(record, data)
     text = processor.apply_chat_template(template_chat(messages, vision), add_generation_prompt=True, tokenize=False)
     if not vision:

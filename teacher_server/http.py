@@ -61,8 +61,10 @@ class BearerAuth:
 
     OPEN = frozenset({"/healthz", "/readyz"})
 
-    def __init__(self, app, token: str):
-        self.app, self.token = app, token
+    def __init__(self, app, token: str, *, who: str = "this teacher",
+                 hint: str = f"clients: --teacher-token-file or ${auth.TOKEN_ENV}"):
+        # who / hint: the 401's wording, so the student's server (sopd/student_serve.py) reuses this class
+        self.app, self.token, self.who, self.hint = app, token, who, hint
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http" or scope["path"] in self.OPEN:
@@ -74,8 +76,8 @@ class BearerAuth:
         if why:
             message, challenge = "the bearer token is wrong", f'Bearer realm="sopd", error="{why}"'
         else:
-            message, challenge = "this teacher needs a bearer token: send Authorization: Bearer <token>", 'Bearer realm="sopd"'
-        error = SopdError(ErrorCode.UNAUTHORIZED, message + f" (clients: --teacher-token-file or ${auth.TOKEN_ENV})")
+            message, challenge = f"{self.who} needs a bearer token: send Authorization: Bearer <token>", 'Bearer realm="sopd"'
+        error = SopdError(ErrorCode.UNAUTHORIZED, f"{message} ({self.hint})")
         await _error(error, {"WWW-Authenticate": challenge})(scope, receive, send)
 
 
@@ -210,6 +212,14 @@ async def _internal(request: Request, e: Exception) -> JSONResponse:
     return _error(SopdError(ErrorCode.INTERNAL, f"{type(e).__name__}: {e}"))
 
 
+def add_error_handlers(app: FastAPI) -> None:
+    """Every exception of `app` as the typed error reply with its status (`HTTP_STATUS`): the
+    teacher's app and the student's (sopd/student_serve.py) map errors in this one place."""
+    app.add_exception_handler(SopdError, _sopd_error)
+    app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(Exception, _internal)
+
+
 # ---------------------------------------------------------------------------------------------
 # The app: the service (its model loaded in the background), the router and the error handlers
 # ---------------------------------------------------------------------------------------------
@@ -235,9 +245,7 @@ def create_app(service: TeacherService, token: str | None = None) -> FastAPI:
     app.state.service = service
     app.openapi = lambda: _openapi(app)
     app.include_router(router)
-    app.add_exception_handler(SopdError, _sopd_error)
-    app.add_exception_handler(RequestValidationError, _validation_error)
-    app.add_exception_handler(Exception, _internal)
+    add_error_handlers(app)
     if token:
         app.add_middleware(BearerAuth, token=token)
     return app

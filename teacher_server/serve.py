@@ -44,22 +44,33 @@ def bind(host: str, port: int) -> socket.socket:
     return sock
 
 
-def _uvicorn(service: TeacherService, token: str | None, log_level: str = "info") -> uvicorn.Server:
-    app = create_app(service, token)
+def uvicorn_server(app, log_level: str = "info") -> uvicorn.Server:
+    """uvicorn around `app` as every sopd server runs it: its lifespan on (the model loads there),
+    30 s to drain on SIGTERM, no access log."""
     return uvicorn.Server(
         uvicorn.Config(app, log_level=log_level, timeout_graceful_shutdown=30, access_log=False, lifespan="on")
     )
 
 
-class BackgroundServer:
-    """A real teacher server on a free loopback port, run on a thread; `with` stops it."""
+def write_port_file(path: Path, port: int) -> None:
+    """The bound port, written whole (a temp file renamed) so a reader never sees half of it."""
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(str(port))
+    tmp.rename(path)
 
-    def __init__(self, config: ServeConfig, *, ready_timeout: float = 120.0, log_level: str = "warning"):
+
+class BackgroundServer:
+    """A real teacher server on a free loopback port, run on a thread; `with` stops it.
+
+    app: serve this app instead of the teacher's on `config`'s host and port (the student's server,
+    sopd/student_serve.py); it must answer `/readyz` as the teacher's does."""
+
+    def __init__(self, config: ServeConfig, *, ready_timeout: float = 120.0, log_level: str = "warning", app=None):
         self.sock = bind(config.host, config.port)
         self.port = self.sock.getsockname()[1]
         self.url = f"http://{config.host}:{self.port}"
-        self.service = TeacherService(config)
-        self.server = _uvicorn(self.service, config.token, log_level)
+        self.service = TeacherService(config) if app is None else None
+        self.server = uvicorn_server(app or create_app(self.service, config.token), log_level)
         self.server.install_signal_handlers = lambda: None  # not the main thread
         self.thread = threading.Thread(target=lambda: asyncio.run(self.server.serve(sockets=[self.sock])), daemon=True)
         self.thread.start()
@@ -224,9 +235,7 @@ def serve_main(args: argparse.Namespace) -> int:
     sock = bind(config.host, config.port)
     port = sock.getsockname()[1]
     if args.port_file:
-        tmp = args.port_file.with_suffix(".tmp")
-        tmp.write_text(str(port))
-        tmp.rename(args.port_file)
+        write_port_file(args.port_file, port)
     log.info("listening on http://%s:%d (model loads in the background; /readyz says when)", config.host, port)
     # uvicorn drains on SIGTERM, restores the previous handler and re-raises the signal; with the
     # default handler that is exit -15. A drained shutdown is a clean one: make the re-raise a no-op.
@@ -238,7 +247,7 @@ def serve_main(args: argparse.Namespace) -> int:
         server.should_exit = True
 
     service = TeacherService(config, on_load_error=load_failed)
-    server = _uvicorn(service, config.token, args.log_level)
+    server = uvicorn_server(create_app(service, config.token), args.log_level)
     if zenoh_on:
         return _serve_zenoh(args, service, (server, sock))
     server.run(sockets=[sock])

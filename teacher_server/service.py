@@ -22,6 +22,7 @@ import time
 from collections.abc import AsyncIterable, Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import Any, TypeVar
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from pydantic import ValidationError
@@ -45,6 +46,7 @@ from teacher_server.batcher import Batcher
 from teacher_server.engine import EngineConfig, Prepared, PreparedGeneration, TeacherEngine
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 
 @dataclass
@@ -55,6 +57,43 @@ class ServiceConfig:
     max_body_bytes: int | None = 256 << 20  # a request body, on every transport; None: no transport (LocalTeacher)
     max_wait_ms: float = 2.0  # longest a request waits for batch-mates
     max_queue: int = 1024  # requests queued or on the device before OVERLOADED
+
+
+async def load_off_loop(factory: Callable[[Any], T], config: Any, on_load_error: Callable[[str], None] | None) -> tuple[T | None, str | None]:
+    """`factory(config)` on a thread, so health answers while a model loads -> (what it built,
+    None), or (None, why it failed) once logged and told to `on_load_error` (a server exits on it).
+    The teacher's service and the student's (sopd/student_serve.py) load this way."""
+    try:
+        return await asyncio.to_thread(factory, config), None
+    except Exception as e:  # noqa: BLE001 - reported by /readyz and every request
+        log.exception("model failed to load")
+        error = f"{type(e).__name__}: {e}"
+        if on_load_error is not None:
+            on_load_error(error)
+        return None, error
+
+
+def check_body_size(size: int | str, limit: int | None) -> None:
+    """PAYLOAD_TOO_LARGE for a body over `limit` bytes (None: no limit; a declared size may be any header text)."""
+    if limit is not None and str(size).isdigit() and int(size) > limit:
+        raise SopdError(ErrorCode.PAYLOAD_TOO_LARGE, f"body is {size} bytes, over the limit of {limit}")
+
+
+async def read_body(body: bytes | AsyncIterable[bytes], declared_size: str | None, limit: int | None) -> bytes:
+    """The request body, refused (PAYLOAD_TOO_LARGE) as soon as it is over `limit`: by its declared
+    size (Content-Length) before a byte is read, else counted as the chunks arrive."""
+    if isinstance(body, bytes):
+        check_body_size(len(body), limit)
+        return body
+    if declared_size is not None:
+        check_body_size(declared_size, limit)
+    chunks, size = [], 0
+    async for chunk in body:  # a chunked upload has no Content-Length: count as it comes
+        size += len(chunk)
+        if limit is not None and size > limit:
+            raise SopdError(ErrorCode.PAYLOAD_TOO_LARGE, f"body is over the limit of {limit} bytes")
+        chunks.append(chunk)
+    return b"".join(chunks)
 
 
 class Metrics:
@@ -106,13 +145,8 @@ class TeacherService:
 
     async def load(self) -> None:
         """Load the engine off the event loop (health answers meanwhile), then start the batcher."""
-        try:
-            engine = await asyncio.to_thread(self.engine_factory, self.config.engine)
-        except Exception as e:  # noqa: BLE001 - reported by /readyz and every request
-            log.exception("model failed to load")
-            self.load_error = f"{type(e).__name__}: {e}"
-            if self.on_load_error is not None:
-                self.on_load_error(self.load_error)
+        engine, self.load_error = await load_off_loop(self.engine_factory, self.config.engine, self.on_load_error)
+        if engine is None:
             return
         await self.start(engine)
         log.info("ready: %s", engine.name)
@@ -213,23 +247,10 @@ class TeacherService:
 
     def check_body_size(self, size: int | str) -> None:
         """PAYLOAD_TOO_LARGE for a body over `max_body_bytes` (a declared size may be any header text)."""
-        limit = self.config.max_body_bytes
-        if limit is not None and str(size).isdigit() and int(size) > limit:
-            raise SopdError(ErrorCode.PAYLOAD_TOO_LARGE, f"body is {size} bytes, over the limit of {limit}")
+        check_body_size(size, self.config.max_body_bytes)
 
     async def _read_body(self, body: bytes | AsyncIterable[bytes], declared_size: str | None) -> bytes:
-        if isinstance(body, bytes):
-            self.check_body_size(len(body))
-            return body
-        if declared_size is not None:
-            self.check_body_size(declared_size)
-        chunks, size, limit = [], 0, self.config.max_body_bytes
-        async for chunk in body:  # a chunked upload has no Content-Length: count as it comes
-            size += len(chunk)
-            if limit is not None and size > limit:
-                raise SopdError(ErrorCode.PAYLOAD_TOO_LARGE, f"body is over the limit of {limit} bytes")
-            chunks.append(chunk)
-        return b"".join(chunks)
+        return await read_body(body, declared_size, self.config.max_body_bytes)
 
     # ---- the other replies -------------------------------------------------------------------
 

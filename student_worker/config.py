@@ -35,6 +35,7 @@ from student_worker.loss.objective import NORMALIZE
 from student_worker.loss.selection import SELECTIONS as RULES
 
 SELECTIONS = ("auto", *RULES)  # auto: the method's own rule
+SELF_TEACHER = "self"  # --teacher self: the student is its own teacher (opsd), in the trainer's process
 SCHEDULES = ("cosine", "linear", "constant")
 PARALLEL = ("ddp", "fsdp")
 EVAL_ANSWERS = ("auto", "reference", "sampled")
@@ -73,7 +74,7 @@ def _f(default, help: str = "", **kw):
 class TrainConfig:
     # ---- what to train, against whom, on what -------------------------------------------------
     model: str | None = _f(None, "student model folder (Hugging Face format)", metavar="DIR")
-    teacher: str | None = _f(None, "teacher address (http://host:port or zenoh:ENDPOINT), or a comma-separated list of them; or local:DIR to load the teacher model folder DIR into this process (no server; each rank its own copy). Not needed for sft", metavar="ADDR")
+    teacher: str | None = _f(None, "teacher address (http://host:port or zenoh:ENDPOINT), or a comma-separated list of them; or local:DIR to load the teacher model folder DIR into this process (no server; each rank its own copy); or self (opsd: the student itself, given the reference answer). Not needed for sft", metavar="ADDR")
     data: str | None = _f(None, "training data: a JSONL file or a folder of JSONL files", metavar="DATA")
     out: str | None = _f(None, "output folder: checkpoints, metrics.jsonl, curves.png", metavar="DIR")
     eval_data: str | None = _f(None, "held-out JSONL: the training divergence on fixed answers to it is logged as eval_loss", metavar="DATA")
@@ -158,6 +159,11 @@ class TrainConfig:
                 raise ConfigError(f"{name}: required (--{_flag(name)} or `{name}:` in the YAML file)")
         if self.needs_teacher and not self.teacher:
             raise ConfigError(f"teacher: required for method {self.method!r} (--teacher ADDRESS[,ADDRESS...] or local:DIR); only sft trains without one")
+        if self.teacher == SELF_TEACHER and not (self.method in METHODS and METHODS[self.method].privileged):
+            raise ConfigError(f"teacher: self is the student given the reference answer, for --method opsd; with {self.method!r} "
+                              "it would see what the student sees and every divergence would be zero")
+        if self.teacher == SELF_TEACHER and self.parallel == "fsdp":
+            raise ConfigError("teacher: self scores with the student's whole weights; FSDP shards them (use --parallel ddp)")
         for name, spec in _fields().items():
             choices, value = spec.metadata.get("choices"), getattr(self, name)
             for v in (value if isinstance(value, list) else [value]) if choices else ():  # a list field: each entry

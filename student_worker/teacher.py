@@ -3,7 +3,10 @@
 `attach` is what the recipe calls at set-up; `TeacherScorer` sends a micro-batch's requests and
 joins their replies (`timed_score` is one request). The teacher is either a
 `protocol.client.TeacherClient` (HTTP or zenoh addresses) or, for `local:DIR`, a
-`teacher_server.local.LocalTeacher` (the engine in this process) with the same interface.
+`teacher_server.local.LocalTeacher` (the engine in this process) with the same interface. For
+`--teacher self` (OPSD) the teacher is the student itself: `SelfScorer`, with the same
+submit/join, and no service at all. A privileged method's teacher prompt (`privileged_record`: the
+reference answer added) is built here, for a served teacher and the student-as-teacher alike.
 
 How a failed join ends the step (`StepAborted.reason`), and so the run's exit code:
 
@@ -17,6 +20,8 @@ How a failed join ends the step (`StepAborted.reason`), and so the run's exit co
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import time
 from collections.abc import Callable
 from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
@@ -33,12 +38,16 @@ from protocol.errors import ErrorCode, SopdError
 from protocol.fingerprint import compare, fingerprint, tokenizer_vocab
 from protocol.schema import ScoreReply, TeacherInfo
 from student_worker import distributed as dist_utils
-from student_worker.config import ConfigError, TrainConfig
-from student_worker.loss import TeacherTargets
+from student_worker.config import SELF_TEACHER, ConfigError, TrainConfig
+from models.distributions import entropy, tempered_logprobs
+from student_worker.data import DataError, Record
+from student_worker.loss import METHODS, TeacherTargets
 from student_worker.metrics import StepTotals
-from student_worker.rollout import MicroBatch, teacher_messages
+from student_worker.rollout import MicroBatch, answer_logits, build_answer_batch, render_prompt, teacher_messages
 
 SHOWN_EXTRA_IDS = 8  # a warning names at most this many teacher-only ids
+# OPSD's privileged context, after the prompt's last user turn; only the teacher's prompt has it
+PRIVILEGED_CONTEXT = "\n\nA correct answer, for reference:\n{reference}\n\nNow give your own answer."
 
 
 class AttachError(RuntimeError):
@@ -206,8 +215,10 @@ class TeacherScorer:
 
     def submit(self, mb: MicroBatch, records) -> None:
         """One request per prompt of `mb` (`records`: the list its prompts index), in flight."""
+        privileged = METHODS[self.cfg.method].privileged  # OPSD from a served frozen copy
         for prompt, answers in zip(mb.prompts, mb.answers):
-            messages, images = teacher_messages(records[prompt.index], prompt.image_bytes)
+            record = records[prompt.index]
+            messages, images = teacher_messages(privileged_record(record) if privileged else record, prompt.image_bytes)
             mb.futures.append(self.pool.submit(timed_score, self.client, messages, answers, images, self.cfg))
 
     def join(self, mb: MicroBatch, totals: StepTotals | None = None) -> TeacherTargets:
@@ -270,6 +281,66 @@ class TeacherScorer:
         """Cancel what is queued; the client's close ends retry loops still running on the pool."""
         self.pool.shutdown(wait=False, cancel_futures=True)
         self.client.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# OPSD: the privileged prompt, and the student as its own teacher
+# ---------------------------------------------------------------------------------------------
+
+
+def privileged_record(record: Record) -> Record:
+    """The record as OPSD's teacher sees it: its reference answer appended to the last user turn
+    (`PRIVILEGED_CONTEXT`); the student's own prompt never holds it."""
+    if record.reference is None:
+        raise DataError(f"{record.source}: no reference answer, which an OPSD teacher needs in its prompt")
+    last = max(i for i, m in enumerate(record.prompt) if m["role"] == "user")
+    hint = {"type": "text", "text": PRIVILEGED_CONTEXT.format(reference=record.reference)}
+    prompt = [{**m, "content": [*m["content"], hint]} if i == last else m for i, m in enumerate(record.prompt)]
+    return dataclasses.replace(record, prompt=prompt)
+
+
+class SelfScorer:
+    """`--teacher self`: the student is its own teacher (OPSD), with `TeacherScorer`'s submit/join.
+
+    The teacher's prompt is the record's with its reference answer (`privileged_record`), rendered
+    by the student's processor; its forward is the student's current weights on that prompt and
+    the student's answers, under `torch.no_grad`: the targets are constants of the loss, and every
+    gradient comes from the student's own forward on the plain prompt. The targets are the full
+    tempered log-probs (one vocabulary: the divergence is exact, no top-k). `submit` only renders:
+    `join` runs the forward after the student's (the same weights on the same device; running
+    both at once gains nothing). One extra forward per micro-batch, no second model in memory.
+
+    model: the unwrapped student (FSDP refused by the config: its shards are not whole weights).
+    privileged=False: the teacher gets the student's very prompt: self-distillation on identical
+    inputs, where every divergence is zero (the tests' check).
+    """
+
+    endpoints = (SELF_TEACHER,)
+
+    def __init__(self, model, processor, cfg: TrainConfig, *, pad_id: int, device: torch.device,
+                 autocast: Callable[[], contextlib.AbstractContextManager] = contextlib.nullcontext, privileged: bool = True):
+        self.model, self.processor, self.cfg = model, processor, cfg
+        self.pad_id, self.device, self.autocast, self.privileged = pad_id, device, autocast, privileged
+        self._prompts: dict[int, list] = {}  # id(micro-batch) -> the teacher's prompts, from submit to join
+
+    def submit(self, mb: MicroBatch, records) -> None:
+        self._prompts[id(mb)] = [render_prompt(privileged_record(records[p.index]) if self.privileged else records[p.index],
+                                               self.processor, p.image_bytes) for p in mb.prompts]
+
+    def join(self, mb: MicroBatch, totals: StepTotals | None = None) -> TeacherTargets:
+        """The teacher's targets for the answers of `mb`, in answer order."""
+        t0 = time.perf_counter()
+        batch = build_answer_batch(self._prompts.pop(id(mb)), mb.answers, self.pad_id, self.device)
+        with torch.no_grad(), self.autocast():
+            logp = tempered_logprobs(answer_logits(self.model, batch), self.cfg.temperature)
+        if totals is not None:
+            totals.teacher_ms += (time.perf_counter() - t0) * 1e3
+            totals.n_requests += len(mb.prompts)
+        return TeacherTargets(logprobs=logp, entropy=entropy(logp), sampled_logprob=logp.gather(1, batch.targets[:, None])[:, 0],
+                              temperature=self.cfg.temperature)
+
+    def close(self) -> None:
+        self._prompts.clear()
 
 
 def _length_mismatch(mb: MicroBatch) -> SopdError | None:

@@ -43,7 +43,7 @@ from protocol.errors import SopdError
 from models.special_tokens import forbidden_answer_ids
 from student_worker import checkpoint, run_folder, teacher, tracking
 from student_worker import distributed as dist_utils
-from student_worker.config import ConfigError, TrainConfig, from_args, launch_command
+from student_worker.config import SELF_TEACHER, ConfigError, TrainConfig, from_args, launch_command
 from student_worker.collapse import CollapseGuard, RolloutStats, rollout_sums, sampled_nll
 from student_worker.data import DataError, ShardedBatches, load_records, require_references
 from student_worker.heldout import HeldOut
@@ -152,6 +152,8 @@ class Recipe:
         self.eval_records = load_records(cfg.eval_data, limit=cfg.eval_max_records) if cfg.eval_data else []
         if not cfg.on_policy:
             require_references(self.records, f"--method {cfg.method} trains on the dataset's answers")
+        if METHODS[cfg.method].privileged:
+            require_references(self.records + self.eval_records, f"--method {cfg.method}'s teacher reads each record's reference answer")
         if cfg.eval_answers == "reference" or (cfg.eval_answers == "auto" and not cfg.on_policy):
             require_references(self.eval_records, "the held-out divergence is taken on the reference answers")
         steps_per_epoch = self.batches.batches_per_epoch // cfg.grad_accum
@@ -174,7 +176,7 @@ class Recipe:
         student must never sample (none for methods without a teacher)."""
         cfg = self.cfg
         self.suppress: set[int] = set()
-        if not METHODS[cfg.method].needs_teacher:
+        if not METHODS[cfg.method].needs_teacher or cfg.teacher == SELF_TEACHER:  # self: set with the student (step 5)
             return
         client, info, attachment = teacher.attach(cfg, self.device, self.tokenizer, student_rows=self.student_rows,
                                                   needs_images=self.needs_images)
@@ -198,6 +200,8 @@ class Recipe:
             max_new_tokens=cfg.max_new_tokens, eos_ids=self.eos_ids, pad_id=self.pad_id,
             suppress_ids=tuple(sorted(self.suppress | set(forbidden_answer_ids(self.tokenizer)))), synced_gpus=self.fsdp,
         )
+        if cfg.teacher == SELF_TEACHER:  # OPSD: the student, given the reference answer, is its own teacher
+            self.scorer = teacher.SelfScorer(self.hf, self.processor, cfg, pad_id=self.pad_id, device=self.device, autocast=self.autocast)
 
     def _setup_loss(self) -> None:
         """The objective of the method (sft: `sft_loss`; a sum, divided once per step) and the

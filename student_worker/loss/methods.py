@@ -19,6 +19,8 @@ class Method:
     unselected_weight: w, the weight of the positions the selection leaves out (0 = none count)
     sft_weight: the weight of a cross-entropy term on the reference answers of labelled records
         (on-policy methods; 0 = none)
+    privileged: the teacher's prompt holds the record's reference answer, which the student's does
+        not (OPSD; every record needs one)
     """
 
     divergence: str | None
@@ -26,6 +28,7 @@ class Method:
     on_policy: bool
     unselected_weight: float = 0.0
     sft_weight: float = 0.0
+    privileged: bool = False
 
     @property
     def needs_teacher(self) -> bool:
@@ -46,6 +49,9 @@ METHODS: dict[str, Method] = {
     # speculative KD (student_worker/speculative.py): the student's drafts, vetted by the teacher's
     # top-K (--skd-top-k, --skd-draft), trained on with forward KL as in its paper
     "skd": Method("forward_kl", "all", on_policy=True),
+    # on-policy self-distillation: OPD's loss, with the student itself as the teacher, given the
+    # reference answer in its prompt (`--teacher self`; or a frozen copy behind `sopd teacher serve`)
+    "opsd": Method("reverse_kl", "all", on_policy=True, privileged=True),
     "kd": Method("forward_kl", "all", on_policy=False),  # the teacher scores the reference answers
     "sft": Method(None, "all", on_policy=False),  # cross entropy on the reference answers
 }

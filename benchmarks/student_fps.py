@@ -198,6 +198,8 @@ def main(argv: list[str] | None = None) -> int:
     flops, bandwidth = cpu_roofline(args.threads)
     load_avg = os.getloadavg()[0]  # the cores are shared: a busy machine slows every row
     prefill, decode = bound_3b(prompt.length, image_tokens, qwen_answer_tokens, flops, bandwidth)
+    lm_bytes = (QWEN25_VL_3B["params"] - QWEN25_VL_3B["vision_params"]) * QWEN25_VL_3B["bytes_per_param"]
+    implied_bandwidth = qwen_answer_tokens * lm_bytes / PAPER_LATENCY_S  # ignoring prefill: a lower bound too
 
     rows = ["| load | FPS | latency median (s) | p90 (s) | mean batch | generate per batch (s) |", "|---|---:|---:|---:|---:|---:|"]
     for load in loads:
@@ -222,8 +224,10 @@ def main(argv: list[str] | None = None) -> int:
         "",
         f"- Batch 1: {one.fps:.2f} FPS, {statistics.median(one.latencies):.2f} s per frame; under load "
         f"{best.fps:.2f} FPS at {best.concurrency} clients ({best.fps / one.fps:.1f}x), the latency rising to "
-        f"{statistics.median(best.latencies):.2f} s: batching buys throughput, not latency; a robot acting on each frame "
-        "as it comes is bound by the batch-1 row.",
+        f"{statistics.median(best.latencies):.2f} s: batching buys throughput, not latency. A frame that arrives while a "
+        "batch generates waits for it to finish (the batcher forms whole batches; there is no continuous batching), so "
+        "under load a frame takes about two batches' time. A robot acting on each frame as it comes is bound by the "
+        "batch-1 row.",
         f"- These figures are the serving path with a model {QWEN25_VL_3B['params'] / n_params:,.0f} times smaller than the paper's. "
         f"At batch 1 the server adds {statistics.median(one.latencies) - statistics.median(one.compute_ms) / 1e3:.2f} s to the "
         "generation (latency minus the reply's `compute_ms`); the rest is Hugging Face `generate`, one step per answer "
@@ -233,8 +237,11 @@ def main(argv: list[str] | None = None) -> int:
         f"(prefill) and {decode:.1f} s to write its {qwen_answer_tokens}-token answer (real Qwen vocabulary; one read of "
         f"the {QWEN25_VL_3B['params'] / 1e9 - QWEN25_VL_3B['vision_params'] / 1e9:.2f}B language-model weights per token): "
         f">= {frame_3b:.0f} s a frame, <= {1 / frame_3b:.3f} FPS, {frame_3b / PAPER_LATENCY_S:.0f}x the paper's "
-        f"{PAPER_LATENCY_S} s. The paper's 0.984 FPS needs an accelerator on the robot (a GPU-class board reads 3B bf16 "
-        "weights in tens of milliseconds); on a CPU like this one the student must be far smaller.",
+        f"{PAPER_LATENCY_S} s. Read the other way, the paper's {PAPER_LATENCY_S} s for a {qwen_answer_tokens}-token answer "
+        f"needs at least {implied_bandwidth / 1e9:.0f} GB/s of weight bandwidth: an accelerator's (a Jetson AGX Orin "
+        f"module has 204.8 GB/s), {implied_bandwidth / bandwidth:.0f}x this CPU's. On a CPU like this one the student "
+        "must be far smaller. (The cores are shared: under load the measured FLOP/s and bandwidth are lower, and the "
+        "bound higher, than on an idle machine.)",
     ])
     print(text)
     print(f"SUMMARY student_fps batch1_fps={one.fps:.3f} batch1_latency_s={statistics.median(one.latencies):.3f} "

@@ -184,3 +184,11 @@ def test_a_model_that_fails_to_load_answers_503_and_says_why(tmp_path):
         r = client.post("/v1/act", json={"image": b64(IMAGE)})
         assert r.status_code == 503 and r.json()["error"]["code"] == "not_ready" and "no model at" in r.json()["error"]["message"]
     assert len(failed) == 1 and "no model at" in failed[0]
+
+
+def test_serve_refuses_an_unreadable_token_file_with_exit_2(tmp_path, monkeypatch, caplog):
+    from sopd.cli import main
+
+    monkeypatch.setattr(sys, "argv", ["sopd"])  # main() rewrites it
+    code = main(["student", "serve", "--model", str(tmp_path), "--token-file", str(tmp_path / "no-such-token")])
+    assert code == 2 and "no-such-token" in caplog.text

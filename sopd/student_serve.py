@@ -10,7 +10,7 @@ before the model loads; `/readyz` turns 200 once it is in memory; SIGTERM drains
 Errors are protocol/errors.py's table (`HTTP_STATUS`), mapped by the teacher's handlers
 (`teacher_server.http.add_error_handlers`): a request that is not JSON, lacks `image`, holds no
 image or one over the limits is a 4xx naming the field, and the server goes on serving. With a
-token (`--token-file`, $SOPD_STUDENT_TOKEN_FILE or $SOPD_STUDENT_TOKEN: protocol/auth.py) every
+token (`--student-token-file`, $SOPD_STUDENT_TOKEN_FILE or $SOPD_STUDENT_TOKEN: protocol/auth.py) every
 path but health and readiness needs it (the teacher's `BearerAuth`).
 
 It lives in sopd/ because it composes both sides: the teacher's serving parts and the student's
@@ -37,6 +37,7 @@ from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, H
 import torch
 from pydantic import ValidationError
 
+from models.loading import resolve_device
 from protocol import auth
 from protocol.act import ActReply, ActRequest
 from protocol.errors import ErrorCode, ErrorReply, SopdError, from_validation_error
@@ -206,7 +207,7 @@ def create_app(service: StudentService, token: str | None = None) -> FastAPI:
     add_error_handlers(app)
     if token:
         app.add_middleware(BearerAuth, token=token, who="this student server",
-                           hint=f"send the token of --token-file, ${auth.STUDENT_TOKEN_FILE_ENV} or ${auth.STUDENT_TOKEN_ENV}")
+                           hint=f"send the token of --student-token-file, ${auth.STUDENT_TOKEN_FILE_ENV} or ${auth.STUDENT_TOKEN_ENV}")
     return app
 
 
@@ -234,7 +235,7 @@ def add_cli(subparsers) -> None:
     p.add_argument("--host", default="127.0.0.1", help="bind address (default loopback; use 0.0.0.0 in a container)")
     p.add_argument("--port", type=int, default=8100, help="0 = any free port (see --port-file)")
     p.add_argument("--port-file", type=Path, default=None, help="write the bound port here once listening")
-    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, ...")
+    p.add_argument("--device", default="auto", help="auto (cuda when available, else cpu), cpu, cuda, cuda:1, ...")
     p.add_argument("--dtype", default="auto", choices=["auto", "float32", "bfloat16", "float16"])
     p.add_argument("--max-new-tokens", type=int, default=256, help="answer budget; above the five-part answer's length (default 256)")
     p.add_argument("--max-batch", type=int, default=8, help="requests per generate call (default 8)")
@@ -242,7 +243,7 @@ def add_cli(subparsers) -> None:
     p.add_argument("--max-image-mb", type=float, default=16.0, help="largest image file (default 16)")
     p.add_argument("--max-image-pixels", type=int, default=16_777_216, help="decoded pixels per image (bomb guard)")
     p.add_argument("--threads", type=int, default=None, help="torch threads of the generating thread (default torch's)")
-    p.add_argument("--token-file", default=None, metavar="FILE",
+    p.add_argument("--student-token-file", default=None, metavar="FILE",
                    help=f"require this bearer token (all but /healthz, /readyz); default ${auth.STUDENT_TOKEN_FILE_ENV}, "
                         f"else the token in ${auth.STUDENT_TOKEN_ENV}")
     p.add_argument("--log-level", default="info")
@@ -252,14 +253,14 @@ def add_cli(subparsers) -> None:
 def serve_main(args: argparse.Namespace) -> int:
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
-        token = auth.read_token(args.token_file, env=auth.STUDENT_TOKEN_ENV, file_env=auth.STUDENT_TOKEN_FILE_ENV)
+        token = auth.read_token(args.student_token_file, env=auth.STUDENT_TOKEN_ENV, file_env=auth.STUDENT_TOKEN_FILE_ENV)
     except auth.TokenError as e:
         log.error("%s", e)
         return 2
     if args.max_new_tokens < 1 or args.max_batch < 1:
         log.error("--max-new-tokens and --max-batch must be at least 1")
         return 2
-    policy = PolicyConfig(model=args.model, device=args.device, dtype=args.dtype, max_new_tokens=args.max_new_tokens)
+    policy = PolicyConfig(model=args.model, device=resolve_device(args.device), dtype=args.dtype, max_new_tokens=args.max_new_tokens)
     config = StudentServeConfig(policy, host=args.host, port=args.port, token=token, max_batch=args.max_batch, max_wait_ms=args.max_wait_ms,
                                 max_image_bytes=int(args.max_image_mb * 2**20), max_image_pixels=args.max_image_pixels, threads=args.threads)
     if not token and args.host not in ("127.0.0.1", "localhost", "::1"):

@@ -68,7 +68,8 @@ def test_one_flag_name_per_concept_across_commands(monkeypatch):
         flags = options(parser)
         # the teacher's bearer token file: one spelling, on the replica and on every client
         token = [o for o, a in flags.items() if "token" in a.dest and "file" in a.dest]
-        assert token in ([], [TOKEN_FILE_FLAG]), (prog, token)
+        # (the student server's own token, for its robot clients, is another secret: its own name)
+        assert token in ([], [TOKEN_FILE_FLAG]) or (prog, token) == ("sopd student serve", ["--student-token-file"]), (prog, token)
         # an output folder is --out, a zenoh JSON5 file --zenoh-config, --config is the trainer's YAML
         assert not {"--dir", "--output", "--output-dir", "--token-file"} & set(flags), prog
         if "--config" in flags:

@@ -190,5 +190,5 @@ def test_serve_refuses_an_unreadable_token_file_with_exit_2(tmp_path, monkeypatc
     from sopd.cli import main
 
     monkeypatch.setattr(sys, "argv", ["sopd"])  # main() rewrites it
-    code = main(["student", "serve", "--model", str(tmp_path), "--token-file", str(tmp_path / "no-such-token")])
+    code = main(["student", "serve", "--model", str(tmp_path), "--student-token-file", str(tmp_path / "no-such-token")])
     assert code == 2 and "no-such-token" in caplog.text

@@ -7,12 +7,14 @@ the same weights, token for token, and a seeded sample is the same draw on both 
 - `row_generators`: the generators of a prompt's n samples, seeded by (seed, j);
 - `generation_config`: HF's `GenerationConfig` with every knob set to neutral, so nothing is taken
   from the checkpoint's own generation config;
-- `eos_ids` and `cut_at_eos`: where an answer ends (the EOS kept as its last token).
+- `eos_ids` and `cut_at_eos`: where an answer ends (the EOS kept as its last token);
+- `left_padded`: many prompts (images included) as one batch for one `generate` call.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -91,3 +93,39 @@ def cut_at_eos(tokens: list[int], eos_ids) -> list[int]:
         if t in eos:
             return tokens[: i + 1]
     return tokens
+
+
+class PromptInputs(Protocol):
+    """One rendered prompt as the model takes it: the student's `StudentPrompt`, the teacher's
+    `PreparedGeneration`."""
+
+    input_ids: torch.Tensor  # [P] int64, image placeholders already expanded
+    mm_token_type_ids: torch.Tensor | None  # [P] 1 at image tokens (Qwen-VL's M-RoPE needs it)
+    pixel_values: torch.Tensor | None  # [patches, D] the prompt's images, in prompt order
+    image_grid_thw: torch.Tensor | None  # [n_images, 3]
+
+
+def left_padded(prompts: Sequence[PromptInputs], pad_id: int, device) -> dict[str, torch.Tensor]:
+    """The prompts left-padded into one batch, with all their images, for `model.generate`.
+
+    Left padding puts every prompt's last token in the last column, where generation appends.
+    The attention mask keeps the padding out of attention, and Qwen-VL's M-RoPE (`get_rope_index`)
+    numbers only the attended tokens, so a prompt's positions are those it has alone.
+    """
+    width = max(int(p.input_ids.shape[0]) for p in prompts)
+    input_ids = torch.full((len(prompts), width), pad_id, dtype=torch.long)
+    attention_mask = torch.zeros((len(prompts), width), dtype=torch.long)
+    for b, p in enumerate(prompts):
+        input_ids[b, width - p.input_ids.shape[0] :] = p.input_ids
+        attention_mask[b, width - p.input_ids.shape[0] :] = 1
+    inputs = {"input_ids": input_ids, "attention_mask": attention_mask}
+    if prompts[0].mm_token_type_ids is not None:
+        mm = torch.zeros((len(prompts), width), dtype=prompts[0].mm_token_type_ids.dtype)
+        for b, p in enumerate(prompts):
+            mm[b, width - p.input_ids.shape[0] :] = p.mm_token_type_ids
+        inputs["mm_token_type_ids"] = mm
+    with_images = [p for p in prompts if p.pixel_values is not None]
+    if with_images:  # in prompt order, as the image placeholders appear row by row
+        inputs["pixel_values"] = torch.cat([p.pixel_values for p in with_images])
+        inputs["image_grid_thw"] = torch.cat([p.image_grid_thw for p in with_images])
+    return {k: v.to(device) for k, v in inputs.items()}

@@ -67,7 +67,7 @@ def labelled_record(obj: dict, record: Record, answer: GeneratedAnswer, model: s
 
 
 def label(teacher: str, data: Path, out: Path, *, max_new_tokens: int | None = None, min_confidence: float | None = None,
-          require_parse: str | None = None, workers: int = 4, timeout: float = 300.0, token: str | None = None) -> Summary:
+          require_parse: str | None = None, workers: int = 16, timeout: float = 300.0, token: str | None = None) -> Summary:
     """Label every record of `data` with the teacher's greedy answer into `out` (written atomically)."""
     records = read_records(data)
     summary = Summary(records=len(records))
@@ -114,7 +114,7 @@ def add_cli(subparsers) -> None:
                    help="drop answers whose mean token log-prob (the teacher's, untempered) is below this, e.g. -0.5")
     p.add_argument("--require-parse", choices=["navigation"], default=None,
                    help="drop answers the task's parser reads no action from (task/answer.py)")
-    p.add_argument("--workers", type=int, default=4, help="requests in flight at once")
+    p.add_argument("--workers", type=int, default=16, help="requests in flight at once: the teacher decodes the concurrent ones together, so enough to fill its batches")
     p.add_argument("--timeout", type=float, default=300.0, help="seconds to wait for the teacher per request, retries included")
     add_token_flag(p)
     p.set_defaults(func=_main)

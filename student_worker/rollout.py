@@ -32,7 +32,7 @@ from transformers import LogitsProcessorList
 
 from protocol.schema import ImagePart, Message, TextPart, sha256_hex
 from models.chat import template_chat
-from models.sampling import RowSampler, cut_at_eos, generation_config, mix_seed, row_generators
+from models.sampling import RowSampler, cut_at_eos, generation_config, left_padded, mix_seed, row_generators
 from student_worker.data import DataError, Record
 
 
@@ -121,32 +121,6 @@ class SamplingConfig:
     synced_gpus: bool = False  # FSDP: every rank runs forward until all ranks are done
 
 
-def generation_inputs(prompts: Sequence[StudentPrompt], pad_id: int, device) -> dict[str, torch.Tensor]:
-    """The prompts left-padded into one batch, with all their images, for `model.generate`.
-
-    Left padding puts every prompt's last token in the last column, where generation appends.
-    The attention mask keeps the padding out of attention, and Qwen-VL's M-RoPE (`get_rope_index`)
-    numbers only the attended tokens, so a prompt's positions are those it has alone.
-    """
-    width = max(p.length for p in prompts)
-    input_ids = torch.full((len(prompts), width), pad_id, dtype=torch.long)
-    attention_mask = torch.zeros((len(prompts), width), dtype=torch.long)
-    for b, p in enumerate(prompts):
-        input_ids[b, width - p.length :] = p.input_ids
-        attention_mask[b, width - p.length :] = 1
-    inputs = {"input_ids": input_ids, "attention_mask": attention_mask}
-    if prompts[0].mm_token_type_ids is not None:
-        mm = torch.zeros((len(prompts), width), dtype=prompts[0].mm_token_type_ids.dtype)
-        for b, p in enumerate(prompts):
-            mm[b, width - p.length :] = p.mm_token_type_ids
-        inputs["mm_token_type_ids"] = mm
-    with_images = [p for p in prompts if p.pixel_values is not None]
-    if with_images:  # in prompt order, as the image placeholders appear row by row
-        inputs["pixel_values"] = torch.cat([p.pixel_values for p in with_images])
-        inputs["image_grid_thw"] = torch.cat([p.image_grid_thw for p in with_images])
-    return {k: v.to(device) for k, v in inputs.items()}
-
-
 @torch.no_grad()
 def generate(model, prompts: Sequence[StudentPrompt], sampling: SamplingConfig, seeds: Sequence[int] | None, *,
              return_logits: bool = False, generators: list[torch.Generator] | None = None):
@@ -179,7 +153,7 @@ def generate(model, prompts: Sequence[StudentPrompt], sampling: SamplingConfig, 
         model.eval()
     # Each prompt n times as its own row (greedy `generate` refuses num_return_sequences > 1); the
     # vision tower then runs once per row, as in the student's own forward (build_answer_batch).
-    inputs = generation_inputs([p for p in prompts for _ in range(n)], sampling.pad_id, device)
+    inputs = left_padded([p for p in prompts for _ in range(n)], sampling.pad_id, device)
     try:
         out = model.generate(
             **inputs, generation_config=config,

@@ -11,8 +11,9 @@ Knows nothing of HTTP or zenoh. Two steps, so a batcher can sit between them:
    repeated for its n answers), hidden states kept only at answer positions, the output head
    applied in chunks of positions, and each chunk reduced to top-k, tail mass, exact entropy and
    the sampled token's log-prob, so memory stays bounded with a 151,936-token vocabulary.
-   `generate(prepared)` (the same thread) answers a prompt with HF `generate`; `run(batch)`, the
-   batcher's call, takes both kinds, so generation and scoring share the device one at a time.
+   `generate(batch)` (the same thread) answers prompts with HF `generate`, all that decode alike
+   in one left-padded call; `run(batch)`, the batcher's call, takes both kinds, so generation and
+   scoring share the device one at a time.
 
 Position i of an answer is the distribution that predicts answer token i, i.e. the logits at
 sequence position prompt_len + i - 1. Everything returned is of log_softmax(z / temperature).
@@ -23,6 +24,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -47,7 +49,7 @@ from models import distributions
 from models.chat import template_chat
 from models.distributions import tempered_logprobs
 from models.loading import load_model, load_processor
-from models.sampling import RowSampler, cut_at_eos, eos_ids, generation_config, row_generators
+from models.sampling import RowSampler, cut_at_eos, eos_ids, generation_config, left_padded, row_generators
 from models.special_tokens import forbidden_answer_ids
 from teacher_server.images import ImageCache, ProcessedImage, decode_image
 
@@ -91,12 +93,17 @@ class Prepared:
 
 @dataclass
 class PreparedGeneration:
-    """A validated, rendered generate request waiting for the device."""
+    """A validated, rendered generate request waiting for the device, with its model inputs
+    (`models.sampling.PromptInputs`, what `left_padded` batches)."""
 
     request: GenerateRequest
     prompt_ids: list[int]
     images: list[ProcessedImage]
     max_new_tokens: int
+    input_ids: torch.Tensor  # [P] the prompt_ids
+    mm_token_type_ids: torch.Tensor | None  # [P] 1 at image tokens; a vision teacher's, with or without images
+    pixel_values: torch.Tensor | None  # the images' patches, in prompt order
+    image_grid_thw: torch.Tensor | None  # [n_images, 3]
     received_at: float = field(default_factory=time.perf_counter)
 
     @property
@@ -179,6 +186,7 @@ class TeacherEngine:
         self.forbidden_answer_ids = forbidden_answer_ids(self.tokenizer)  # {id: token}, refused in answers
         self._forbidden_ids = np.fromiter(self.forbidden_answer_ids, dtype=np.int64)
         self.name = Path(config.model).name if Path(config.model).exists() else config.model
+        self.on_generate: Callable[[int], None] | None = None  # rows of each HF `generate` call: the service's metrics
 
     # ---- info ------------------------------------------------------------------------------
 
@@ -270,7 +278,13 @@ class TeacherEngine:
         prompt_ids = self._render(req.messages, images)
         if len(prompt_ids) + max_new > self.max_seq_len:
             raise SopdError(ErrorCode.TOO_LONG, f"max_new_tokens: prompt ({len(prompt_ids)} tokens) + {max_new} new tokens is over the maximum sequence length {self.max_seq_len}", "max_new_tokens")
-        prepared = PreparedGeneration(req, prompt_ids, images, max_new)
+        ids = torch.tensor(prompt_ids)
+        prepared = PreparedGeneration(
+            req, prompt_ids, images, max_new, ids,
+            mm_token_type_ids=(ids == self.image_token_id).int() if self.is_vision else None,
+            pixel_values=torch.cat([im.pixel_values for im in images]) if images else None,
+            image_grid_thw=torch.tensor([im.grid_thw for im in images]) if images else None,
+        )
         if prepared.n_tokens > c.max_batch_tokens:
             raise SopdError(ErrorCode.TOO_LONG, f"n: {req.n} x (prompt {len(prompt_ids)} + {max_new} new tokens) is over the batch budget {c.max_batch_tokens}; ask for fewer answers or tokens", "n")
         return prepared
@@ -355,42 +369,63 @@ class TeacherEngine:
 
     def run(self, batch: list[Prepared | PreparedGeneration]) -> list[ScoreReply | GenerateReply]:
         """The batcher's one call on the device thread: the batch's score requests in one forward,
-        then each generation on its own (so the two never run at once on the model)."""
+        then its generations (`generate`), so the two never run at once on the model."""
         to_score = [p for p in batch if isinstance(p, Prepared)]
+        to_generate = [p for p in batch if isinstance(p, PreparedGeneration)]
         scored = iter(self.score(to_score) if to_score else [])
-        return [next(scored) if isinstance(p, Prepared) else self.generate(p) for p in batch]
+        generated = iter(self.generate(to_generate) if to_generate else [])
+        return [next(scored) if isinstance(p, Prepared) else next(generated) for p in batch]
+
+    def generate(self, batch: list[PreparedGeneration]) -> list[GenerateReply]:
+        """Every request's answers, in one HF `generate` call per group that decodes alike: the
+        same max_new_tokens (one generation config) and temperature (one `RowSampler`). Within a
+        call each row's draws come from its own generator, so batch-mates change nothing."""
+        groups: dict[tuple[int, float], list[int]] = {}
+        for i, p in enumerate(batch):
+            groups.setdefault((p.max_new_tokens, p.request.temperature), []).append(i)
+        replies: list[GenerateReply | None] = [None] * len(batch)
+        for members in groups.values():
+            for i, reply in zip(members, self._generate_group([batch[i] for i in members])):
+                replies[i] = reply
+        return replies
 
     @torch.inference_mode()
-    def generate(self, p: PreparedGeneration) -> GenerateReply:
-        """HF `generate` from the teacher's rendering, with the student rollouts' decoding rule
-        (models/sampling.py): forbidden ids suppressed; greedy at temperature 0 (one row, copied n
-        times: every greedy answer is the same), else row j sampled with its (seed, j) generator.
+    def _generate_group(self, group: list[PreparedGeneration]) -> list[GenerateReply]:
+        """HF `generate` from the teacher's renderings, left-padded into one call as the student's
+        rollouts are (models/sampling.py), with their decoding rule: forbidden ids suppressed;
+        greedy at temperature 0 (one row per request, copied n times: every greedy answer is the
+        same), else a request's n rows, its row j sampled with its (seed, j) generator.
         Each answer's confidence is the mean log-prob of its tokens under the raw logits (T = 1)."""
         t0 = time.perf_counter()
-        req = p.request
-        rows = req.n if req.temperature > 0 else 1
-        ids = torch.tensor([p.prompt_ids] * rows, device=self.device)
-        inputs = {"input_ids": ids, "attention_mask": torch.ones_like(ids)}
-        if p.images:
-            inputs["pixel_values"] = torch.cat([im.pixel_values for im in p.images] * rows).to(self.device, self.dtype)
-            inputs["image_grid_thw"] = torch.tensor([im.grid_thw for im in p.images] * rows, device=self.device)
-            inputs["mm_token_type_ids"] = (ids == self.image_token_id).int()
+        temperature = group[0].request.temperature
+        rows = [p.request.n if temperature > 0 else 1 for p in group]
+        inputs = left_padded([p for p, r in zip(group, rows) for _ in range(r)], self.pad_id, self.device)
+        if "pixel_values" in inputs:
+            inputs["pixel_values"] = inputs["pixel_values"].to(self.dtype)
         if hasattr(self.model.model, "rope_deltas"):
             self.model.model.rope_deltas = None  # model state left by an earlier call; never read a stale one
-        generators = row_generators(req.seed, rows, self.device) if req.temperature > 0 else None
-        sampler = RowSampler(list(self.forbidden_answer_ids), req.temperature or 1.0, 1.0, generators)
-        out = self.model.generate(**inputs, generation_config=generation_config(p.max_new_tokens, self.eos_ids, self.pad_id, output_logits=True),
+        generators = [g for p, r in zip(group, rows) for g in row_generators(p.request.seed, r, self.device)] if temperature > 0 else None
+        sampler = RowSampler(list(self.forbidden_answer_ids), temperature or 1.0, 1.0, generators)
+        out = self.model.generate(**inputs, generation_config=generation_config(group[0].max_new_tokens, self.eos_ids, self.pad_id, output_logits=True),
                                   logits_processor=LogitsProcessorList([sampler]))
-        logp = tempered_logprobs(torch.stack(out.logits, dim=1), 1.0)  # [rows, new tokens, V], the raw logits
+        if self.on_generate is not None:
+            self.on_generate(sum(rows))
+        new = out.sequences[:, inputs["input_ids"].shape[1]:]
+        # each generated token's log-prob under the raw logits, a step at a time: [rows, V] at once, never [rows, steps, V]
+        logp = torch.stack([tempered_logprobs(step, 1.0).gather(-1, new[:, t, None])[:, 0] for t, step in enumerate(out.logits)], 1)
+        del out
         answers = []
-        for r, row in enumerate(out.sequences[:, ids.shape[1]:].tolist()):
+        for r, row in enumerate(new.tolist()):
             tokens = cut_at_eos(row, self.eos_ids)
             stop = tokens[-1] in self.eos_ids
-            mean = logp[r, torch.arange(len(tokens)), torch.tensor(tokens, device=self.device)].mean()
             answers.append(GeneratedAnswer(token_ids=tokens, text=self.tokenizer.decode(tokens[:-1] if stop else tokens),
-                                           finish_reason="stop" if stop else "length", mean_logprob=float(mean)))
-        return GenerateReply(request_id=req.request_id, model=self.name, answers=answers * (req.n // rows),
-                             queue_ms=(t0 - p.received_at) * 1e3, compute_ms=(time.perf_counter() - t0) * 1e3)
+                                           finish_reason="stop" if stop else "length", mean_logprob=float(logp[r, : len(tokens)].mean())))
+        compute_ms, replies, start = (time.perf_counter() - t0) * 1e3, [], 0
+        for p, r in zip(group, rows):
+            replies.append(GenerateReply(request_id=p.request.request_id, model=self.name, answers=answers[start : start + r] * (p.request.n // r),
+                                         queue_ms=(t0 - p.received_at) * 1e3, compute_ms=compute_ms))
+            start += r
+        return replies
 
     def _pad(self, seqs: list[list[int]]) -> tuple[torch.Tensor, torch.Tensor]:
         """Right padding: causal attention hides it from every real position, and position ids of

@@ -73,6 +73,7 @@ class Metrics:
         self.image_cache = Gauge("sopd_image_cache_bytes", "Processed images held", registry=r)
         self.generate_requests = Counter("sopd_generate_requests", "Generate requests by outcome", ["code"], registry=r)
         self.generated_tokens = Counter("sopd_generated_tokens", "Tokens generated", registry=r)
+        self.generate_rows = Histogram("sopd_generate_batch_rows", "Rows per HF generate call (answers decoded together)", buckets=(1, 2, 4, 8, 16, 32, 64, 128), registry=r)
 
 
 @dataclass(frozen=True)
@@ -127,6 +128,7 @@ class TeacherService:
             max_queue=self.config.max_queue, executor=self.device,
             on_batch=lambda n, tok, dt: (m.batch_size.observe(n), m.batch_tokens.observe(tok), m.batch_seconds.observe(dt)),
         )
+        engine.on_generate = m.generate_rows.observe
         batcher.start()
         self.batcher, self.engine = batcher, engine
 

@@ -1,6 +1,7 @@
 """The scoring engine in-process: replies equal the model's own log_softmax(z / T); batches equal
 single requests; teacher (Qwen3-VL) and student (Qwen2.5-VL) prompts differ but answer positions
-line up; a text-only causal LM teacher works the same way."""
+line up; a text-only causal LM teacher works the same way. Generations decoded together equal
+each decoded alone."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import torch
 
 from protocol.client import make_request
 from protocol.errors import ErrorCode, SopdError
-from protocol.schema import ImageBlob
+from protocol.schema import GenerateRequest, ImageBlob
 from teacher_fixtures import Reference, assert_matches_reference, build_text_lm, png_bytes, sha, user
 from teacher_server.engine import EngineConfig, TeacherEngine
 
@@ -268,3 +269,59 @@ def test_images_over_the_cache_are_decoded_into_the_request(tiny_teacher, engine
     for a, b in ((got, want), (got_mixed, want_mixed)):
         for f in ("topk_logprobs", "tail_logprob", "entropy", "sampled_logprob"):
             np.testing.assert_allclose(getattr(a, f), getattr(b, f), atol=1e-5, rtol=0, err_msg=f)
+
+
+# ---------------------------------------------------------------------------------------------
+# Generation: a batch decoded together equals each request decoded alone
+# ---------------------------------------------------------------------------------------------
+
+
+def _generate_request(messages, images=(), **kw) -> GenerateRequest:
+    return GenerateRequest(messages=messages, images=[ImageBlob.from_bytes(b) for b in images], **kw)
+
+
+def _assert_same_answers(got, want):
+    assert [(a.token_ids, a.text, a.finish_reason) for a in got.answers] == [(a.token_ids, a.text, a.finish_reason) for a in want.answers]
+    np.testing.assert_allclose([a.mean_logprob for a in got.answers], [a.mean_logprob for a in want.answers], atol=1e-4)
+
+
+def test_generations_decoded_together_equal_each_decoded_alone(engine, text_lm):
+    """Prompts of different lengths, with and without images, greedy and seeded samples at two
+    temperatures and two max_new_tokens: one left-padded `generate` call per (max_new_tokens,
+    temperature) group, and every request gets the answers it gets alone."""
+    requests = [
+        _generate_request([user("what colour is the sky?")], max_new_tokens=8),
+        _generate_request([user("what is in the picture?", sha(IMG_A))], [IMG_A], max_new_tokens=8, n=2),
+        _generate_request([user("compare these", sha(IMG_B), sha(IMG_A), images_first=False)], [IMG_B], max_new_tokens=8),
+        _generate_request([user("describe it", sha(IMG_B))], max_new_tokens=8, temperature=1.5, seed=3, n=2),
+        _generate_request([{"role": "system", "content": "be brief"}, user("go on")], max_new_tokens=8, temperature=1.5, seed=4, n=3),
+        _generate_request([user("pick one", sha(IMG_A))], max_new_tokens=8, temperature=0.7, seed=5),
+        _generate_request([user("short answer please")], max_new_tokens=5),
+    ]
+    prepared = [engine.prepare_generation(r) for r in requests]
+    assert len({len(p.prompt_ids) for p in prepared}) >= 5  # rows of different lengths: most are left-padded
+    calls: list[int] = []
+    engine.on_generate = calls.append
+    try:
+        together = engine.generate(prepared)
+        assert calls == [3, 5, 1, 1]  # rows per call: greedy 8 (one row each), T=1.5 (2 + 3 samples), T=0.7, greedy 5
+        alone = [engine.generate([p])[0] for p in prepared]
+    finally:
+        engine.on_generate = None
+    assert [r.request_id for r in together] == [r.request_id for r in requests]
+    for got, want, req in zip(together, alone, requests):
+        assert len(got.answers) == req.n
+        _assert_same_answers(got, want)
+    assert len({tuple(a.token_ids) for a in together[4].answers}) > 1  # samples, not one answer copied
+    # the batcher's call: score and generate requests interleaved, each reply in its place
+    score = engine.prepare(request([user("hi")], [_answer(engine, "hello there")]))
+    mixed = engine.run([prepared[1], score, prepared[3]])
+    _assert_same_answers(mixed[0], alone[1])
+    _assert_same_answers(mixed[2], alone[3])
+    assert_same_scores(mixed[1], engine.score([score])[0])
+
+    lm = TeacherEngine(EngineConfig(model=str(text_lm)))  # a text-only teacher: no M-RoPE, no mm_token_type_ids
+    texts = [_generate_request([user("hello")], max_new_tokens=6), _generate_request([user("a much longer question, isn't it?")], max_new_tokens=6)]
+    lm_prepared = [lm.prepare_generation(r) for r in texts]
+    for got, p in zip(lm.generate(lm_prepared), lm_prepared):
+        _assert_same_answers(got, lm.generate([p])[0])

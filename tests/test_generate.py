@@ -5,7 +5,8 @@ computes on the same model folder, token for token, and its confidence is the me
 raw logits that path returns; a seeded sample is the student path's sample of the same seed; bad
 requests get a 4xx naming the field and the server then answers; `LocalTeacher.generate` is the
 server's; the label command writes a file the trainer loads, with the endpoint's answers as the
-references, and its filters drop exactly the records the endpoint's numbers say.
+references (its concurrent requests decoded together), and its filters drop exactly the records
+the endpoint's numbers say.
 """
 
 from __future__ import annotations
@@ -137,6 +138,14 @@ def test_local_teacher_generates_what_the_server_does(tiny_teacher, client, reco
     np.testing.assert_allclose([a.mean_logprob for a in got], [a.mean_logprob for a in want], atol=1e-5)
 
 
+def _generate_counts(server) -> tuple[float, float]:
+    """(HF generate calls, generate requests answered) so far, from /metrics."""
+    text = httpx.get(server.url + "/metrics").text
+    calls = re.search(r"^sopd_generate_batch_rows_count (\S+)$", text, re.M)
+    answered = re.search(r'^sopd_generate_requests_total\{code="ok"\} (\S+)$', text, re.M)
+    return float(calls.group(1)), float(answered.group(1))
+
+
 def _label(server, data, out, *flags) -> tuple[int, str]:
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
@@ -155,17 +164,21 @@ def test_label_writes_what_the_trainer_loads_and_its_filters_drop_by_the_endpoin
     kept = [a for a in answers if a.text.strip()]
 
     out = tmp_path / "elsewhere" / "labelled.jsonl"  # another folder: image paths must be rewritten
+    calls_before, answered_before = _generate_counts(server)
     code, printed = _label(server, data, out)
     assert code == 0
+    calls, answered = _generate_counts(server)
+    assert answered - answered_before == len(prompts) and calls - calls_before < len(prompts)  # the label command's concurrent requests were decoded together
     labelled = load_records(out)
     assert [r.reference for r in labelled] == [a.text for a in kept]
     assert [r.prompt for r in labelled] == [p.prompt for p, a in zip(prompts, answers) if a.text.strip()]
     assert [r.images for r in labelled] == [p.images for p, a in zip(prompts, answers) if a.text.strip()]
     first = json.loads(out.read_text().splitlines()[0])
-    assert first["teacher"]["mean_logprob"] == pytest.approx(kept[0].mean_logprob)
+    assert first["teacher"]["mean_logprob"] == pytest.approx(kept[0].mean_logprob, abs=1e-4)  # decoded in another batch
     assert f"labelled {len(kept)} of {len(prompts)} records" in printed
 
-    threshold = float(np.median([a.mean_logprob for a in kept]))
+    confidences = sorted(a.mean_logprob for a in kept)  # the threshold halfway between two: batch-mates move a value by ~1e-7
+    threshold = (confidences[len(kept) // 2 - 1] + confidences[len(kept) // 2]) / 2
     code, printed = _label(server, data, out, "--min-confidence", str(threshold))
     low = sum(a.mean_logprob < threshold for a in kept)
     assert code == 0 and 0 < low < len(kept)

@@ -34,6 +34,7 @@ def _parse() -> argparse.Namespace:
     p.add_argument("--n", type=int, default=64, help="prompts to label per run")
     p.add_argument("--workers", type=int, nargs="+", default=[1, 16], help="requests in flight, one run each; the first is the baseline")
     p.add_argument("--max-new-tokens", type=int, default=160)
+    p.add_argument("--max-wait-ms", type=float, default=None, help="server batcher wait for batch-mates (default: ServeConfig's)")
     p.add_argument("--size", default="xs", choices=["xs", "s", "m"], help="tiny teacher size (xs: the demo's)")
     p.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="torch intra-op threads for the whole process")
     p.add_argument("--cache-dir", type=Path, default=None, help="where the teacher is built and reused (default ~/.cache/sopd/bench-models; 'tmp' = a fresh temp dir)")
@@ -74,8 +75,9 @@ def main(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     load0 = os.getloadavg()[0]
     model_dir = cached_tiny("teacher", args.size, "tiny", 0, args.cache_dir)
+    serve_kw = {} if args.max_wait_ms is None else {"max_wait_ms": args.max_wait_ms}
     engine = EngineConfig(model=str(model_dir), device="cpu", dtype="float32", max_new_tokens=args.max_new_tokens)
-    with tempfile.TemporaryDirectory(prefix="sopd-label-bench-") as tmp, BackgroundServer(ServeConfig(engine, port=0)) as server:
+    with tempfile.TemporaryDirectory(prefix="sopd-label-bench-") as tmp, BackgroundServer(ServeConfig(engine, port=0, **serve_kw)) as server:
         synthesize(Path(tmp) / "data", n=1, unlabelled=args.n, size=112)
         data = Path(tmp) / "data" / "unlabelled.jsonl"
         label(server.url, data, Path(tmp) / "warm.jsonl", workers=max(args.workers), max_new_tokens=8)  # images cached, threads warm
@@ -91,7 +93,7 @@ def main(args: argparse.Namespace) -> int:
             outputs.append(out.read_text())
     same = all(_same_labels(o, outputs[0]) for o in outputs)
     print(f"`sopd teacher label`, {args.n} navigation prompts (112x112), tiny teacher {args.size}, max_new_tokens {args.max_new_tokens}, "
-          f"{args.threads} torch threads, load average {load0:.1f} at start\n")
+          f"{args.threads} torch threads, batcher wait {args.max_wait_ms or 'default'} ms, load average {load0:.1f} at start\n")
     print("| workers | answers/s | seconds | generate calls | mean rows per call |")
     print("|---:|---:|---:|---:|---:|")
     for workers, rate, dt, calls, mean_rows in rows:

@@ -96,6 +96,13 @@ ROWS: dict[str, Row] = {
         "SOPD, a quarter on-policy, the samples supervised on their first 40% only, on the teacher's answers, lr 3e-3",
         "teacher_answers", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--sft-weight", "0", "--distill-prefix", "0.4"),
         "sft-lr1e-3-375"),
+    # the divergence, the largest step above: forward KL with the on-policy quarter; JSD at lambda 1
+    "fkl-tanswers-f0.25-lr3e-3-375": Row("forward KL, a quarter on-policy, on the teacher's answers (no labels), lr 3e-3",
+                                         "teacher_answers", _flags("fkl", 3e-3, 375, "--on-policy-fraction", "0.25"),
+                                         "sft-lr1e-3-375", seeds=(0, 1)),
+    "sopd-tanswers-f0-t1-lr3e-3-375": Row("SOPD's loss (JSD) at lambda 1 on the teacher's answers only, no samples, lr 3e-3",
+                                          "teacher_answers", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0", "--sft-weight", "0",
+                                                                    "--temperature", "1"), "sft-lr1e-3-375"),
 }
 
 

@@ -120,6 +120,7 @@ class Metrics:
         self.generated_tokens = Counter("sopd_generated_tokens", "Tokens generated", registry=r)
         # sopd_model_info{model=...,tokenizer=...} 1 (vLLM's *_info style): which model a scraped replica serves
         self.model_info = Info("sopd_model", "The model this replica serves (its /v1/info identity)", registry=r)
+        self.generate_rows = Histogram("sopd_generate_batch_rows", "Rows per HF generate call (answers decoded together)", buckets=(1, 2, 4, 8, 16, 32, 64, 128), registry=r)
 
 
 @dataclass(frozen=True)
@@ -169,6 +170,7 @@ class TeacherService:
             max_queue=self.config.max_queue, executor=self.device,
             on_batch=lambda n, tok, dt: (m.batch_size.observe(n), m.batch_tokens.observe(tok), m.batch_seconds.observe(dt)),
         )
+        engine.on_generate = m.generate_rows.observe
         batcher.start()
         self.batcher, self.engine = batcher, engine
         info = engine.info()

@@ -6,6 +6,12 @@
   (protocol/zenoh_transport.py); over HTTP the list is fixed.
 - Load balancing: each call goes to the replica with the fewest requests outstanding from this
   client (ties: round robin); a replica that fails is benched for a short back-off.
+- Backpressure: a busy replica (503 `overloaded`) is benched for the `retry_after_s` it answered
+  with (HTTP: the body's figure, else the Retry-After header), and the try goes at once to
+  another replica that is not benched; when every one is, the client sleeps until the first is
+  free again (with jitter), without growing its back-off. Each try tells the replica how long it
+  will wait (`x-sopd-timeout`, zenoh's `timeout` parameter), so a replica drops what it could not
+  reach in time instead of computing it for nobody.
 - Identity: before a replica's first request its info is checked against the pool's (the first
   replica admitted): one serving a different model, vocabulary or tokenizer is refused, not mixed in.
 - Retries: scoring is a pure function, and so is generation (greedy, or seeded), so any request
@@ -114,10 +120,13 @@ class _Reply:
     content: bytes
     content_type: str
     status: int | None = None  # HTTP only
+    retry_after: float | None = None  # HTTP's Retry-After header, in seconds
 
 
 def _http_reply(resp: httpx.Response) -> _Reply:
-    return _Reply(resp.status_code < 400, resp.content, resp.headers.get("content-type", ""), resp.status_code)
+    after = resp.headers.get("retry-after", "")
+    return _Reply(resp.status_code < 400, resp.content, resp.headers.get("content-type", ""), resp.status_code,
+                  float(after) if after.isdigit() else None)  # (the HTTP-date form is not used by sopd)
 
 
 def _raise_for(resp: _Reply) -> None:
@@ -129,7 +138,7 @@ def _raise_for(resp: _Reply) -> None:
         code = ErrorCode.INTERNAL if (resp.status or 500) >= 500 else ErrorCode.INVALID_REQUEST
         where = f"HTTP {resp.status}" if resp.status else "zenoh error reply"
         raise SopdError(code, f"{where}: {resp.content[:300].decode(errors='replace')}", status=resp.status) from None
-    raise SopdError.from_info(info, status=resp.status)
+    raise SopdError.from_info(info, status=resp.status, retry_after=resp.retry_after)
 
 
 _TRANSPORT = (httpx.TransportError, TransportFailure)  # retried on another replica
@@ -199,13 +208,19 @@ class _Balancer:
             return "every replica was refused: " + "; ".join(refused)
         return f"no replica has announced itself on {', '.join(self.addresses)}"
 
-    def release(self, ep: _Endpoint, failed: bool, counted: bool = True) -> None:
+    def release(self, ep: _Endpoint, failed: bool, counted: bool = True, bench_s: float = 1.0) -> None:
         with self._lock:
             ep.outstanding -= 1
             if failed:
-                ep.benched_until = time.monotonic() + 1.0
+                ep.benched_until = time.monotonic() + bench_s
             elif counted:
                 ep.served += 1
+
+    def free_in(self) -> float:
+        """Seconds until some usable replica is off the bench (0: one is free now)."""
+        with self._lock:
+            usable = [e.benched_until for e in self.endpoints if e.refused is None]
+        return max(0.0, min(usable) - time.monotonic()) if usable else 0.0
 
     def admit(self, ep: _Endpoint, info: TeacherInfo) -> None:
         """Check a replica's info against the pool's; refuse it (for good) if it differs."""
@@ -285,6 +300,7 @@ class _Attempts:
         self.ep: _Endpoint | None = None
         self.probing = False  # this try asks a new replica for its info before it is used
         self.immediate = False  # the next try needs no back-off (an image re-send, an admission)
+        self.busy = False  # the last try found its replica busy: wait for a free one, not a back-off
 
     def next(self) -> tuple[_Endpoint, str, str, bytes | None, dict | None]:
         """(replica, method, path, body, json) of the next try; raises NoReplica when none is usable."""
@@ -303,7 +319,8 @@ class _Attempts:
         return ep, self.method, self.path, body, json
 
     def done(self, resp: _Reply | None, error: Exception | None):
-        ep, failed = self.ep, False
+        ep, failed, bench_s = self.ep, False, 1.0
+        self.busy = False
         try:
             if resp is not None:
                 _raise_for(resp)
@@ -326,13 +343,15 @@ class _Attempts:
             if not failed:
                 raise
             self.last = e
+            if e.code == ErrorCode.OVERLOADED and e.retry_after is not None:
+                self.busy, bench_s = True, e.retry_after
         except _TRANSPORT as e:
             failed, self.last = True, e
             if ep is not None:
                 ep.images.clear()  # a replica that went away may come back empty
         finally:
             if ep is not None:
-                self.b.release(ep, failed, counted=not self.probing)
+                self.b.release(ep, failed, counted=not self.probing, bench_s=bench_s)
         if time.monotonic() - self.start > self.b.retry.deadline_s:
             where = ", ".join(self.b.addresses)
             raise TeacherUnavailable(f"no teacher answered {self.path} within {self.b.retry.deadline_s:.0f}s ({where}); last error: {self.last}",
@@ -343,6 +362,8 @@ class _Attempts:
         if self.immediate:
             self.immediate = False
             return 0.0
+        if self.busy:  # no back-off growth: go to a free replica now, or when the first is free
+            return self.b.free_in() * (1 + random.random() / 4)  # jitter: busy clients must not come back in step
         self.attempt += 1
         return self.b.retry.backoff(self.attempt - 1)
 
@@ -355,8 +376,9 @@ def _model_decoder(model):
     return lambda resp: model.model_validate_json(resp.content)
 
 
-def _auth_headers(token: str | None) -> dict[str, str]:
-    return {"authorization": authorization(token)} if token else {}
+def _headers(token: str | None, timeout: float) -> dict[str, str]:
+    """Sent on every HTTP request: the bearer token, and how long this client waits for a reply."""
+    return {codec.TIMEOUT_HEADER: f"{timeout:g}", **({"authorization": authorization(token)} if token else {})}
 
 
 def _zenoh_exchange(b: _Balancer, ep: _Endpoint, path: str, body: bytes | None, json: dict | None, timeout: float) -> _Reply:
@@ -379,7 +401,7 @@ class TeacherClient:
                  encoding: str = "binary", zenoh_config: str | None = None, token: str | None = None):
         self._b = _Balancer(endpoints, retry, encoding, zenoh_config)
         self._timeout = timeout
-        self._http = httpx.Client(timeout=timeout, headers=_auth_headers(token))
+        self._http = httpx.Client(timeout=timeout, headers=_headers(token, timeout))
 
     @property
     def endpoints(self) -> list[str]:
@@ -475,7 +497,7 @@ class AsyncTeacherClient:
                  encoding: str = "binary", zenoh_config: str | None = None, token: str | None = None):
         self._b = _Balancer(endpoints, retry, encoding, zenoh_config)
         self._timeout = timeout
-        self._http = httpx.AsyncClient(timeout=timeout, headers=_auth_headers(token))
+        self._http = httpx.AsyncClient(timeout=timeout, headers=_headers(token, timeout))
 
     @property
     def endpoints(self) -> list[str]:

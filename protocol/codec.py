@@ -30,6 +30,9 @@ from protocol.schema import PROTOCOL_VERSION, ScoreReply, ScoreRequest
 
 BINARY = "application/vnd.sopd.frame"
 JSON = "application/json"
+# The seconds a client waits for a reply, sent with a score or generate request (HTTP header; over
+# zenoh the query parameter `timeout`): a request still queued past it is dropped unscored.
+TIMEOUT_HEADER = "x-sopd-timeout"
 
 MAGIC = b"SOPD"
 KIND_REQUEST = 1

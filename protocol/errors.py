@@ -21,7 +21,7 @@ class ErrorCode(str, Enum):
     PAYLOAD_TOO_LARGE = "payload_too_large"  # body over the server's size limit
     UNAUTHORIZED = "unauthorized"  # no bearer token, or the wrong one (HTTP with a token set)
     NOT_READY = "not_ready"  # model still loading
-    OVERLOADED = "overloaded"  # queue full; retry later
+    OVERLOADED = "overloaded"  # busy: queue full, or dropped past its deadline; retry after `retry_after_s`, elsewhere first
     INTERNAL = "internal_error"
 
     @property
@@ -56,6 +56,10 @@ class ErrorInfo(BaseModel):
     type: str = "invalid_request_error"
     param: str | None = None
     code: ErrorCode = ErrorCode.INVALID_REQUEST
+    # How long to wait before trying this replica again (overloaded, not_ready): over HTTP also
+    # the Retry-After header (whole seconds, so this is the precise one); over zenoh, which has
+    # no headers, the only place it travels.
+    retry_after_s: float | None = None
 
 
 class ErrorReply(BaseModel):
@@ -65,11 +69,13 @@ class ErrorReply(BaseModel):
 class SopdError(Exception):
     """A domain error with a code; raised by schema checks, the engine and the clients alike."""
 
-    def __init__(self, code: ErrorCode, message: str, param: str | None = None, *, status: int | None = None):
+    def __init__(self, code: ErrorCode, message: str, param: str | None = None, *, status: int | None = None,
+                 retry_after: float | None = None):
         super().__init__(f"[{code.value}] {message}" + (f" (param: {param})" if param else ""))
         self.code = code
         self.message = message
         self.param = param
+        self.retry_after = retry_after  # seconds, for a busy replica (ErrorInfo.retry_after_s)
         # The HTTP reply's status where there was one, else the status of `code` (HTTP_STATUS):
         # the same number whichever transport (or none, for LocalTeacher) the error came over.
         self.status = status if status is not None else HTTP_STATUS[code]
@@ -77,7 +83,8 @@ class SopdError(Exception):
     @property
     def is_refusal(self) -> bool:
         """The teacher refused this request (a 4xx: bad request, a token no answer may hold, too
-        long, unauthorized): sending it again, or later, gets the same answer."""
+        long, unauthorized): sending it again, or later, gets the same answer. A busy replica
+        (`overloaded`, 503) is not a refusal: the same request succeeds later or elsewhere."""
         return 400 <= self.status < 500
 
     @property
@@ -85,11 +92,13 @@ class SopdError(Exception):
         kind = "server_error" if self.code in (ErrorCode.INTERNAL, ErrorCode.NOT_READY, ErrorCode.OVERLOADED) else "invalid_request_error"
         if self.code == ErrorCode.UNAUTHORIZED:
             kind = "authentication_error"
-        return ErrorInfo(message=self.message, type=kind, param=self.param, code=self.code)
+        return ErrorInfo(message=self.message, type=kind, param=self.param, code=self.code, retry_after_s=self.retry_after)
 
     @classmethod
-    def from_info(cls, info: ErrorInfo, status: int | None = None) -> "SopdError":
-        return cls(info.code, info.message, info.param, status=status)
+    def from_info(cls, info: ErrorInfo, status: int | None = None, retry_after: float | None = None) -> "SopdError":
+        """The error a reply carried; `retry_after`: the HTTP header's, used when the body has none."""
+        return cls(info.code, info.message, info.param, status=status,
+                   retry_after=info.retry_after_s if info.retry_after_s is not None else retry_after)
 
 
 class TransportFailure(Exception):

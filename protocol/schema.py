@@ -327,6 +327,8 @@ class Limits(BaseModel):
     max_seq_len: int
     max_batch_tokens: int
     max_new_tokens: int | None = Field(default=None, description="longest /v1/generate answer; None: a teacher from before /v1/generate")
+    max_queue: int | None = Field(default=None, description="requests queued or on the device before 503 overloaded; None: a teacher from before the bound")
+    max_queue_tokens: int | None = Field(default=None, description="tokens queued or on the device before 503 overloaded; None: no token bound")
 
 
 class TeacherInfo(BaseModel):

@@ -221,7 +221,7 @@ class ZenohPool:
         t0 = time.monotonic()
         try:
             replies = self.session.get(
-                f"{prefix}/{op}?max_reply={self.max_reply}",
+                f"{prefix}/{op}?max_reply={self.max_reply};timeout={timeout:g}",  # past `timeout` the replica drops it unscored
                 payload=body,
                 encoding=content_type,
                 timeout=timeout,

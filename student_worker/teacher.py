@@ -7,8 +7,10 @@ joins their replies (`timed_score` is one request). The teacher is either a
 
 How a failed join ends the step (`StepAborted.reason`), and so the run's exit code:
 
-- "unreachable": no replica answered before `teacher_deadline` (`TeacherUnavailable`): exit 3,
-  resume once the teacher is back;
+- "unreachable": no replica answered before `teacher_deadline` (`TeacherUnavailable`), or the
+  teacher failed in a way that is not a refusal (a 5xx, busy past the client's retries): exit 3,
+  resume once the teacher is back. A busy teacher (503 `overloaded`) is retried by the client,
+  after its Retry-After, and never ends a step as refused;
 - "refused": the teacher answered with an error it will give again (a 4xx: `invalid_answer_token`,
   `too_long`, `unauthorized`, a bad request), or replies that do not match the answers sent: exit
   2, a usage or version mismatch to fix before resuming;
@@ -28,7 +30,7 @@ import torch
 
 from protocol.address import LOCAL_PREFIX
 from protocol.auth import TokenError, read_token
-from protocol.client import RetryPolicy, TeacherClient, TeacherUnavailable
+from protocol.client import RetryPolicy, TeacherClient
 from protocol.errors import ErrorCode, SopdError
 from protocol.fingerprint import compare, fingerprint, tokenizer_vocab
 from protocol.schema import ScoreReply, TeacherInfo
@@ -224,7 +226,7 @@ class TeacherScorer:
             error = next((f.exception() for f in done if f.exception() is not None), None)
         if error is None and not pending:
             error = _length_mismatch(mb)
-        unreachable = isinstance(error, TeacherUnavailable)
+        unreachable = isinstance(error, SopdError) and not error.is_refusal  # TeacherUnavailable, or a busy / failed LocalTeacher
         # [unreachable, refused, stopped], the worst of every rank
         flags = dist_utils.all_reduce([float(unreachable), float(error is not None and not unreachable),
                                        float(bool(pending) and error is None)], op="max")
@@ -258,10 +260,8 @@ class TeacherScorer:
         for f in futures:
             try:
                 reply = f.result()
-            except TeacherUnavailable as e:
-                raise StepAborted("unreachable", f"teacher error: {e}") from e
             except SopdError as e:
-                raise StepAborted("refused", f"teacher error: {e}") from e
+                raise StepAborted("refused" if e.is_refusal else "unreachable", f"teacher error: {e}") from e
             edges = np.cumsum([0, *reply.lengths])
             out.append([(reply.topk_ids[a:b], reply.topk_logprobs[a:b]) for a, b in zip(edges[:-1], edges[1:])])
         return out

@@ -537,9 +537,9 @@ def run_cli(args: argparse.Namespace) -> int:
     except TeacherUnavailable as e:  # no teacher answered at start-up within --teacher-deadline
         dist_utils.print0(f"error: {e}", file=sys.stderr)
         return EXIT_TEACHER
-    except SopdError as e:  # the teacher refused us at start-up (a wrong token, a bad request)
+    except SopdError as e:  # the teacher refused us at start-up (a wrong token, a bad request), or failed (5xx, busy)
         dist_utils.print0(f"error: {e}", file=sys.stderr)
-        return EXIT_USAGE
+        return EXIT_USAGE if e.is_refusal else EXIT_TEACHER
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:

@@ -3,6 +3,15 @@
 Knows nothing of models or transports: it takes items with a token cost and a function that
 turns a list of items into a list of results, run on one worker thread (the device is serial).
 A batch that fails is retried item by item, so one bad request cannot fail its neighbours.
+
+Backpressure: the queue is bounded in requests (`max_queue`, queued or on the device) and
+optionally in tokens (`max_queue_tokens`). Past either bound `submit` raises OVERLOADED at once,
+with `retry_after` the time the device needs to work off what is queued (from the tokens per
+second of recent batches), so a latency that would grow without limit becomes a clear "busy,
+retry after". An item whose caller went away (its future cancelled: an HTTP client that
+disconnected) or whose deadline passed while it waited is dropped on the device thread just
+before its batch runs: no device time goes to an answer nobody will read. `on_shed(reason)` counts
+each turned away or dropped item: "queue_full", "queue_tokens", "deadline", "client_gone".
 """
 
 from __future__ import annotations
@@ -27,6 +36,7 @@ class _Queued(Generic[T]):
     item: T
     cost: int
     future: asyncio.Future
+    deadline: float | None = None  # time.perf_counter() after which nobody waits for the result
     enqueued: float = field(default_factory=time.perf_counter)
 
 
@@ -39,14 +49,20 @@ class Batcher(Generic[T, R]):
         max_batch_tokens: int,
         max_wait_ms: float = 2.0,
         max_queue: int = 1024,
+        max_queue_tokens: int | None = None,
         executor: ThreadPoolExecutor | None = None,
         on_batch: Callable[[int, int, float], None] | None = None,
+        on_shed: Callable[[str], None] | None = None,
     ):
         self.run, self.cost = run, cost
         self.on_batch = on_batch  # (items, tokens, seconds) of each batch, from the device thread: the service's metrics
+        self.on_shed = on_shed or (lambda reason: None)  # called on the loop or the device thread
         self.max_batch_tokens = max_batch_tokens
         self.max_wait = max_wait_ms / 1e3
         self.max_queue = max_queue
+        self.max_queue_tokens = max_queue_tokens
+        self._tokens = 0  # tokens queued or on the device
+        self._rate: float | None = None  # device tokens per second, a moving average of recent batches
         self._queue: asyncio.Queue[_Queued[T]] | None = None
         self._worker: asyncio.Task | None = None
         # One thread runs `run`: the device is serial. A caller may pass its own (LocalTeacher: one
@@ -74,12 +90,38 @@ class Batcher(Generic[T, R]):
                 pass
         self.executor.shutdown(wait=True)
 
-    async def submit(self, item: T) -> R:
-        assert self._queue is not None, "Batcher.start() was not called"
+    @property
+    def queued_tokens(self) -> int:
+        return self._tokens
+
+    def retry_after(self) -> float:
+        """Seconds the device needs for what is queued now (1 s before the first batch has run)."""
+        if self._rate is None:
+            return 1.0
+        return min(60.0, max(0.05, self._tokens / self._rate))
+
+    def check_room(self, cost: int = 0) -> None:
+        """OVERLOADED (with `retry_after`) unless one more item of `cost` tokens fits in the queue.
+        The service calls it before rendering a request too, so a full queue costs no CPU."""
         if self.depth >= self.max_queue:
-            raise SopdError(ErrorCode.OVERLOADED, f"queue is full ({self.max_queue} requests); retry later")
+            reason, what = "queue_full", f"{self.max_queue} requests"
+        elif self.max_queue_tokens is not None and self._tokens > 0 and self._tokens + cost > self.max_queue_tokens:
+            reason, what = "queue_tokens", f"{self._tokens} of {self.max_queue_tokens} tokens"  # (an empty queue takes any size)
+        else:
+            return
+        self.on_shed(reason)
+        wait = self.retry_after()
+        raise SopdError(ErrorCode.OVERLOADED, f"busy: the queue is full ({what}); retry after {wait:.2f}s or on another replica",
+                        retry_after=wait)
+
+    async def submit(self, item: T, deadline: float | None = None) -> R:
+        """The result of `item`; deadline: a `time.perf_counter()` past which it is dropped, not run."""
+        assert self._queue is not None, "Batcher.start() was not called"
+        cost = self.cost(item)
+        self.check_room(cost)
         fut = asyncio.get_running_loop().create_future()
-        await self._queue.put(_Queued(item, self.cost(item), fut))
+        self._tokens += cost
+        await self._queue.put(_Queued(item, cost, fut, deadline))
         return await fut
 
     async def _loop(self) -> None:
@@ -104,14 +146,13 @@ class Batcher(Generic[T, R]):
                     break
                 batch.append(nxt)
                 tokens += nxt.cost
-            live = [q for q in batch if not q.future.done()]  # a client that went away
-            self._inflight = len(live)
+            self._inflight = len(batch)
             try:
-                if live:
-                    await loop.run_in_executor(self.executor, self._run_batch, live, tokens)
+                await loop.run_in_executor(self.executor, self._run_batch, batch)
             finally:
                 self._inflight = 0
-                for _ in batch:
+                for q in batch:
+                    self._tokens -= q.cost
                     self._queue.task_done()
 
     async def _requeue_front(self, q: _Queued[T]) -> None:
@@ -124,7 +165,27 @@ class Batcher(Generic[T, R]):
         for x in [q, *rest]:
             self._queue.put_nowait(x)
 
-    def _run_batch(self, batch: list[_Queued[T]], tokens: int) -> None:
+    def _live(self, batch: list[_Queued[T]]) -> list[_Queued[T]]:
+        """The items someone still waits for, judged on the device thread just before they run."""
+        now, live = time.perf_counter(), []
+        for q in batch:
+            if q.future.cancelled():  # the caller went away (a disconnected HTTP client)
+                self.on_shed("client_gone")
+            elif q.deadline is not None and now > q.deadline:
+                self.on_shed("deadline")
+                waited = now - q.enqueued
+                error = SopdError(ErrorCode.OVERLOADED, f"busy: dropped unscored after {waited:.2f}s in the queue, past the "
+                                  "request's deadline; retry on a less loaded replica", retry_after=self.retry_after())
+                q.future.get_loop().call_soon_threadsafe(_settle, q.future, None, error)
+            else:
+                live.append(q)
+        return live
+
+    def _run_batch(self, batch: list[_Queued[T]]) -> None:
+        batch = self._live(batch)
+        if not batch:
+            return
+        tokens = sum(q.cost for q in batch)
         t0 = time.perf_counter()
         try:
             results = self.run([q.item for q in batch])
@@ -141,6 +202,8 @@ class Batcher(Generic[T, R]):
                     except Exception as e:  # noqa: BLE001
                         outcomes.append((q, None, e))
         dt = time.perf_counter() - t0
+        rate = tokens / max(dt, 1e-6)
+        self._rate = rate if self._rate is None else 0.8 * self._rate + 0.2 * rate
         if self.on_batch:
             self.on_batch(len(batch), tokens, dt)
         for q, result, error in outcomes:

@@ -6,12 +6,18 @@ loaded after the socket is bound, so `/healthz` answers at once and `/readyz` tu
 model is in memory. With a bearer token configured, every other path (`/metrics` and `/docs`
 included) answers 401 without it (`BearerAuth`). `POST /v1/generate` takes and answers JSON only
 (a prompt to answer: no tensors cross).
+
+Backpressure: a busy replica answers 503 `overloaded` with `Retry-After` (whole seconds; the
+body's `retry_after_s` is the precise figure). A client may send `x-sopd-timeout` (seconds it
+will wait): a request still queued past it is dropped unscored. A client that disconnects while
+its request waits has it dropped too (`_unless_disconnected`).
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
+import math
 from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
 from typing import Annotated
@@ -46,7 +52,9 @@ Service = Annotated[TeacherService, Depends(teacher_service)]
 
 def _error(e: SopdError, headers: dict[str, str] | None = None) -> JSONResponse:
     if e.code in (ErrorCode.NOT_READY, ErrorCode.OVERLOADED):
-        headers = {"Retry-After": "1", **(headers or {})}
+        # Retry-After takes whole seconds (RFC 9110); the body's retry_after_s is exact
+        wait = max(1, math.ceil(e.retry_after)) if e.retry_after is not None else 1
+        headers = {"Retry-After": str(wait), **(headers or {})}
     return JSONResponse(ErrorReply(error=e.info).model_dump(mode="json"), status_code=HTTP_STATUS[e.code], headers=headers)
 
 
@@ -113,6 +121,44 @@ def _openapi(app: FastAPI) -> dict:
 
 router = APIRouter()
 
+
+class ClientGone(Exception):
+    """The client disconnected before its reply was ready (answered 499, which nobody reads)."""
+
+
+async def _unless_disconnected(request: Request, call):
+    """`await call(body)` with the request's body as it arrives, cancelled if the client
+    disconnects first: a queued request whose client has gone is dropped by the batcher before
+    it is computed. Raises ClientGone then.
+
+    Once the body has been read, the ASGI `receive` returns only when the client disconnects (or
+    the response is sent), so one task waiting on it sees the disconnect, without polling; it
+    waits for the body first, or it would take the body's chunks."""
+    body_read = asyncio.Event()
+
+    async def body():
+        async for chunk in request.stream():
+            yield chunk
+        body_read.set()
+
+    task = asyncio.ensure_future(call(body()))
+
+    async def watch() -> None:
+        await body_read.wait()
+        while (await request.receive())["type"] != "http.disconnect":
+            pass
+        task.cancel()
+
+    watcher = asyncio.create_task(watch())
+    try:
+        return await task
+    except asyncio.CancelledError:
+        if task.cancelled() and watcher.done():
+            raise ClientGone() from None
+        raise  # the server itself is being cancelled
+    finally:
+        watcher.cancel()
+
 _SCORE_DOC = {
     "requestBody": {
         "required": True,
@@ -129,8 +175,9 @@ _SCORE_DOC = {
 async def score(request: Request, service: Service) -> Response:
     content_type = request.headers.get("content-type", codec.JSON).split(";")[0].strip()
     try:
-        frame = await service.score_frame(content_type, request.stream(), _reply_type(request, content_type),
-                                          declared_size=request.headers.get("content-length"))
+        frame = await _unless_disconnected(request, lambda body: service.score_frame(
+            content_type, body, _reply_type(request, content_type), declared_size=request.headers.get("content-length"),
+            timeout=request.headers.get(codec.TIMEOUT_HEADER)))
     except SopdError as e:
         return _error(e)
     return Response(frame.payload, media_type=frame.media_type, headers={"x-request-id": frame.request_id})
@@ -146,7 +193,8 @@ _GENERATE_DOC = {
 async def generate(request: Request, service: Service) -> Response:
     content_type = request.headers.get("content-type", codec.JSON).split(";")[0].strip()
     try:
-        payload = await service.generate_json(content_type, request.stream(), declared_size=request.headers.get("content-length"))
+        payload = await _unless_disconnected(request, lambda body: service.generate_json(
+            content_type, body, declared_size=request.headers.get("content-length"), timeout=request.headers.get(codec.TIMEOUT_HEADER)))
     except SopdError as e:
         return _error(e)
     return Response(payload, media_type=codec.JSON)
@@ -205,6 +253,10 @@ async def _validation_error(request: Request, e: RequestValidationError) -> JSON
     return _error(SopdError(ErrorCode.INVALID_REQUEST, f"{param}: {err['msg']}", param or None))
 
 
+async def _client_gone(request: Request, e: ClientGone) -> Response:
+    return Response(status_code=499)  # nginx's "client closed request": the socket is closed, nobody reads it
+
+
 async def _internal(request: Request, e: Exception) -> JSONResponse:
     log.exception("internal error")
     return _error(SopdError(ErrorCode.INTERNAL, f"{type(e).__name__}: {e}"))
@@ -237,6 +289,7 @@ def create_app(service: TeacherService, token: str | None = None) -> FastAPI:
     app.include_router(router)
     app.add_exception_handler(SopdError, _sopd_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(ClientGone, _client_gone)
     app.add_exception_handler(Exception, _internal)
     if token:
         app.add_middleware(BearerAuth, token=token)

@@ -61,7 +61,13 @@ class BackgroundServer:
         self.service = TeacherService(config)
         self.server = _uvicorn(self.service, config.token, log_level)
         self.server.install_signal_handlers = lambda: None  # not the main thread
-        self.thread = threading.Thread(target=lambda: asyncio.run(self.server.serve(sockets=[self.sock])), daemon=True)
+        self.loop: asyncio.AbstractEventLoop | None = None  # the serving loop (another frontend of `service` runs on it)
+
+        async def serve() -> None:
+            self.loop = asyncio.get_running_loop()
+            await self.server.serve(sockets=[self.sock])
+
+        self.thread = threading.Thread(target=lambda: asyncio.run(serve()), daemon=True)
         self.thread.start()
         self._wait_ready(ready_timeout)
 
@@ -168,6 +174,10 @@ def add_cli(subparsers) -> None:
     p.add_argument("--max-batch-tokens", type=int, default=16_384, help="token budget of one device batch")
     p.add_argument("--max-new-tokens", type=int, default=512, help="longest answer of POST /v1/generate (reported in /v1/info limits)")
     p.add_argument("--max-wait-ms", type=float, default=2.0, help="longest a request waits for batch-mates")
+    p.add_argument("--max-queue", type=int, default=1024, metavar="REQUESTS",
+                   help="requests queued or on the device; past it 503 overloaded + Retry-After (reported in /v1/info limits)")
+    p.add_argument("--max-queue-tokens", type=int, default=None, metavar="TOKENS",
+                   help="tokens (prompt x answers) queued or on the device; past it 503 overloaded + Retry-After (default: no token bound)")
     p.add_argument("--max-body-mb", type=float, default=256.0)
     p.add_argument("--chunk-positions", type=int, default=256, help="positions per [chunk, V] head+reduction")
     p.add_argument("--image-cache-mb", type=float, default=2048.0)
@@ -209,8 +219,11 @@ def serve_main(args: argparse.Namespace) -> int:
     except TokenError as e:
         log.error("%s", e)
         return 2
+    if args.max_queue < 1 or (args.max_queue_tokens is not None and args.max_queue_tokens < 1):
+        log.error("--max-queue and --max-queue-tokens must be at least 1")
+        return 2
     config = ServeConfig(engine, host=args.host, port=args.port, max_body_bytes=int(args.max_body_mb * 2**20), max_wait_ms=args.max_wait_ms,
-                         token=token)
+                         max_queue=args.max_queue, max_queue_tokens=args.max_queue_tokens, token=token)
     if token:
         log.info("HTTP requires a bearer token (all but /healthz and /readyz)")  # never the token itself
     elif not args.no_http and args.host not in ("127.0.0.1", "localhost", "::1"):

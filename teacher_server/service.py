@@ -54,7 +54,8 @@ class ServiceConfig:
     engine: EngineConfig
     max_body_bytes: int | None = 256 << 20  # a request body, on every transport; None: no transport (LocalTeacher)
     max_wait_ms: float = 2.0  # longest a request waits for batch-mates
-    max_queue: int = 1024  # requests queued or on the device before OVERLOADED
+    max_queue: int = 1024  # requests queued or on the device before OVERLOADED (503 + Retry-After)
+    max_queue_tokens: int | None = None  # tokens queued or on the device before OVERLOADED; None: no token bound
 
 
 class Metrics:
@@ -73,6 +74,8 @@ class Metrics:
         self.image_cache = Gauge("sopd_image_cache_bytes", "Processed images held", registry=r)
         self.generate_requests = Counter("sopd_generate_requests", "Generate requests by outcome", ["code"], registry=r)
         self.generated_tokens = Counter("sopd_generated_tokens", "Tokens generated", registry=r)
+        self.shed = Counter("sopd_shed_requests", "Requests turned away busy or dropped unscored, by reason "
+                            "(queue_full, queue_tokens, deadline, client_gone)", ["reason"], registry=r)
 
 
 @dataclass(frozen=True)
@@ -124,8 +127,9 @@ class TeacherService:
         # generation never runs next to a forward on the same model.
         batcher: Batcher[Prepared | PreparedGeneration, ScoreReply | GenerateReply] = Batcher(
             engine.run, lambda p: p.n_tokens, max_batch_tokens=engine.config.max_batch_tokens, max_wait_ms=self.config.max_wait_ms,
-            max_queue=self.config.max_queue, executor=self.device,
+            max_queue=self.config.max_queue, max_queue_tokens=self.config.max_queue_tokens, executor=self.device,
             on_batch=lambda n, tok, dt: (m.batch_size.observe(n), m.batch_tokens.observe(tok), m.batch_seconds.observe(dt)),
+            on_shed=lambda reason: m.shed.labels(reason=reason).inc(),
         )
         batcher.start()
         self.batcher, self.engine = batcher, engine
@@ -149,28 +153,35 @@ class TeacherService:
 
     # ---- scoring -----------------------------------------------------------------------------
 
-    async def score(self, req: ScoreRequest) -> ScoreReply:
-        """The score path, for every frontend: render off the loop, then the batcher's next forward."""
+    async def score(self, req: ScoreRequest, deadline: float | None = None) -> ScoreReply:
+        """The score path, for every frontend: render off the loop, then the batcher's next forward.
+        deadline: a `time.perf_counter()` past which the request is dropped unscored (OVERLOADED)."""
         engine, batcher = self.ready_engine(), self.batcher  # (kept: stop() lets both go)
-        prepared = await asyncio.to_thread(engine.prepare, req)  # image decode and rendering: CPU, any thread
+        return await self._queued(batcher, engine.prepare, req, deadline)
+
+    async def _queued(self, batcher: Batcher, prepare, req, deadline: float | None):
+        batcher.check_room()  # busy: refuse before spending CPU on rendering
+        prepared = await asyncio.to_thread(prepare, req)  # image decode and rendering: CPU, any thread
         self.metrics.queue_depth.set(batcher.depth + 1)
-        reply = await batcher.submit(prepared)
+        reply = await batcher.submit(prepared, deadline)
         self.metrics.queue_depth.set(batcher.depth)
         return reply
 
     async def score_frame(self, content_type: str, body: bytes | AsyncIterable[bytes], reply_type: str | None = None, *,
-                          declared_size: str | None = None) -> ScoredFrame:
+                          declared_size: str | None = None, timeout: str | None = None) -> ScoredFrame:
         """Score a request as it came off the wire and encode the reply (`reply_type`, default the
         request's), every outcome counted in the metrics. body: the bytes, or chunks as they arrive
-        (an HTTP upload, counted against the limit as it comes; `declared_size` its Content-Length)."""
+        (an HTTP upload, counted against the limit as it comes; `declared_size` its Content-Length).
+        timeout: the client's wait in seconds, as sent (header or query parameter): past it, unscored."""
         t0 = time.perf_counter()
         try:
+            deadline = _deadline(t0, timeout)
             if content_type not in (codec.BINARY, codec.JSON):
                 raise SopdError(ErrorCode.UNSUPPORTED_MEDIA_TYPE, f"content-type {content_type!r}; send {codec.BINARY} or {codec.JSON}")
             body = await self._read_body(body, declared_size)
             self.ready_engine()  # after the body checks, so every outcome is counted below
             req = codec.decode_request(body, content_type)
-            reply = await self.score(req)
+            reply = await self.score(req, deadline)
             out_type = reply_type or content_type
             payload = await asyncio.to_thread(codec.encode_reply, reply, out_type)
         except SopdError as e:
@@ -183,18 +194,16 @@ class TeacherService:
 
     # ---- generation --------------------------------------------------------------------------
 
-    async def generate(self, req: GenerateRequest) -> GenerateReply:
+    async def generate(self, req: GenerateRequest, deadline: float | None = None) -> GenerateReply:
         """The generate path, for every frontend: render off the loop, then its turn on the device."""
         engine, batcher = self.ready_engine(), self.batcher
-        prepared = await asyncio.to_thread(engine.prepare_generation, req)
-        self.metrics.queue_depth.set(batcher.depth + 1)
-        reply = await batcher.submit(prepared)
-        self.metrics.queue_depth.set(batcher.depth)
-        return reply
+        return await self._queued(batcher, engine.prepare_generation, req, deadline)
 
-    async def generate_json(self, content_type: str, body: bytes | AsyncIterable[bytes], *, declared_size: str | None = None) -> bytes:
+    async def generate_json(self, content_type: str, body: bytes | AsyncIterable[bytes], *, declared_size: str | None = None,
+                            timeout: str | None = None) -> bytes:
         """A generate request as it came off the wire (JSON only) -> the reply's JSON, every outcome counted."""
         try:
+            deadline = _deadline(time.perf_counter(), timeout)
             if content_type != codec.JSON:
                 raise SopdError(ErrorCode.UNSUPPORTED_MEDIA_TYPE, f"content-type {content_type!r}; /v1/generate takes {codec.JSON}")
             body = await self._read_body(body, declared_size)
@@ -203,7 +212,7 @@ class TeacherService:
                 req = GenerateRequest.model_validate_json(body)
             except ValidationError as e:
                 raise from_validation_error(e) from None
-            reply = await self.generate(req)
+            reply = await self.generate(req, deadline)
         except SopdError as e:
             self.metrics.generate_requests.labels(code=e.code.value).inc()
             raise
@@ -235,7 +244,9 @@ class TeacherService:
 
     def info(self) -> TeacherInfo:
         out = self.ready_engine().info()
-        out.limits.max_body_bytes = self.config.max_body_bytes  # the service's own limit, not the engine's
+        # the service's own limits, not the engine's
+        out.limits.max_body_bytes = self.config.max_body_bytes
+        out.limits.max_queue, out.limits.max_queue_tokens = self.config.max_queue, self.config.max_queue_tokens
         return out
 
     def vocab(self) -> VocabReply:
@@ -266,3 +277,17 @@ class TeacherService:
             self.metrics.queue_depth.set(self.batcher.depth)
         samples = ((s.name, s.labels, s.value) for fam in self.metrics.registry.collect() for s in fam.samples)
         return {"ready": self.engine is not None, **load(samples)}
+
+
+def _deadline(arrived: float, timeout: str | None) -> float | None:
+    """The `time.perf_counter()` past which nobody waits for the reply, from the client's timeout in
+    seconds as it came (header text or query parameter); None when the client sent none."""
+    if timeout is None:
+        return None
+    try:
+        seconds = float(timeout)
+    except ValueError:
+        seconds = float("nan")
+    if not seconds > 0 or seconds == float("inf"):
+        raise SopdError(ErrorCode.INVALID_REQUEST, f"timeout: {timeout[:40]!r} is not a positive number of seconds", "timeout")
+    return arrived + seconds

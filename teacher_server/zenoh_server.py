@@ -6,6 +6,10 @@ zenoh calls each queryable's callback on one thread of its own, so a callback on
 query to the event loop; the service renders and encodes on the loop's thread pool and scores in
 its batcher. The keys and the token are declared once the model is ready, and
 undeclared first on shutdown, so clients stop choosing this replica before it drains.
+
+Busy: an `overloaded` error reply (the typed ErrorReply, its `retry_after_s` in place of HTTP's
+Retry-After header); a query's `timeout` parameter (the seconds its client waits) drops it
+unscored once passed, as HTTP's `x-sopd-timeout` header does.
 """
 
 from __future__ import annotations
@@ -96,12 +100,13 @@ class ZenohReplica:
         """Decode the query, call the service, encode: (payload, its encoding)."""
         service = self.service
         body = query.payload.to_bytes() if query.payload is not None else b""
+        timeout = query.parameters.get("timeout")
         if op == "score":  # the body limit is checked, and every outcome counted, by the service
             content_type = str(query.encoding).split(";")[0].strip() if query.encoding is not None else codec.BINARY
-            frame = await service.score_frame(content_type, body)
+            frame = await service.score_frame(content_type, body, timeout=timeout)
             return frame.payload, frame.media_type
         if op == "generate":  # JSON, as over HTTP; the same checks and counts
-            return await service.generate_json(codec.JSON, body), codec.JSON
+            return await service.generate_json(codec.JSON, body, timeout=timeout), codec.JSON
         service.check_body_size(len(body))
         if op == "stats":
             return json.dumps(service.stats()).encode(), codec.JSON

@@ -11,7 +11,11 @@ Frame layout (all integers little-endian):
         12+H   rest     tensors as a safetensors blob (raw little-endian arrays with dtype and shape)
 
 Nothing here unpickles: safetensors parses a JSON header and copies raw bytes. Either encoding
-ends in the same pydantic model, so validation is the same for both.
+ends in the same pydantic model, so validation is the same for both. Every malformed frame is an
+`invalid_frame` (400) naming what is wrong, never another exception: a header nested past the
+parser's recursion limit, answer lengths that are negative, unsigned past int64 or sum past the
+ids sent (checked one by one before any sum, which could wrap), tensors of the wrong dtype or
+shape (benchmarks/hostile_input.py generates such frames; tests/test_hostile_input.py sends them).
 """
 
 from __future__ import annotations
@@ -67,6 +71,8 @@ def _unframe(buf: bytes, kind: int) -> tuple[dict, dict[str, np.ndarray]]:
         header = json.loads(buf[_PREFIX.size : end])
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise SopdError(ErrorCode.INVALID_FRAME, f"frame header is not valid JSON: {e}") from None
+    except RecursionError:  # json's parser recurses per level: "[[[[..." past Python's limit
+        raise SopdError(ErrorCode.INVALID_FRAME, "frame header JSON is nested too deeply") from None
     if not isinstance(header, dict):
         raise SopdError(ErrorCode.INVALID_FRAME, "frame header must be a JSON object")
     tensors: dict[str, np.ndarray] = {}
@@ -124,8 +130,14 @@ def decode_request(body: bytes, content_type: str = BINARY) -> ScoreRequest:
     header, tensors = _unframe(body, KIND_REQUEST)
     ids = _tensor(tensors, "answers", 1, "iu")
     lengths = _tensor(tensors, "answer_lengths", 1, "iu")
-    if int(lengths.sum()) != ids.shape[0] or (lengths < 0).any():
-        raise SopdError(ErrorCode.INVALID_FRAME, f"answer_lengths sum to {int(lengths.sum())} but {ids.shape[0]} answer ids were sent", "answers")
+    n = ids.shape[0]
+    # Each length on its own first: a sum of huge ones wraps round, and uint64 offsets turn to float.
+    if lengths.size and (lengths.min() < 0 or lengths.max() > n):
+        bad = lengths[(lengths < 0) | (lengths > n)][0]
+        raise SopdError(ErrorCode.INVALID_FRAME, f"answer_lengths holds {bad}, outside 0..{n} (the answer ids sent)", "answers")
+    lengths = lengths.astype(np.int64)
+    if int(lengths.sum()) != n:
+        raise SopdError(ErrorCode.INVALID_FRAME, f"answer_lengths sum to {int(lengths.sum())} but {n} answer ids were sent", "answers")
     offsets = np.concatenate([[0], np.cumsum(lengths)])
     header["answers"] = [ids[offsets[i] : offsets[i + 1]].tolist() for i in range(len(lengths))]
     hashes = header.get("images", [])

@@ -25,6 +25,7 @@ from typing import Annotated
 from fastapi import APIRouter, Depends, FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
+from starlette.requests import ClientDisconnect
 from prometheus_client import CONTENT_TYPE_LATEST
 
 from protocol import auth, codec, schema
@@ -137,8 +138,11 @@ async def _unless_disconnected(request: Request, call):
     body_read = asyncio.Event()
 
     async def body():
-        async for chunk in request.stream():
-            yield chunk
+        try:
+            async for chunk in request.stream():
+                yield chunk
+        except ClientDisconnect:  # gone mid-upload (or half-closed its socket): not a server error
+            raise ClientGone() from None
         body_read.set()
 
     task = asyncio.ensure_future(call(body()))

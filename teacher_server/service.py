@@ -56,7 +56,8 @@ class ServiceConfig:
     engine: EngineConfig
     max_body_bytes: int | None = 256 << 20  # a request body, on every transport; None: no transport (LocalTeacher)
     max_wait_ms: float = 2.0  # longest a request waits for batch-mates
-    max_queue: int = 1024  # requests queued or on the device before OVERLOADED
+    max_queue: int = 1024  # requests queued or on the device before OVERLOADED (503 + Retry-After)
+    max_queue_tokens: int | None = None  # tokens queued or on the device before OVERLOADED; None: no token bound
 
 
 SECONDS_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 20.0, 30.0, 60.0, 120.0)
@@ -121,6 +122,8 @@ class Metrics:
         # sopd_model_info{model=...,tokenizer=...} 1 (vLLM's *_info style): which model a scraped replica serves
         self.model_info = Info("sopd_model", "The model this replica serves (its /v1/info identity)", registry=r)
         self.generate_rows = Histogram("sopd_generate_batch_rows", "Rows per HF generate call (answers decoded together)", buckets=(1, 2, 4, 8, 16, 32, 64, 128), registry=r)
+        self.shed = Counter("sopd_shed_requests", "Requests turned away busy or dropped unscored, by reason "
+                            "(queue_full, queue_tokens, deadline, client_gone)", ["reason"], registry=r)
 
 
 @dataclass(frozen=True)
@@ -167,8 +170,9 @@ class TeacherService:
         # generation never runs next to a forward on the same model.
         batcher: Batcher[Prepared | PreparedGeneration, ScoreReply | GenerateReply] = Batcher(
             engine.run, lambda p: p.n_tokens, max_batch_tokens=engine.config.max_batch_tokens, max_wait_ms=self.config.max_wait_ms,
-            max_queue=self.config.max_queue, executor=self.device,
+            max_queue=self.config.max_queue, max_queue_tokens=self.config.max_queue_tokens, executor=self.device,
             on_batch=lambda n, tok, dt: (m.batch_size.observe(n), m.batch_tokens.observe(tok), m.batch_seconds.observe(dt)),
+            on_shed=lambda reason: m.shed.labels(reason=reason).inc(),
         )
         engine.on_generate = m.generate_rows.observe
         batcher.start()
@@ -196,28 +200,35 @@ class TeacherService:
 
     # ---- scoring -----------------------------------------------------------------------------
 
-    async def score(self, req: ScoreRequest) -> ScoreReply:
-        """The score path, for every frontend: render off the loop, then the batcher's next forward."""
+    async def score(self, req: ScoreRequest, deadline: float | None = None) -> ScoreReply:
+        """The score path, for every frontend: render off the loop, then the batcher's next forward.
+        deadline: a `time.perf_counter()` past which the request is dropped unscored (OVERLOADED)."""
         engine, batcher = self.ready_engine(), self.batcher  # (kept: stop() lets both go)
-        prepared = await asyncio.to_thread(engine.prepare, req)  # image decode and rendering: CPU, any thread
+        return await self._queued(batcher, engine.prepare, req, deadline)
+
+    async def _queued(self, batcher: Batcher, prepare, req, deadline: float | None):
+        batcher.check_room()  # busy: refuse before spending CPU on rendering
+        prepared = await asyncio.to_thread(prepare, req)  # image decode and rendering: CPU, any thread
         self.metrics.queue_depth.set(batcher.depth + 1)
-        reply = await batcher.submit(prepared)
+        reply = await batcher.submit(prepared, deadline)
         self.metrics.queue_depth.set(batcher.depth)
         return reply
 
     async def score_frame(self, content_type: str, body: bytes | AsyncIterable[bytes], reply_type: str | None = None, *,
-                          declared_size: str | None = None) -> ScoredFrame:
+                          declared_size: str | None = None, timeout: str | None = None) -> ScoredFrame:
         """Score a request as it came off the wire and encode the reply (`reply_type`, default the
         request's), every outcome counted in the metrics. body: the bytes, or chunks as they arrive
-        (an HTTP upload, counted against the limit as it comes; `declared_size` its Content-Length)."""
+        (an HTTP upload, counted against the limit as it comes; `declared_size` its Content-Length).
+        timeout: the client's wait in seconds, as sent (header or query parameter): past it, unscored."""
         t0 = time.perf_counter()
         try:
+            deadline = _deadline(t0, timeout)
             if content_type not in (codec.BINARY, codec.JSON):
                 raise SopdError(ErrorCode.UNSUPPORTED_MEDIA_TYPE, f"content-type {content_type!r}; send {codec.BINARY} or {codec.JSON}")
             body = await self._read_body(body, declared_size)
             self.ready_engine()  # after the body checks, so every outcome is counted below
             req = codec.decode_request(body, content_type)
-            reply = await self.score(req)
+            reply = await self.score(req, deadline)
             out_type = reply_type or content_type
             payload = await asyncio.to_thread(codec.encode_reply, reply, out_type)
         except SopdError as e:
@@ -230,18 +241,16 @@ class TeacherService:
 
     # ---- generation --------------------------------------------------------------------------
 
-    async def generate(self, req: GenerateRequest) -> GenerateReply:
+    async def generate(self, req: GenerateRequest, deadline: float | None = None) -> GenerateReply:
         """The generate path, for every frontend: render off the loop, then its turn on the device."""
         engine, batcher = self.ready_engine(), self.batcher
-        prepared = await asyncio.to_thread(engine.prepare_generation, req)
-        self.metrics.queue_depth.set(batcher.depth + 1)
-        reply = await batcher.submit(prepared)
-        self.metrics.queue_depth.set(batcher.depth)
-        return reply
+        return await self._queued(batcher, engine.prepare_generation, req, deadline)
 
-    async def generate_json(self, content_type: str, body: bytes | AsyncIterable[bytes], *, declared_size: str | None = None) -> bytes:
+    async def generate_json(self, content_type: str, body: bytes | AsyncIterable[bytes], *, declared_size: str | None = None,
+                            timeout: str | None = None) -> bytes:
         """A generate request as it came off the wire (JSON only) -> the reply's JSON, every outcome counted."""
         try:
+            deadline = _deadline(time.perf_counter(), timeout)
             if content_type != codec.JSON:
                 raise SopdError(ErrorCode.UNSUPPORTED_MEDIA_TYPE, f"content-type {content_type!r}; /v1/generate takes {codec.JSON}")
             body = await self._read_body(body, declared_size)
@@ -250,7 +259,7 @@ class TeacherService:
                 req = GenerateRequest.model_validate_json(body)
             except ValidationError as e:
                 raise from_validation_error(e) from None
-            reply = await self.generate(req)
+            reply = await self.generate(req, deadline)
         except SopdError as e:
             self.metrics.generate_requests.labels(code=e.code.value).inc()
             raise
@@ -269,7 +278,9 @@ class TeacherService:
 
     def info(self) -> TeacherInfo:
         out = self.ready_engine().info()
-        out.limits.max_body_bytes = self.config.max_body_bytes  # the service's own limit, not the engine's
+        # the service's own limits, not the engine's
+        out.limits.max_body_bytes = self.config.max_body_bytes
+        out.limits.max_queue, out.limits.max_queue_tokens = self.config.max_queue, self.config.max_queue_tokens
         return out
 
     def vocab(self) -> VocabReply:
@@ -300,3 +311,17 @@ class TeacherService:
             self.metrics.queue_depth.set(self.batcher.depth)
         samples = ((s.name, s.labels, s.value) for fam in self.metrics.registry.collect() for s in fam.samples)
         return {"ready": self.engine is not None, **load(samples)}
+
+
+def _deadline(arrived: float, timeout: str | None) -> float | None:
+    """The `time.perf_counter()` past which nobody waits for the reply, from the client's timeout in
+    seconds as it came (header text or query parameter); None when the client sent none."""
+    if timeout is None:
+        return None
+    try:
+        seconds = float(timeout)
+    except ValueError:
+        seconds = float("nan")
+    if not seconds > 0 or seconds == float("inf"):
+        raise SopdError(ErrorCode.INVALID_REQUEST, f"timeout: {timeout[:40]!r} is not a positive number of seconds", "timeout")
+    return arrived + seconds

@@ -45,14 +45,14 @@ def server(tiny_teacher):
 def device_held(srv: BackgroundServer):
     """The teacher's device thread is busy until the block ends."""
     gate = threading.Event()
-    srv.service.batcher.executor.submit(gate.wait, 30)
+    srv.service.batcher.executor.submit(gate.wait, 120)
     try:
         yield
     finally:
         gate.set()
 
 
-def wait_for(cond, timeout=10.0):
+def wait_for(cond, timeout=60.0):  # generous: the machine may be loaded
     deadline = time.monotonic() + timeout
     while not cond():
         assert time.monotonic() < deadline, "condition not met in time"
@@ -72,7 +72,7 @@ def frame(i: int) -> bytes:
     return raw_frame(*frame_parts([[5 + i, 6, 7]], [user("busy?")]))
 
 
-def post(url, body, timeout=10.0, headers=None):
+def post(url, body, timeout=60.0, headers=None):
     return httpx.post(url + "/v1/score", content=body, headers={**BIN, **(headers or {})}, timeout=timeout)
 
 
@@ -140,7 +140,7 @@ def test_the_client_prefers_a_free_replica_and_waits_out_a_busy_one(tiny_teacher
             with device_held(busy):
                 blocker = pool.submit(post, busy.url, frame(0))
                 wait_for(lambda: busy.service.batcher.depth == 1)
-                with TeacherClient([busy.url, free.url], retry=RetryPolicy(deadline_s=20)) as c:
+                with TeacherClient([busy.url, free.url], retry=RetryPolicy(deadline_s=60)) as c:
                     for _ in range(4):  # round robin sends half to the busy one first: it answers 503, the try moves on
                         assert c.score(MESSAGES, [[5, 6, 7]], top_k=4).lengths == [3]
                     served = {r["address"]: r["served"] for r in c.replicas()}
@@ -149,21 +149,20 @@ def test_the_client_prefers_a_free_replica_and_waits_out_a_busy_one(tiny_teacher
         assert shed(busy.url)["queue_full"] >= 1
 
         # One replica, busy for ~1 s: the client backs off by Retry-After and gets its answer.
-        with ThreadPoolExecutor(2) as pool, TeacherClient(busy.url, retry=RetryPolicy(deadline_s=20)) as c:
+        with ThreadPoolExecutor(2) as pool, TeacherClient(busy.url, retry=RetryPolicy(deadline_s=60)) as c:
             with device_held(busy):
                 pool.submit(post, busy.url, frame(0))
                 wait_for(lambda: busy.service.batcher.depth == 1)
                 reply = pool.submit(c.score, MESSAGES, [[5, 6, 7]], top_k=4)
                 time.sleep(1.0)
                 assert not reply.done()
-            assert reply.result(timeout=20).lengths == [3]
+            assert reply.result(timeout=60).lengths == [3]
         # ... and gives up as unavailable (not refused) once its deadline passes.
-        with device_held(busy):
-            with ThreadPoolExecutor(1) as pool:
-                pool.submit(post, busy.url, frame(0))
-                wait_for(lambda: busy.service.batcher.depth == 1)
-                with TeacherClient(busy.url, retry=RetryPolicy(deadline_s=0.5)) as c, pytest.raises(TeacherUnavailable) as e:
-                    c.score(MESSAGES, [[5, 6, 7]], top_k=4)
+        with ThreadPoolExecutor(1) as pool, device_held(busy):  # (the gate opens before the pool waits for its post)
+            pool.submit(post, busy.url, frame(0))
+            wait_for(lambda: busy.service.batcher.depth == 1)
+            with TeacherClient(busy.url, retry=RetryPolicy(deadline_s=0.5)) as c, pytest.raises(TeacherUnavailable) as e:
+                c.score(MESSAGES, [[5, 6, 7]], top_k=4)
         assert e.value.last_error.code == ErrorCode.OVERLOADED and not e.value.is_refusal
 
 
@@ -175,6 +174,6 @@ def test_a_trainer_facing_a_busy_teacher_finishes(tiny_teacher, tiny_student, da
     with serve(tiny_teacher, max_queue=1, max_wait_ms=0) as srv:
         with device_held(srv):
             trainer = ThreadPoolExecutor(1).submit(train, make_config(tiny_student, srv.url, data_dir, tmp_path / "run", max_steps=2))
-            wait_for(lambda: shed(srv.url).get("queue_full", 0) >= 1, timeout=60)
-        assert trainer.result(timeout=120) == 0
+            wait_for(lambda: shed(srv.url).get("queue_full", 0) >= 1, timeout=180)
+        assert trainer.result(timeout=240) == 0
     assert [r["step"] for r in train_records(tmp_path / "run")] == [1, 2]

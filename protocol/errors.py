@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from enum import Enum
 
-from pydantic import BaseModel, ValidationError
+from pydantic import BaseModel, ValidationError, model_serializer
 
 
 class ErrorCode(str, Enum):
@@ -60,6 +60,14 @@ class ErrorInfo(BaseModel):
     # the Retry-After header (whole seconds, so this is the precise one); over zenoh, which has
     # no headers, the only place it travels.
     retry_after_s: float | None = None
+
+    @model_serializer(mode="wrap")
+    def _retry_only_when_set(self, handler):
+        # the OpenAI-style error is {message, type, param, code}: the retry hint only when there is one
+        data = handler(self)
+        if data.get("retry_after_s") is None:
+            data.pop("retry_after_s", None)
+        return data
 
 
 class ErrorReply(BaseModel):

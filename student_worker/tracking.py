@@ -37,6 +37,7 @@ TRACKER_NAMES: dict[str, str] = {
     "skd_replaced_frac": "train/skd_replaced_frac",
     "skd_calls_per_answer": "train/skd_calls_per_answer",
     "answer_len": "train/answer_len",
+    "sampled_frac": "train/sampled_frac",
     "repetition": "train/repetition",
     "truncated": "train/truncated",
     "teacher_ms": "train/teacher_ms",

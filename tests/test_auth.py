@@ -139,6 +139,7 @@ def test_read_token_precedence_and_errors(tmp_path, token_file, monkeypatch):
         read_token(tmp_path / "missing")
 
 
+@pytest.mark.slow
 def test_serve_with_token_file_never_logs_it_and_a_trainer_attaches_with_it(tiny_teacher, tiny_student, data_dir, token_file, tmp_path):  # noqa: F811
     from student_worker.train import train
 

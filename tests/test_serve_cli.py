@@ -3,7 +3,10 @@
 import subprocess
 import sys
 
+import pytest
 
+
+@pytest.mark.slow
 def test_serve_exits_nonzero_when_the_model_cannot_load(tmp_path):
     missing = tmp_path / "no-such-model"
     proc = subprocess.run(

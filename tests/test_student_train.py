@@ -364,6 +364,7 @@ def test_resume_after_a_kill_matches_the_uninterrupted_run(tiny_student, teacher
         assert a["lr"] == pytest.approx(b["lr"], rel=1e-9)
 
 
+@pytest.mark.slow
 def test_teacher_restart_mid_run_loses_no_step(tiny_student, tiny_teacher, data_dir, tmp_path):
     server = start_teacher(tiny_teacher)
     port, out, restarted = server.port, tmp_path / "run", []

@@ -56,8 +56,10 @@ def test_quick_demo_from_a_clean_folder(tmp_path, monkeypatch, capsys):
     assert "teacher model (qwen3_vl" in (run / "runs" / "sopd.log").read_text()
     assert "highest tempered entropy" in out and f"report: {run / 'report.md'}" in out
     # what the README's journeys read after `make demo` is here (the full demo's checkpoint steps as --quick's)
-    missing = [p for p in demo_paths(QUICK) if not (run / p).exists()]
-    assert demo_paths(QUICK) and not missing, missing
+    # (--quick has no warm-start stage: its initial student is the warm start, so no runs/warm)
+    wanted = [p for p in demo_paths(QUICK) if not (QUICK.warm_steps == 0 and p.parts[:2] == ("runs", "warm"))]
+    missing = [p for p in wanted if not (run / p).exists()]
+    assert wanted and not missing, missing
     # the README's teacher and query journeys, as written, on this demo's teacher and scenes
     query = run_teacher_and_query(run, QUICK, monkeypatch, capsys)
     (serve,) = [a for a in commands("teacher") if a[:3] == ["sopd", "teacher", "serve"]]

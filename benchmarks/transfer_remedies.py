@@ -50,8 +50,9 @@ class Row:
 
     @property
     def needs_teacher(self) -> bool:
-        method = self.flags[self.flags.index("--method") + 1]
-        return method != "sft"
+        from student_worker.loss import METHODS
+
+        return METHODS[self.flags[self.flags.index("--method") + 1]].needs_teacher
 
 
 def _flags(method: str, lr: float, steps: int, *more: str) -> tuple[str, ...]:

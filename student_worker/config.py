@@ -30,6 +30,7 @@ from pathlib import Path
 
 import yaml
 
+from student_worker.loss.divergences import DIVERGENCES
 from student_worker.loss.methods import METHODS
 from student_worker.loss.objective import NORMALIZE
 from student_worker.loss.selection import SELECTIONS as RULES
@@ -47,7 +48,7 @@ PRESETS: dict[str, dict] = {
     # The paper's setting exactly: fixed tau on the tempered teacher entropy, only selected
     # positions count, no SFT term; its optimiser (lr 1e-5, cosine, warm-up 0.1, 5 epochs).
     "paper": {"method": "sopd", "temperature": 2.0, "tau": "1.5", "unselected_weight": 0.0, "sft_weight": 0.0,
-              "lr": 1e-5, "schedule": "cosine", "warmup": 0.1, "epochs": 5},
+              "reference_divergence": "jsd", "lr": 1e-5, "schedule": "cosine", "warmup": 0.1, "epochs": 5},
 }
 """Named bundles of config values, applied under the YAML file and the flags (`--preset NAME`)."""
 
@@ -93,6 +94,7 @@ class TrainConfig:
     collapse_guard: str = _f("warn", "watch the rollouts (repetition, truncation, student NLL): warn when a collapse starts | stop with a checkpoint (exit 4) | off", choices=COLLAPSE_GUARD)
     selection: str = _f("auto", "token selection: auto (the method's own) | all | entropy (H > tau) | quantile (top rho of H) | entropy_or_disagree (H > tau, or the student's top-1 is not the teacher's)", choices=SELECTIONS)
     rho: float = _f(0.5, "fraction of a batch's positions kept by selection=quantile (highest teacher entropy)")
+    reference_divergence: str = _f("auto", "the divergence on reference answers in an on-policy batch (--on-policy-fraction < 1): auto (the method's own: forward_kl for sopd, else the method's divergence) | " + " | ".join(DIVERGENCES), choices=("auto", *DIVERGENCES))
     beta: float = _f(0.5, "gkd: beta*KL(T||M) + (1-beta)*KL(S||M), M = beta*T + (1-beta)*S")
     normalize: str = _f("selected", "loss normaliser over the global batch: selected tokens | all answer tokens | sum", choices=NORMALIZE)
     distill_prefix: float = _f(1.0, "the share of each answer, from its start, where the selection may keep positions; later ones count like unselected ones, at w (1 = the whole answer)")
@@ -220,6 +222,13 @@ class TrainConfig:
     def effective_unselected_weight(self) -> float:
         """w, the unselected weight in force: `unselected_weight` when given, else the method's."""
         return self.unselected_weight if self.unselected_weight is not None else METHODS[self.method].unselected_weight
+
+    @property
+    def effective_reference_divergence(self) -> str | None:
+        """The divergence on reference answers in force (None: the method's divergence)."""
+        if self.reference_divergence != "auto":
+            return self.reference_divergence
+        return METHODS[self.method].reference_divergence if self.needs_teacher else None
 
     @property
     def effective_sft_weight(self) -> float:

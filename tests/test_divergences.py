@@ -560,7 +560,7 @@ def test_bf16_logits_give_fp32_loss_close_to_fp32(form):
 
 
 def test_for_method_mapping():
-    assert DivergenceConfig.for_method("sopd") == DivergenceConfig(divergence="jsd", select="entropy")
+    assert DivergenceConfig.for_method("sopd") == DivergenceConfig(divergence="jsd", select="entropy", reference_divergence="forward_kl")
     assert DivergenceConfig.for_method("jsd").select == "all"
     opd = DivergenceConfig.for_method("opd")
     assert (opd.divergence, opd.select) == ("reverse_kl", "all")

@@ -164,3 +164,42 @@ def test_reference_answers_are_kept_whole_and_the_mask_is_for_samples():
     assert kept.mask.tolist() == whole.tolist() and kept.n_selected == 3
     every = distillation_loss(student, targets, cfg, select="all")
     assert float(kept.loss_sum) == pytest.approx(float(every.per_token[whole].sum()), rel=1e-6)
+
+
+@pytest.mark.parametrize("chunk", [None, 2])
+def test_reference_answers_take_the_reference_divergence_and_samples_keep_theirs(chunk):
+    """sopd's default: forward KL on the references of an on-policy batch, JSD (masked, w) on the
+    samples. Each part equals its divergence written out by hand, and the gradient is the sum."""
+    from student_worker.loss import forward_kl
+
+    z, targets = _case(n=9, seed=3)
+    h = -(targets.logprobs.exp() * targets.logprobs).sum(-1)
+    tau = float(h.median())
+    whole = torch.tensor([False] * 5 + [True] * 4)  # a sampled answer of 5 tokens, a reference of 4
+    cfg = DivergenceConfig(divergence="jsd", select="entropy", tau=tau, unselected_weight=0.1, chunk_size=chunk,
+                           reference_divergence="forward_kl")
+    got = distillation_loss(z, targets, cfg, whole=whole)
+    student = tempered_logprobs(z, 2.0)
+    js, kl = jsd(student, targets.logprobs), forward_kl(student, targets.logprobs)
+    sel = (h > tau) & ~whole
+    rest = ~(h > tau) & ~whole
+    want = js[sel].sum() + 0.1 * js[rest].sum() + kl[whole].sum()
+    assert float(got.loss_sum) == pytest.approx(float(want), rel=1e-9)
+    assert got.n_selected == int(sel.sum()) + 4 and got.weighted_count == pytest.approx(got.n_selected + 0.1 * int(rest.sum()))
+    (g_got,) = torch.autograd.grad(got.loss_sum, z)
+    (g_want,) = torch.autograd.grad(want, z)
+    assert torch.allclose(g_got, g_want, atol=1e-10)
+    # without references, nothing changes: the samples' JSD alone
+    plain = distillation_loss(z, targets, cfg)
+    assert float(plain.loss_sum) == pytest.approx(float(distillation_loss(z, targets, cfg, reference_divergence=None).loss_sum))
+
+
+def test_the_reference_divergence_is_the_methods_unless_named():
+    def div(**kw):
+        return Objective(TrainConfig.from_dict({**REQUIRED, **kw}).validate()).div
+    assert div().reference_divergence == "forward_kl"  # sopd
+    assert div(reference_divergence="jsd").reference_divergence == "jsd"
+    assert div(method="jsd").reference_divergence is None  # the method's own divergence
+    assert div(preset="paper").reference_divergence == "jsd"
+    with pytest.raises(ValueError, match="reference_divergence"):
+        DivergenceConfig(reference_divergence="cosine")

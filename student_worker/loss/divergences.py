@@ -137,6 +137,8 @@ class DivergenceConfig:
         the same weight, so the loss keeps its scale when the selected fraction changes.
     chunk_size: positions per chunk; peak extra memory is a few [chunk_size, V] fp32 tensors.
         None = one pass with ordinary autograd (memory O(N V), but double backward works).
+    reference_divergence: the divergence on the positions passed as ``whole`` to
+        `distillation_loss` (the reference answers of an on-policy batch); None = ``divergence``
     """
 
     divergence: DivergenceName = "jsd"
@@ -147,10 +149,13 @@ class DivergenceConfig:
     rho: float = 0.5
     unselected_weight: float = 0.0
     chunk_size: int | None = 256
+    reference_divergence: DivergenceName | None = None
 
     def __post_init__(self) -> None:
-        if self.divergence not in DIVERGENCES:
-            raise ValueError(f"divergence must be one of {sorted(DIVERGENCES)}, got {self.divergence!r}")
+        for name in ("divergence", "reference_divergence"):
+            value = getattr(self, name)
+            if value not in DIVERGENCES and not (name == "reference_divergence" and value is None):
+                raise ValueError(f"{name} must be one of {sorted(DIVERGENCES)}, got {value!r}")
         if self.select not in SELECTIONS:
             raise ValueError(f"select must be one of {', '.join(SELECTIONS)}, got {self.select!r}")
         if not 0.0 <= self.beta <= 1.0:
@@ -174,7 +179,8 @@ class DivergenceConfig:
         row = METHODS[method]
         if not row.needs_teacher:
             raise ValueError(f"{method} has no teacher divergence: use sft_loss(student_logits, target_ids)")
-        return cls(**{"divergence": row.divergence, "select": row.select, **overrides})
+        return cls(**{"divergence": row.divergence, "select": row.select,
+                      "reference_divergence": row.reference_divergence, **overrides})
 
 
 @dataclass
@@ -350,7 +356,8 @@ def distillation_loss(
     eligible [N] bool: the positions the selection may keep (`answer_prefix`); the others count
     like unselected ones, at ``unselected_weight``. whole [N] bool: positions kept whatever the
     selection says (the reference answers of an on-policy batch: every token of a chosen answer is
-    the knowledge; the mask is for the student's own samples). ``overrides`` replace config fields:
+    the knowledge; the mask is for the student's own samples), under ``config.reference_divergence``
+    when it is set. ``overrides`` replace config fields:
     ``distillation_loss(logits, targets, tau=2.0)``.
 
     1. select positions (on the teacher only, so unselected rows are never computed);
@@ -385,12 +392,21 @@ def distillation_loss(
         mask = mask & eligible.to(mask.device, torch.bool)
     if whole is not None:
         mask = mask | (whole.to(mask.device, torch.bool) & valid)
-    rows = mask.nonzero().squeeze(1)  # host sync: the chunk loop needs the count anyway
+    reference = None
+    if whole is not None and config.reference_divergence not in (None, config.divergence):
+        reference = whole.to(mask.device, torch.bool) & valid
+    rows = (mask & ~reference if reference is not None else mask).nonzero().squeeze(1)  # host sync: the chunk loop needs the count
 
     # 2. divergences
     row_fn = _RowFn(config.divergence, config.beta, config.temperature)
     loss_sum, per_token = _row_sum(row_fn, student_logits, rows, targets.tensors(), config.chunk_size)
-    n_selected, n_tokens = int(rows.numel()), int(valid.sum())
+    n_selected, n_tokens = int(mask.sum()), int(valid.sum())
+    if reference is not None:
+        ref_rows = reference.nonzero().squeeze(1)
+        if ref_rows.numel():
+            ref_fn = _RowFn(config.reference_divergence, config.beta, config.temperature)
+            ref_sum, ref_tokens = _row_sum(ref_fn, student_logits, ref_rows, targets.tensors(), config.chunk_size)
+            loss_sum, per_token = loss_sum + ref_sum, per_token + ref_tokens
     weighted = float(n_selected)
     if config.unselected_weight > 0:
         # 2b. the anchor: the positions the mask leaves out, at weight w

@@ -21,6 +21,8 @@ class Method:
         (on-policy methods; 0 = none)
     privileged: the teacher's prompt holds the record's reference answer, which the student's does
         not (OPSD; every record needs one)
+    reference_divergence: the divergence on reference answers in an on-policy batch
+        (`--on-policy-fraction` < 1); None = `divergence`
     """
 
     divergence: str | None
@@ -29,6 +31,7 @@ class Method:
     unselected_weight: float = 0.0
     sft_weight: float = 0.0
     privileged: bool = False
+    reference_divergence: str | None = None
 
     @property
     def needs_teacher(self) -> bool:
@@ -40,7 +43,12 @@ METHODS: dict[str, Method] = {
     # selective loss alone lets the unselected positions of a small student's samples drift until
     # it collapses (w = 0: 0/60); w = 0.1 holds the template, and the SFT term where labels exist
     # keeps the action tied to the student's own perception words. `--preset paper` turns both off.
-    "sopd": Method("jsd", "entropy", on_policy=True, unselected_weight=0.1, sft_weight=1.0),
+    # On a reference answer (a label or the teacher's own answer: the teacher is in distribution
+    # there) forward KL, word-level KD's divergence: JSD is bounded, so it all but ignores the
+    # positions where the student is confidently wrong, and on the teacher's answers it transferred
+    # less (docs/RESULTS.md, the remedies). The student's own samples keep the paper's JSD and mask.
+    "sopd": Method("jsd", "entropy", on_policy=True, unselected_weight=0.1, sft_weight=1.0,
+                   reference_divergence="forward_kl"),
     "opd": Method("reverse_kl", "all", on_policy=True),  # standard on-policy distillation
     "gkd": Method("generalized_jsd", "all", on_policy=True),  # set --beta
     "fkl": Method("forward_kl", "all", on_policy=True),

@@ -73,7 +73,8 @@ class Objective:
             tau = cfg.tau_nats
             self.div = DivergenceConfig.for_method(
                 cfg.method, temperature=cfg.temperature, tau=tau if tau is not None else 0.0, rho=cfg.rho, beta=cfg.beta,
-                select=select, unselected_weight=cfg.effective_unselected_weight if select != "all" else 0.0)
+                select=select, unselected_weight=cfg.effective_unselected_weight if select != "all" else 0.0,
+                reference_divergence=cfg.effective_reference_divergence)
             if select in TAU_RULES and tau is None:
                 self.auto_tau = AutoTau()
         self._step_entropies: list[np.ndarray] = []
@@ -108,7 +109,8 @@ class Objective:
         if self.prefix < 1.0 and lengths is not None:
             eligible = answer_prefix(lengths, self.prefix, logits.device)
         whole = None
-        if references is not None and any(references) and div.select != "all":
+        if references is not None and any(references) and (
+                div.select != "all" or div.reference_divergence not in (None, div.divergence)):
             whole = torch.cat([torch.full((n,), bool(r), dtype=torch.bool) for n, r in zip(lengths, references)]).to(logits.device)
         return distillation_loss(logits, targets, div, quantile_pool=pool if div.select == "quantile" else None,
                                  eligible=eligible, whole=whole)

@@ -59,6 +59,14 @@ def fmt(values, digits: int = 3) -> str:
     return f"{np.mean(values):.{digits}f} ± {np.std(values, ddof=1):.{digits}f}"
 
 
+def _merge(old: dict, new: dict) -> dict:
+    """`new` over `old`, key by key into nested dicts (a finished entry is never dropped)."""
+    out = dict(old)
+    for k, v in new.items():
+        out[k] = _merge(old[k], v) if isinstance(v, dict) and isinstance(old.get(k), dict) else v
+    return out
+
+
 class Bench:
     """The demo's files and models, an evaluator on the test split, a results file."""
 
@@ -77,7 +85,17 @@ class Bench:
         return {k: r[k] for k in ("accuracy", "macro_f1", "per_cos", "rea_cos", "unparseable", "n")}
 
     def save(self) -> None:
-        self.path.write_text(json.dumps(self.results, indent=1) + "\n")
+        """Merge into the file under a lock: benchmark processes run side by side on one work
+        folder, and a whole-file rewrite would drop the entries another one wrote meanwhile."""
+        import fcntl
+
+        with open(self.path.with_suffix(".lock"), "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            on_disk = json.loads(self.path.read_text()) if self.path.exists() else {}
+            self.results = _merge(on_disk, self.results)
+            tmp = self.path.with_suffix(".tmp")
+            tmp.write_text(json.dumps(self.results, indent=1) + "\n")
+            tmp.replace(self.path)
 
     def train(self, name: str, start: Path, data: Path, flags: list[str], *, seed: int = 0, teacher: str | None = None) -> Path:
         cfg = dataclasses.replace(self.cfg, seed=seed)

@@ -72,6 +72,9 @@ ROWS: dict[str, Row] = {
     # three passes over the teacher's answers (375 updates), SFT-only at the same budget
     "sft-lr1e-3-375": Row("SFT-only, lr 1e-3, 375 updates", "labelled", _flags("sft", 1e-3, 375), seeds=(0, 1, 2)),
     "sft-lr3e-3-375": Row("SFT-only, lr 3e-3, 375 updates", "labelled", _flags("sft", 3e-3, 375)),
+    "sft-lr3e-4-375": Row("SFT-only, lr 3e-4, 375 updates", "labelled", _flags("sft", 3e-4, 375)),
+    "sft-lr1e-3-375-constant": Row("SFT-only, lr 1e-3 constant (no decay), 375 updates", "labelled",
+                                   _flags("sft", 1e-3, 375, "--schedule", "constant")),
     "kd-tanswers-lr3e-3-375": Row("KD on the teacher's answers (no labels), lr 3e-3, 375 updates", "teacher_answers",
                                   _flags("kd", 3e-3, 375), "sft-lr1e-3-375", seeds=(0, 1, 2)),
     "kd-tanswers-lr3e-3-625": Row("KD on the teacher's answers (no labels), lr 3e-3, 625 updates (five passes)", "teacher_answers",
@@ -104,6 +107,14 @@ ROWS: dict[str, Row] = {
     "sopd-tanswers-f0-t1-lr3e-3-375": Row("SOPD's loss (JSD) at lambda 1 on the teacher's answers only, no samples, lr 3e-3",
                                           "teacher_answers", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0", "--sft-weight", "0",
                                                                     "--temperature", "1"), "sft-lr1e-3-375"),
+    # SOPD as it ships: forward KL on the references (the teacher's answers), the paper's JSD and
+    # mask on the student's own samples (a quarter of the records each epoch)
+    "sopd-refkl-tanswers-f0.25-lr3e-3-375": Row(
+        "SOPD (forward KL on references, JSD + mask on samples), a quarter on-policy, the teacher's answers (no labels, no SFT term)",
+        "teacher_answers", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--sft-weight", "0"), "sft-lr1e-3-375"),
+    "sopd-refkl-mixed-f0.25-lr3e-3-375": Row(
+        "SOPD (forward KL on references, JSD + mask on samples), a quarter on-policy, labels x5 + the teacher's answers",
+        "mixed", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25"), "sft-lr1e-3-375", seeds=(0, 1, 2)),
 }
 
 

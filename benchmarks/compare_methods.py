@@ -203,7 +203,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--rows", default=".*", help="regex on the row flags: run only those")
     ap.add_argument("--steps", type=int, default=None, help="updates per run (default 100, at lr 3e-4)")
-    ap.add_argument("--eval-records", type=int, default=None, help="test records scored (default: the demo's)")
+    ap.add_argument("--eval-records", type=int, default=None, help="test records scored (default 200, the tables' as measured)")
     ap.add_argument("--jobs", type=int, default=2, help="training runs at once (one thread each)")
     ap.add_argument("--write", type=Path, default=None, help="markdown file to write the tables into (between markers)")
     args = ap.parse_args(argv)
@@ -211,7 +211,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = DemoConfig()
     # The tables' budget as measured (the demo's before the remedies: 100 updates at lr 3e-4 on the
     # labels + unlabelled prompts); the rerun on the new defaults and teacher-labelled data is open.
-    cfg = dataclasses.replace(cfg, steps=args.steps or 100, lr=3e-4, eval_records=args.eval_records or cfg.eval_records)
+    cfg = dataclasses.replace(cfg, steps=args.steps or 100, lr=3e-4, eval_records=args.eval_records or 200)
     seeds = [int(s) for s in args.seeds.split(",")]
     t0 = time.monotonic()
     print(f"teacher and warm start in {args.work} (cached when the demo ran)", flush=True)

@@ -114,15 +114,24 @@ ROWS: dict[str, Row] = {
         "teacher_answers", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--sft-weight", "0"), "sft-lr1e-3-375"),
     "sopd-refkl-mixed-f0.25-lr3e-3-375": Row(
         "SOPD (forward KL on references, JSD + mask on samples), a quarter on-policy, labels x5 + the teacher's answers",
-        "mixed", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25"), "sft-lr1e-3-375", seeds=(0, 1, 2)),
+        "mixed", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25"), "sft-lr1e-3-375"),
+    # more prompts for the teacher to answer: 3,000 instead of 1,000, one pass at the same budget
+    "kd-tanswers3k-lr3e-3-375": Row("KD on the teacher's answers to 3,000 prompts (no labels), lr 3e-3, 375 updates (one pass)",
+                                    "teacher_answers_3k", _flags("kd", 3e-3, 375), "sft-lr1e-3-375"),
+    "kd-tanswers-t1-lr3e-3-375": Row("KD at lambda 1 on the teacher's answers (no labels), lr 3e-3, 375 updates",
+                                     "teacher_answers", _flags("kd", 3e-3, 375, "--temperature", "1"), "sft-lr1e-3-375"),
+    "sopd-refkl-mixed1-f0.25-lr3e-3-375": Row(
+        "SOPD (forward KL on references, JSD + mask on samples), a quarter on-policy, the labels once + the teacher's answers",
+        "mixed1", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25"), "sft-lr1e-3-375", seeds=(0, 1, 2)),
 }
 
 
-def mixed_data(b: Bench, every: Path) -> Path:
-    """The demo's labelled copies (its distillation data without the unlabelled prompts) beside
-    the teacher's greedy answers to those prompts, each marked with the `teacher` field that
-    `sopd teacher label` writes (the divergence trains on them, the SFT term does not)."""
-    folder = b.work / "data" / "mixed"
+def mixed_data(b: Bench, every: Path, copies: int = 5) -> Path:
+    """The demo's labelled copies (its distillation data without the unlabelled prompts; `copies`
+    1: the labels once) beside the teacher's greedy answers to those prompts, each marked with the
+    `teacher` field that `sopd teacher label` writes (the divergence trains on them, the SFT term
+    does not)."""
+    folder = b.work / "data" / ("mixed" if copies == 5 else f"mixed-x{copies}")
     if not (folder / "teacher.jsonl").exists():
         folder.mkdir(parents=True, exist_ok=True)
         rows = []
@@ -131,8 +140,37 @@ def mixed_data(b: Bench, every: Path) -> Path:
             r["teacher"] = {"model": "demo teacher (greedy)", "via": "benchmarks/diagnose_transfer.py teacher_labels"}
             r["images"] = [p.replace("../../synth", "../synth") for p in r["images"]]
             rows.append(json.dumps(r))
-        (folder / "labelled.jsonl").write_text((b.files["distil"] / "student.jsonl").read_text())
+        labelled = (b.files["distil"] / "student.jsonl").read_text().splitlines()
+        (folder / "labelled.jsonl").write_text("\n".join(labelled[: len(labelled) * copies // 5]) + "\n")
         (folder / "teacher.jsonl").write_text("\n".join(rows) + "\n")
+    return folder
+
+
+EXTRA_SEED, EXTRA_PROMPTS = 777, 2000  # a seed no other data of the project uses
+
+
+def more_teacher_answers(b: Bench, url: str) -> Path:
+    """The teacher's answers to 2,000 more prompts (`sopd data synth` from another seed, then
+    `sopd teacher label`), beside its answers to the demo's 1,000: 3,000 prompts, no labels. Is
+    transfer bound by the number of prompts the teacher answers? Both commands are cached stages."""
+    from sopd import stages
+
+    synth = b.work / "data" / f"extra-seed{EXTRA_SEED}"
+    stages.run(synth, ["data", "synth", "--out", str(synth), "--n", "10", "--unlabelled", str(EXTRA_PROMPTS),
+                       "--seed", str(EXTRA_SEED), "--balance", "uniform", "--size", "112"], quiet=True)
+    label = ["teacher", "label", "--data", str(synth / "unlabelled.jsonl"), "--out", str(synth / "labelled" / "teacher.jsonl"),
+             "--max-new-tokens", str(b.cfg.max_new_tokens), "--workers", "16"]
+    stages.run(synth / "labelled", [*label[:2], "--teacher", url, *label[2:]], key=label, quiet=True)
+    folder = b.work / "data" / "teacher_answers_3k"
+    if not (folder / "extra.jsonl").exists():
+        folder.mkdir(parents=True, exist_ok=True)
+        for name, src in (("demo.jsonl", data_files(b)["teacher_answers"]), ("extra.jsonl", synth / "labelled" / "teacher.jsonl")):
+            rows = []
+            for line in src.read_text().splitlines():
+                r = json.loads(line)
+                r["images"] = [str((src.parent / p).resolve()) for p in r["images"]]
+                rows.append(json.dumps(r))
+            (folder / name).write_text("\n".join(rows) + "\n")
     return folder
 
 
@@ -141,7 +179,7 @@ def data_files(b: Bench) -> dict[str, Path]:
     return {"labelled": b.files["student"], "distil": b.files["distil"], "unlabelled": b.files["unlabelled"],
             "teacher_answers": every / "answers.jsonl", "teacher_answers+labelled": every,
             "teacher_confident": confident / "answers.jsonl", "teacher_confident+labelled": confident,
-            "mixed": mixed_data(b, every)}
+            "mixed": mixed_data(b, every), "mixed1": mixed_data(b, every, copies=1)}
 
 
 def run_rows(b: Bench, slugs: list[str], seeds: list[int] | None) -> None:
@@ -158,6 +196,8 @@ def run_rows(b: Bench, slugs: list[str], seeds: list[int] | None) -> None:
         teacher = teacher_process(b.models["teacher"], log=b.root / "serve-teacher-remedies.log", timeout=300)
     url = teacher.__enter__() if teacher else None
     try:
+        if any(ROWS[s].data == "teacher_answers_3k" for s, _ in todo):
+            files["teacher_answers_3k"] = more_teacher_answers(b, url)
         for slug, seed in todo:
             row = ROWS[slug]
             run = f"remedy-{slug}-seed{seed}"

@@ -56,14 +56,16 @@ class DemoConfig:
     teacher_lr: float = 3e-3
     warm_steps: int = 400  # SFT to its plateau: a weak start's samples are mostly off the task's format
     warm_lr: float = 3e-3
-    steps: int = 100  # updates after the warm start, the same for SFT-only and SOPD
-    lr: float = 3e-4
+    steps: int = 375  # updates after the warm start, the same for SFT-only and SOPD: 3 passes over the prompts
+    lr: float = 3e-3  # SOPD's; each student at the learning rate that did best for it at this budget
+    sft_lr: float = 1e-3  # (searched: docs/RESULTS.md, "The remedies at one budget")
+    on_policy_fraction: float = 0.25  # SOPD: the share of records trained on the student's own samples
     batch_size: int = 8
     samples_per_prompt: int = 2
     max_new_tokens: int = 160  # above the longest reference answer (117 tokens): no cut answers
-    eval_every: int = 25  # the students' curves
+    eval_every: int = 125  # the students' curves
     teacher_eval_every: int = 200
-    eval_records: int = 200  # of the test split
+    eval_records: int = 300  # of the test split
     curve_records: int = 48  # of the validation split, at each evaluation during training (0 = none)
     seed: int = 0
 
@@ -172,6 +174,23 @@ def prepare_models(cfg: DemoConfig, root: Path, *, quiet: bool = False) -> tuple
     return files, models
 
 
+def label_stage(cfg: DemoConfig, folder: Path, files: dict[str, Path], url: str) -> Path:
+    """SOPD's data: the teacher's greedy answers to the unlabelled prompts (`sopd teacher label`,
+    marked as the teacher's, so they get no SFT term) beside the student's labelled scenes, once.
+    Every prompt then has a reference; `--on-policy-fraction` decides, per record and epoch,
+    whether the student trains on it or on its own samples. (The labels' five copies of the
+    distillation data, there to give half its prompts a reference, would now only repeat spent
+    labels: measured, 0.497 with them against 0.537 without, docs/RESULTS.md.)"""
+    args = ["teacher", "label", "--data", str(files["distil"] / "unlabelled.jsonl"), "--out", str(folder / "teacher.jsonl"),
+            "--max-new-tokens", str(cfg.max_new_tokens)]
+    _say(f"4/5 the teacher answers the {sum(1 for _ in open(files['distil'] / 'unlabelled.jsonl'))} unlabelled prompts:\n"
+         f"       {shlex.join(['sopd', *args[:2], '--teacher', url, *args[2:]])}")
+    stages.run(folder, [*args[:2], "--teacher", url, *args[2:]], key=args, quiet=True)
+    labelled = files["student"].read_text().splitlines()
+    (folder / "student.jsonl").write_text("".join(_rebase(line, files["student"].parent) + "\n" for line in labelled))
+    return folder
+
+
 def _query(url: str, files: dict[str, Path]) -> None:
     """The ad hoc query, on one held-out scene with its reference answer: where the teacher is unsure."""
     from sopd.query import query
@@ -201,7 +220,7 @@ def run_demo(cfg: DemoConfig, root: Path) -> dict:
     n = {k: sum(1 for _ in open(v)) for k, v in files.items() if v.is_file()}
     runs = root / "runs"
     models["sft"] = train_stage(cfg, runs / "sft", models["warm"], files["student"],
-                                ["--method", "sft", "--lr", str(cfg.lr), "--max-steps", str(cfg.steps)],
+                                ["--method", "sft", "--lr", str(cfg.sft_lr), "--max-steps", str(cfg.steps)],
                                 f"3/5 SFT-only student: {cfg.steps} more steps on the same {n['student']} labelled scenes",
                                 curves=files["validation"])
 
@@ -211,11 +230,14 @@ def run_demo(cfg: DemoConfig, root: Path) -> dict:
     with teacher_process(models["teacher"], log=root / "teacher-serve.log", timeout=300) as url:
         _say(f"teacher ready at {url}")
         _query(url, files)
+        data = label_stage(cfg, root / "data" / "sopd", files, url)
         models["sopd"] = train_stage(
-            cfg, runs / "sopd", models["warm"], files["distil"],
-            ["--method", "sopd", "--lr", str(cfg.lr), "--max-steps", str(cfg.steps)],
+            cfg, runs / "sopd", models["warm"], data,
+            ["--method", "sopd", "--lr", str(cfg.lr), "--max-steps", str(cfg.steps),
+             "--on-policy-fraction", str(cfg.on_policy_fraction)],
             f"4/5 SOPD student: {cfg.steps} steps from the warm start against the live teacher, on "
-            f"{n['student']} labelled (x{cfg.labelled_repeat}) + {n['unlabelled']} unlabelled prompts", teacher=url, curves=files["validation"])
+            f"{n['student']} labelled + {n['unlabelled']} teacher-labelled prompts, "
+            f"{cfg.on_policy_fraction:.0%} of them on the student's own samples", teacher=url, curves=files["validation"])
 
     _say(f"5/5 evaluating on {min(cfg.eval_records, n['test'])} held-out test scenes (greedy answers)")
     evaluator = stages.Evaluator(files["test"], limit=cfg.eval_records, max_new_tokens=cfg.max_new_tokens)
@@ -223,6 +245,9 @@ def run_demo(cfg: DemoConfig, root: Path) -> dict:
     for name in ("teacher", "warm", "sft", "sopd"):
         _say(f"  {name}: {shlex.join(['sopd', *evaluator.command(models[name])])}")
         results[name] = evaluator(root / "eval" / name, models[name])
+        # per scene, in the test file's order: what the paired comparisons of `verdict` need
+        answers = [json.loads(line) for line in (root / "eval" / name / "answers.jsonl").read_text().splitlines()]
+        results[name]["correct"] = [int(a["pred"] == a["gold"]) for a in answers]
     return {"config": dataclasses.asdict(cfg), "results": results, "runs": {k: str(v) for k, v in models.items()},
             "seconds": round(time.monotonic() - t0), "selected": stages.mean_selected(runs / "sopd")}
 
@@ -241,28 +266,45 @@ def table(results: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
+def paired(a: list[int], b: list[int]) -> tuple[float, float]:
+    """(mean, standard error) of the per-scene difference a_i - b_i of two models' correctness (0/1)
+    on the same scenes: the paired test, far tighter than comparing two independent accuracies,
+    because most scenes are right (or wrong) for both."""
+    if len(a) != len(b) or len(a) < 2:
+        raise ValueError(f"paired scores need the same scenes, at least 2: got {len(a)} and {len(b)}")
+    d = [x - y for x, y in zip(a, b)]
+    mean = sum(d) / len(d)
+    return mean, math.sqrt(sum((x - mean) ** 2 for x in d) / (len(d) - 1) / len(d))
+
+
 def verdict(results: dict[str, dict]) -> list[str]:
-    """The two claims the demo exists to show, checked on the numbers it printed. A difference
-    below two standard errors of a difference of two accuracies on this split is called a tie."""
+    """The claims the demo exists to show, checked on the numbers it printed: a difference is
+    resolved when it exceeds two standard errors of the paired per-scene difference (`paired`,
+    each result's `correct`), and called a tie otherwise."""
     t, w, s, d = (results[k]["accuracy"] for k in ("teacher", "warm", "sft", "sopd"))
     n = results["sopd"]["n"]
 
-    def resolved(a: float, b: float) -> bool:
-        p = (a + b) / 2
-        return abs(a - b) > 2 * math.sqrt(2 * p * (1 - p) / n) if n else False
+    def resolved(a: str, b: str) -> str:
+        diff, se = paired(results[a]["correct"], results[b]["correct"])
+        return f"{diff:+.3f}, {diff / se:+.1f} SE" if se else f"{diff:+.3f}"
 
-    out = [f"teacher vs SFT-only student, Action accuracy: {t:.3f} vs {s:.3f} -> "
+    def clear(a: str, b: str) -> bool:
+        diff, se = paired(results[a]["correct"], results[b]["correct"])
+        return abs(diff) > 2 * se if se else diff != 0
+
+    out = [f"teacher vs SFT-only student, Action accuracy: {t:.3f} vs {s:.3f} ({resolved('teacher', 'sft')}) -> "
            + ("the teacher knows more than the student's labels teach" if t > s else "NOT shown: the teacher is not ahead")
-           + ("" if resolved(t, s) else f" (within noise on {n} scenes)")]
+           + ("" if clear("teacher", "sft") else f" (within noise on {n} scenes)")]
     moved = abs(t - d) < abs(t - w)
-    out.append(f"SOPD student from its warm start: {w:.3f} -> {d:.3f} (teacher {t:.3f}) -> "
+    out.append(f"SOPD student from its warm start: {w:.3f} -> {d:.3f} ({resolved('sopd', 'warm')}; teacher {t:.3f}) -> "
                + ("moved towards the teacher" if moved else "did NOT move towards the teacher")
-               + ("" if resolved(w, d) else f" (within noise on {n} scenes)"))
-    if resolved(d, s):
+               + ("" if clear("sopd", "warm") else f" (within noise on {n} scenes)")
+               + (f"; {d / t:.0%} of the teacher's accuracy" if t else ""))
+    if clear("sopd", "sft"):
         tail = "SOPD ahead" if d > s else "SFT-only ahead"
     else:
         tail = f"a tie on {n} scenes (the difference is under two standard errors)"
-    out.append(f"SOPD vs SFT-only with the same updates: {d:.3f} vs {s:.3f} -> {tail}")
+    out.append(f"SOPD vs SFT-only with the same updates: {d:.3f} vs {s:.3f} ({resolved('sopd', 'sft')}) -> {tail}")
     return out
 
 
@@ -290,8 +332,9 @@ def write_report(summary: dict, root: Path) -> Path:
         "## What ran", "",
         f"- teacher: {cfg['teacher_steps']} SFT steps at lr {cfg['teacher_lr']} on the labelled pool;",
         f"- student warm start: {cfg['warm_steps']} SFT steps at lr {cfg['warm_lr']} on {cfg['student_labelled']} labelled scenes;",
-        f"- then {cfg['steps']} steps at lr {cfg['lr']}: SFT only on the same labelled scenes, or SOPD against the "
-        f"served teacher on them and {cfg['unlabelled']} unlabelled prompts ({cfg['samples_per_prompt']} samples each).",
+        f"- then {cfg['steps']} steps: SFT only on the same labelled scenes (lr {cfg['sft_lr']}), or SOPD (lr {cfg['lr']}) "
+        f"against the served teacher on them and its answers to {cfg['unlabelled']} unlabelled prompts (`sopd teacher label`), "
+        f"{cfg['on_policy_fraction']:.0%} of the records each epoch on the student's own samples ({cfg['samples_per_prompt']} each).",
         "- each stage's exact command is in its `stage.json` and at the top of its log (`runs/*.log`).", "",
         "## Figures", "",
         "![curves](figures/curves.png)", "",

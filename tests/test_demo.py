@@ -86,6 +86,27 @@ def test_a_stage_runs_once_per_command_and_reruns_when_it_changes(tmp_path):
     assert stages.cached(tmp_path / "bad", ["data", "synth"]) is None
 
 
+def test_the_verdict_compares_models_scene_by_scene():
+    """The demo's verdict is the paired test: two models that differ on few scenes are resolved
+    by a difference that two independent accuracies would call noise."""
+    from sopd.demo import paired, verdict
+
+    mean, se = paired([1, 1, 0, 0], [1, 0, 0, 1])  # differences 0, 1, 0, -1
+    assert mean == 0 and se == pytest.approx((2 / 3) ** 0.5 / 2)
+    with pytest.raises(ValueError, match="same scenes"):
+        paired([1, 0], [1])
+    n = 300
+    sft = [1] * 150 + [0] * 150
+    sopd = [1] * 150 + [1] * 18 + [0] * 132  # right wherever SFT-only is, and on 18 more: +0.06
+    results = {name: {"accuracy": sum(c) / n, "n": n, "correct": c} for name, c in
+               (("teacher", [1] * 200 + [0] * 100), ("warm", [1] * 140 + [0] * 160), ("sft", sft), ("sopd", sopd))}
+    lines = verdict(results)
+    assert lines[2].endswith("SOPD ahead"), lines[2]  # paired: 18 discordant scenes, +4.3 SE
+    results["sopd"]["correct"] = [0] * 9 + [1] * 141 + [1] * 15 + [0] * 135  # +0.02 over 24 discordant: 1.2 SE
+    results["sopd"]["accuracy"] = 156 / n
+    assert "a tie" in verdict(results)[2] and "+1.2 SE" in verdict(results)[2]
+
+
 @pytest.fixture(scope="module")
 def scenes(tmp_path_factory):
     out = tmp_path_factory.mktemp("scenes")

@@ -1,12 +1,14 @@
 """`sopd teacher info`: every replica behind an address, with its model, fingerprint, load, and
 whether it answers. The load is the replica's own counters, the numbers `/metrics` exports.
-No torch is imported."""
+`--wait-for N` asks again until N replicas answer: what a script (or the README's journeys) runs
+after starting replicas in the background, before it sends them work. No torch is imported."""
 
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+import time
 
 from protocol.auth import read_token
 from protocol.client import RetryPolicy, TeacherClient
@@ -24,6 +26,23 @@ def survey(teacher: str, timeout: float = 10.0, token: str | None = None) -> lis
         r["vocab_size"] = info.vocab_size if info else None
         r["device"] = info.device if info else None
     return rows
+
+
+def wait_for(teacher: str, n: int, ready_timeout: float, timeout: float = 10.0, token: str | None = None) -> list[dict]:
+    """`survey` every second until n replicas answer or ready_timeout seconds pass; the last survey.
+    A zenoh router that does not accept the session yet (ConnectionError) counts as none found:
+    it may be starting too."""
+    deadline = time.monotonic() + ready_timeout
+    while True:
+        try:
+            rows = survey(teacher, timeout, token=token)
+        except ConnectionError:
+            if time.monotonic() >= deadline:
+                raise
+            rows = []
+        if sum(r["answers"] for r in rows) >= n or time.monotonic() >= deadline:
+            return rows
+        time.sleep(1.0)
 
 
 def _table(rows: list[dict]) -> str:
@@ -48,15 +67,23 @@ def add_cli(subparsers) -> None:
     p.add_argument("--teacher", required=True, help="http://HOST:PORT or zenoh:ENDPOINT, comma-separated for several")
     p.add_argument("--json", action="store_true", help="print one JSON list")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds per replica")
+    p.add_argument("--wait-for", type=int, default=0, metavar="N", help="ask again every second until N replicas answer (0: ask once)")
+    p.add_argument("--ready-timeout", type=float, default=600.0, help="seconds --wait-for waits at most (as `sopd cluster up`'s)")
     add_token_file_flag(p)
     p.set_defaults(func=_main)
 
 
 def _main(args: argparse.Namespace) -> int:
+    if args.wait_for < 0:
+        print("error: --wait-for must be >= 0", file=sys.stderr)
+        return 2
     try:
-        rows = survey(args.teacher, args.timeout, token=read_token(args.teacher_token_file))
+        token = read_token(args.teacher_token_file)
+        rows = (wait_for(args.teacher, args.wait_for, args.ready_timeout, args.timeout, token) if args.wait_for
+                else survey(args.teacher, args.timeout, token=token))
     except (OSError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(json.dumps(rows) if args.json else _table(rows))
-    return 0 if rows and all(r["answers"] for r in rows) else 1
+    answering = sum(r["answers"] for r in rows)
+    return 0 if rows and answering == len(rows) and answering >= args.wait_for else 1

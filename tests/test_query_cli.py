@@ -158,3 +158,32 @@ def test_query_empty_answer_fails_clearly(server):
     assert r.returncode != 0 and r.stdout.strip() == ""
     assert "answer" in r.stderr and "Traceback" not in r.stderr, r.stderr
 
+
+
+def test_teacher_info_wait_for_waits_for_a_late_teacher_and_gives_up_on_none(tiny_teacher, capsys):
+    """`sopd teacher info --wait-for 1` (what the README runs after `sopd teacher serve ... &`):
+    a teacher that starts listening a second later is waited for and listed (exit 0); with none,
+    exit 1 once --ready-timeout has passed."""
+    import threading
+
+    from sopd import cli
+
+    with socket.socket() as s:  # a port nobody listens on yet
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    url = f"http://127.0.0.1:{port}"
+    t0 = time.monotonic()
+    assert cli.main(["teacher", "info", "--teacher", url, "--wait-for", "1", "--ready-timeout", "1.5", "--timeout", "1"]) == 1
+    assert time.monotonic() - t0 >= 1.5 and "no answer" in capsys.readouterr().out
+    late = ServeConfig(EngineConfig(model=str(tiny_teacher)), port=port)
+    started = []
+    timer = threading.Timer(1.0, lambda: started.append(BackgroundServer(late)))
+    timer.start()
+    try:
+        assert cli.main(["teacher", "info", "--teacher", url, "--wait-for", "1", "--ready-timeout", "120", "--json"]) == 0
+        (row,) = json.loads(capsys.readouterr().out)
+        assert row["answers"] and row["address"] == url and row["model"]
+    finally:
+        timer.join()
+        for server in started:
+            server.stop()

@@ -6,17 +6,24 @@ demo's SFT'd teacher served by one `sopd teacher serve` process. Each run is sco
 test split with greedy answers. Rows:
 
 - methods: SFT, off-policy KD (forward KL on the reference answers), OPD (reverse KL), on-policy
-  forward KL, generalised JSD (beta 0.1 / 0.5 / 0.9), SOPD;
+  forward KL, generalised JSD (beta 0.1 / 0.5 / 0.9), SKD (speculative KD), OPSD (on-policy
+  self-distillation: the student, shown the reference answer, is its own teacher), SOPD;
 - ablations: temperature JSD without the mask, the mask without JSD (entropy mask + reverse KL),
   SOPD without its anchors, SOPD with the quantile selection;
 - sweeps: tau 0.5 / 1.0 / 1.5 / 2.0 nats, lambda 1 / 2 / 4.
 
-Methods that need reference answers (SFT, KD) train on the student's labelled set; on-policy
-methods on the labelled set (repeated) and the unlabelled prompts, as in the demo. Every stage is cached
-(`sopd/stages.py`): rerunning the script redoes nothing that finished, so it resumes. The default
-work folder is the demo's, so it reuses the demo's data, teacher and warm start.
+A row's data and teacher follow from its method (`student_worker.loss.METHODS`), unless the row
+says otherwise: methods that need every record to have a reference answer (SFT, KD: off-policy;
+OPSD: the reference is its teacher's privileged context) train on the student's labelled set, the
+other on-policy methods on the labelled set (repeated) and the unlabelled prompts, as in the demo;
+a row marked `@unlabelled` sees the unlabelled prompts only. A method with a divergence gets the
+served teacher, unless the row names its own `--teacher` (OPSD's `--teacher self`: no service).
+Every row samples the same answers per prompt and has the same updates, lr and seeds. Every stage
+is cached (`sopd/stages.py`): rerunning the script redoes nothing that finished, so it resumes.
+The default work folder is the demo's, so it reuses the demo's data, teacher and warm start.
 
     .venv/bin/python benchmarks/compare_methods.py --seeds 0,1,2 --jobs 2 --write docs/RESULTS.md
+    .venv/bin/python benchmarks/compare_methods.py --quick --work /tmp/cmp --rows opsd --seeds 0   # a row's command, at --quick's size
 
 Prints the tables and writes them (between markers) into --write, a plot next to it, and
 WORK/compare/results.json.
@@ -42,7 +49,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from sopd import stages  # noqa: E402
-from sopd.demo import DemoConfig, prepare_models, train_stage  # noqa: E402
+from sopd.demo import QUICK, DemoConfig, prepare_models, train_stage  # noqa: E402
+from student_worker.loss import METHODS  # noqa: E402
 
 ROWS = [
     ("methods", "SFT", "--method sft"),
@@ -52,6 +60,8 @@ ROWS = [
     ("methods", "GKD beta 0.1", "--method gkd --beta 0.1"),
     ("methods", "GKD beta 0.5", "--method gkd --beta 0.5"),
     ("methods", "GKD beta 0.9", "--method gkd --beta 0.9"),
+    ("methods", "SKD (speculative KD: student drafts, teacher top-25 vets)", "--method skd"),
+    ("methods", "OPSD (self-distillation, the reference in the teacher's prompt)", "--method opsd --teacher self"),
     ("methods", "SOPD", "--method sopd"),
     ("ablations", "temperature JSD, no mask", "--method jsd"),
     ("ablations", "mask, no JSD (entropy mask + reverse KL)", "--method rkl --selection entropy"),
@@ -78,7 +88,6 @@ ROWS = [
 TITLES = {"methods": "Table 1: methods", "ablations": "Table 2: ablations of SOPD",
           "tau": "Table 3a: entropy threshold tau (nats, tempered teacher)", "lambda": "Table 3b: temperature lambda",
           "remedies": "Table 4: distillation without labels (the 1,000 unlabelled prompts, no SFT term)"}
-LABELLED_ONLY = ("--method sft", "--method kd")  # methods that train on reference answers only
 UNLABELLED = "@unlabelled"  # a row marker: the run sees the unlabelled prompts only
 BEGIN, END = "<!-- compare_methods:begin -->", "<!-- compare_methods:end -->"
 
@@ -87,17 +96,38 @@ def slug(flags: str) -> str:
     return re.sub(r"[^A-Za-z0-9.]+", "-", flags.replace("--method ", "")).strip("-")
 
 
+def row_data(flags: str, files: dict) -> Path:
+    """The row's training data: the `@unlabelled` prompts; else the labelled set for a method that
+    needs a reference in every record (off-policy, or privileged like OPSD); else the demo's
+    distillation data (labelled and unlabelled prompts)."""
+    if flags.startswith(UNLABELLED):
+        return files["distil"] / "unlabelled.jsonl"
+    method = METHODS[flag_value(flags, "--method")]
+    return files["student"] if not method.on_policy or method.privileged else files["distil"]
+
+
+def flag_value(flags: str, name: str) -> str | None:
+    words = shlex.split(flags.removeprefix(UNLABELLED))
+    return words[words.index(name) + 1] if name in words else None
+
+
+def row_command(cfg: DemoConfig, files: dict, flags: str, url: str) -> tuple[Path, list[str], str | None]:
+    """(data, the `sopd student train` flags of the row, the served teacher's URL or None): the
+    served teacher when the method has a divergence and the row names no `--teacher` of its own
+    (`--teacher self`), which then samples as many answers per prompt as the served rows do."""
+    own = shlex.split(flags.removeprefix(UNLABELLED))
+    args = own + ["--lr", str(cfg.lr), "--max-steps", str(cfg.steps)]
+    needs = METHODS[flag_value(flags, "--method")].needs_teacher
+    if needs and "--teacher" in own:
+        args += ["--samples-per-prompt", str(cfg.samples_per_prompt)]  # train_stage adds it with a served teacher
+    return row_data(flags, files), args, url if needs and "--teacher" not in own else None
+
+
 def run_row(cfg: DemoConfig, work: Path, files: dict, warm: Path, flags: str, seed: int, url: str) -> Path:
     folder = work / "compare" / "runs" / f"{slug(flags)}-seed{seed}"
-    unlabelled = flags.startswith(UNLABELLED)
-    flags = flags.removeprefix(UNLABELLED).strip()
-    on_policy = not flags.startswith(LABELLED_ONLY)
-    teacher = url if flags != "--method sft" else None
-    data = files["distil"] / "unlabelled.jsonl" if unlabelled else files["distil"] if on_policy else files["student"]
-    run_cfg = dataclasses.replace(cfg, seed=seed)
-    args = shlex.split(flags) + ["--lr", str(cfg.lr), "--max-steps", str(cfg.steps)]
+    data, args, teacher = row_command(cfg, files, flags, url)
     t0 = time.monotonic()
-    model = train_stage(run_cfg, folder, warm, data, args, "", teacher=teacher, quiet=True)
+    model = train_stage(dataclasses.replace(cfg, seed=seed), folder, warm, data, args, "", teacher=teacher, quiet=True)
     print(f"  done {flags} seed {seed} ({time.monotonic() - t0:.0f} s)", flush=True)
     return model
 
@@ -139,7 +169,8 @@ def tables(results: dict, reference: dict) -> str:
             if t != table:
                 continue
             rs = runs_of(results, flags)
-            if not rs:
+            if not rs:  # a row not run yet shows as one: the table lists every row of ROWS
+                out.append(f"| {name} | `{flags}` | 0 | not run yet | | | | | | |")
                 continue
             unparsed = fmt([r["unparseable"] / r["n"] for r in rs], 2)
             out.append(f"| {name} | `{flags}` | {len(rs)} | {fmt([r['accuracy'] for r in rs])} | {fmt([r['macro_f1'] for r in rs])} | "
@@ -206,17 +237,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--eval-records", type=int, default=None, help="test records scored (default: the demo's)")
     ap.add_argument("--jobs", type=int, default=2, help="training runs at once (one thread each)")
     ap.add_argument("--write", type=Path, default=None, help="markdown file to write the tables into (between markers)")
+    ap.add_argument("--quick", action="store_true", help="the demo's --quick sizes (teacher, data, 2 updates): checks rows' commands run")
     args = ap.parse_args(argv)
     os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
-    cfg = DemoConfig()
+    demo = QUICK if args.quick else DemoConfig()
     # The tables' budget as measured (the demo's before the remedies: 100 updates at lr 3e-4 on the
     # labels + unlabelled prompts); the rerun on the new defaults and teacher-labelled data is open.
-    cfg = dataclasses.replace(cfg, steps=args.steps or 100, lr=3e-4, eval_records=args.eval_records or cfg.eval_records)
+    cfg = dataclasses.replace(demo, steps=args.steps or (demo.steps if args.quick else 100), lr=3e-4,
+                              eval_records=args.eval_records or demo.eval_records)
     seeds = [int(s) for s in args.seeds.split(",")]
     t0 = time.monotonic()
     print(f"teacher and warm start in {args.work} (cached when the demo ran)", flush=True)
     args.work = args.work.resolve()  # the demo keys its stages by absolute paths
-    files, models = prepare_models(DemoConfig(), args.work, quiet=True)
+    files, models = prepare_models(demo, args.work, quiet=True)
     evaluator = stages.Evaluator(files["test"], limit=cfg.eval_records, max_new_tokens=cfg.max_new_tokens)
     work = args.work
     reference = {n: evaluator(work / "compare" / "eval" / n, models[n]) for n in ("teacher", "warm")}

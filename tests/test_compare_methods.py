@@ -1,0 +1,64 @@
+"""benchmarks/compare_methods.py's rows, without training: each row's `sopd student train` command
+(as the script builds it, `train_stage`'s common flags included) parses into a valid TrainConfig
+with the real CLI; every row has the same budget; a method that reads a reference in every record
+(SFT, KD, OPSD) gets data the trainer accepts for it, the other on-policy rows the unlabelled
+prompts too; the served teacher goes to the rows that need one and name none of their own."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+from student_fixtures import write_dataset
+
+from sopd import stages
+from student_worker.config import from_args
+from student_worker.data import load_records, require_references
+from student_worker.loss import METHODS
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import compare_methods  # noqa: E402
+
+URL = "http://127.0.0.1:9"  # the served teacher's address (nothing is sent)
+
+
+def demo_files(tmp: Path) -> dict[str, Path]:
+    """The two files rows read, as the demo lays them out: the student's labelled set, and the
+    distillation folder (labelled records and unlabelled prompts)."""
+    write_dataset(tmp, n=2, name="student.jsonl")
+    distil = tmp / "distil"
+    write_dataset(distil, n=2, name="labelled.jsonl")
+    prompt = json.loads((distil / "labelled.jsonl").read_text().splitlines()[0])
+    prompt["messages"] = prompt["messages"][:1]  # ends with the user's turn: an unlabelled prompt
+    (distil / "unlabelled.jsonl").write_text(json.dumps(prompt) + "\n")
+    return {"student": tmp / "student.jsonl", "distil": distil}
+
+
+def test_every_row_is_a_valid_run_with_the_same_budget_and_data_its_method_accepts(tmp_path, monkeypatch):
+    from sopd.cli import build_parser
+
+    files, commands = demo_files(tmp_path), {}
+    monkeypatch.setattr(stages, "run", lambda folder, args, **_: commands.setdefault(folder.name, args))
+    monkeypatch.setattr(stages, "model_of", lambda folder: folder)
+    monkeypatch.setattr(sys, "argv", ["sopd", "student", "train"])  # the CLI registers the trainer's flags when named
+    cfg = dataclasses.replace(compare_methods.DemoConfig(), steps=100, lr=3e-4)  # main()'s budget
+    parser, configs = build_parser(), {}
+    for _, name, flags in compare_methods.ROWS:
+        folder = compare_methods.run_row(cfg, tmp_path / "work", files, tmp_path / "warm", flags, 0, URL)
+        configs[flags] = from_args(parser.parse_args(commands[folder.name])).validate()
+    assert {"--method skd", "--method opsd --teacher self"} <= set(configs), sorted(configs)
+    assert len({(c.max_steps, c.lr, c.batch_size, c.max_new_tokens, c.seed) for c in configs.values()}) == 1
+    on_policy = [c for c in configs.values() if c.on_policy]
+    assert len({c.samples_per_prompt for c in on_policy}) == 1, {c.method: c.samples_per_prompt for c in on_policy}
+    for flags, c in configs.items():
+        method, records = METHODS[c.method], load_records(c.data)
+        if not method.on_policy or method.privileged:
+            require_references(records, flags)  # the trainer's own check (train.py): raises on an unlabelled prompt
+        else:
+            assert any(r.reference is None for r in records), f"{flags}: no unlabelled prompts in {c.data}"
+        if flags.startswith(compare_methods.UNLABELLED):
+            assert all(r.reference is None for r in records), flags
+        wanted = "self" if "--teacher self" in flags else URL if method.needs_teacher else None
+        assert c.teacher == wanted, (flags, c.teacher)

@@ -148,7 +148,7 @@ def test_the_teacher_the_clients_and_the_pool_agree():
     url = f"http://127.0.0.1:{flag(serve, '--port', '8000')}"
     curls = [a for a in commands("teacher", programs=("curl",))]
     assert curls and all(any(w.startswith(f"localhost:{flag(serve, '--port')}/") for w in a) for a in curls)
-    for name in ("query", "torchrun"):
+    for name in ("teacher", "query", "torchrun"):  # the teacher block's own `sopd teacher info --wait-for` too
         clients = [sopd_argv(a) for a in commands(name) if flag(sopd_argv(a), "--teacher")]
         assert clients and all(flag(a, "--teacher") == url for a in clients), (name, clients)
     # the pool: one router; every replica connects to it, has its own id, device and HTTP port (or none)

@@ -59,12 +59,14 @@ def fmt(values, digits: int = 3) -> str:
     return f"{np.mean(values):.{digits}f} ± {np.std(values, ddof=1):.{digits}f}"
 
 
-def _merge(old: dict, new: dict) -> dict:
-    """`new` over `old`, key by key into nested dicts (a finished entry is never dropped)."""
-    out = dict(old)
-    for k, v in new.items():
-        out[k] = _merge(old[k], v) if isinstance(v, dict) and isinstance(old.get(k), dict) else v
-    return out
+def _merge(into: dict, other: dict) -> None:
+    """Add to `into`, in place, what `other` holds and it lacks, into nested dicts. In place,
+    because callers keep references to sub-dicts of the results (a table being filled)."""
+    for k, v in other.items():
+        if k not in into:
+            into[k] = v
+        elif isinstance(v, dict) and isinstance(into[k], dict):
+            _merge(into[k], v)
 
 
 class Bench:
@@ -92,7 +94,7 @@ class Bench:
         with open(self.path.with_suffix(".lock"), "w") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)
             on_disk = json.loads(self.path.read_text()) if self.path.exists() else {}
-            self.results = _merge(on_disk, self.results)
+            _merge(self.results, on_disk)
             tmp = self.path.with_suffix(".tmp")
             tmp.write_text(json.dumps(self.results, indent=1) + "\n")
             tmp.replace(self.path)

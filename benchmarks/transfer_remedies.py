@@ -70,7 +70,7 @@ ROWS: dict[str, Row] = {
     "seqkd-tanswers-lr1e-3": Row("SFT on the teacher's answers (no labels), lr 1e-3", "teacher_answers",
                                  _flags("sft", 1e-3, 125), "sft-lr1e-3"),
     # three passes over the teacher's answers (375 updates), SFT-only at the same budget
-    "sft-lr1e-3-375": Row("SFT-only, lr 1e-3, 375 updates", "labelled", _flags("sft", 1e-3, 375), seeds=(0, 1, 2)),
+    "sft-lr1e-3-375": Row("SFT-only, lr 1e-3, 375 updates", "labelled", _flags("sft", 1e-3, 375), seeds=(0, 1, 2, 3, 4)),
     "sft-lr3e-3-375": Row("SFT-only, lr 3e-3, 375 updates", "labelled", _flags("sft", 3e-3, 375)),
     "sft-lr3e-4-375": Row("SFT-only, lr 3e-4, 375 updates", "labelled", _flags("sft", 3e-4, 375)),
     "sft-lr1e-3-375-constant": Row("SFT-only, lr 1e-3 constant (no decay), 375 updates", "labelled",
@@ -81,24 +81,24 @@ ROWS: dict[str, Row] = {
                                   _flags("kd", 3e-3, 625), "sft-lr1e-3-375"),
     "sopd-mixed-f0.25-lr1e-3-375": Row("SOPD, a quarter on-policy, on the labels x5 + the teacher's answers, lr 1e-3, 375 updates "
                                        "(run before references were kept whole: the mask applied to them too)",
-                                       "mixed", _flags("sopd", 1e-3, 375, "--on-policy-fraction", "0.25"), "sft-lr1e-3-375"),
+                                       "mixed", _flags("sopd", 1e-3, 375, "--on-policy-fraction", "0.25", "--reference-divergence", "jsd"), "sft-lr1e-3-375"),
     "sopd-mixed-f0.25-lr3e-3-375": Row("SOPD, a quarter on-policy, on the labels x5 + the teacher's answers, lr 3e-3, 375 updates",
-                                       "mixed", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25"), "sft-lr1e-3-375",
+                                       "mixed", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--reference-divergence", "jsd"), "sft-lr1e-3-375",
                                        seeds=(0, 1)),
     # taking the last row apart: no on-policy share; no labels; the on-policy share without labels
     "sopd-mixed-f0-lr3e-3-375": Row("SOPD's loss on the references only (no samples), labels x5 + the teacher's answers, lr 3e-3",
-                                    "mixed", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0"), "sft-lr1e-3-375"),
+                                    "mixed", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0", "--reference-divergence", "jsd"), "sft-lr1e-3-375"),
     "kd-mixed-lr3e-3-375": Row("KD on the labels x5 + the teacher's answers, lr 3e-3", "mixed",
                                _flags("kd", 3e-3, 375), "sft-lr1e-3-375"),
     "sopd-tanswers-f0.25-lr3e-3-375": Row("SOPD, a quarter on-policy, on the teacher's answers only (no labels, no SFT term), lr 3e-3",
-                                          "teacher_answers", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--sft-weight", "0"),
+                                          "teacher_answers", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--sft-weight", "0", "--reference-divergence", "jsd"),
                                           "sft-lr1e-3-375"),
     "sopd-tanswers-f0-lr3e-3-375": Row("SOPD's loss (JSD) on the teacher's answers only, no samples, lr 3e-3",
-                                       "teacher_answers", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0", "--sft-weight", "0"),
+                                       "teacher_answers", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0", "--sft-weight", "0", "--reference-divergence", "jsd"),
                                        "sft-lr1e-3-375"),
     "sopd-tanswers-f0.25-prefix0.4-lr3e-3-375": Row(
         "SOPD, a quarter on-policy, the samples supervised on their first 40% only, on the teacher's answers, lr 3e-3",
-        "teacher_answers", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--sft-weight", "0", "--distill-prefix", "0.4"),
+        "teacher_answers", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--sft-weight", "0", "--distill-prefix", "0.4", "--reference-divergence", "jsd"),
         "sft-lr1e-3-375"),
     # the divergence, the largest step above: forward KL with the on-policy quarter; JSD at lambda 1
     "fkl-tanswers-f0.25-lr3e-3-375": Row("forward KL, a quarter on-policy, on the teacher's answers (no labels), lr 3e-3",
@@ -106,7 +106,8 @@ ROWS: dict[str, Row] = {
                                          "sft-lr1e-3-375", seeds=(0, 1)),
     "sopd-tanswers-f0-t1-lr3e-3-375": Row("SOPD's loss (JSD) at lambda 1 on the teacher's answers only, no samples, lr 3e-3",
                                           "teacher_answers", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0", "--sft-weight", "0",
-                                                                    "--temperature", "1"), "sft-lr1e-3-375"),
+                                                                    "--temperature", "1", "--reference-divergence", "jsd"), "sft-lr1e-3-375"),
+    # Rows above marked --reference-divergence jsd ran before sopd's references got forward KL.
     # SOPD as it ships: forward KL on the references (the teacher's answers), the paper's JSD and
     # mask on the student's own samples (a quarter of the records each epoch)
     "sopd-refkl-tanswers-f0.25-lr3e-3-375": Row(
@@ -118,11 +119,15 @@ ROWS: dict[str, Row] = {
     # more prompts for the teacher to answer: 3,000 instead of 1,000, one pass at the same budget
     "kd-tanswers3k-lr3e-3-375": Row("KD on the teacher's answers to 3,000 prompts (no labels), lr 3e-3, 375 updates (one pass)",
                                     "teacher_answers_3k", _flags("kd", 3e-3, 375), "sft-lr1e-3-375"),
+    "kd-tanswers3k-lr3e-3-1125": Row("KD on the teacher's answers to 3,000 prompts (no labels), lr 3e-3, 1,125 updates (three passes)",
+                                     "teacher_answers_3k", _flags("kd", 3e-3, 1125), "sft-lr1e-3-375"),
+    "kd-tconfident-lr3e-3-375": Row("KD on the teacher's confident half of its answers (no labels), lr 3e-3, 375 updates",
+                                    "teacher_confident", _flags("kd", 3e-3, 375), "sft-lr1e-3-375"),
     "kd-tanswers-t1-lr3e-3-375": Row("KD at lambda 1 on the teacher's answers (no labels), lr 3e-3, 375 updates",
                                      "teacher_answers", _flags("kd", 3e-3, 375, "--temperature", "1"), "sft-lr1e-3-375"),
     "sopd-refkl-mixed1-f0.25-lr3e-3-375": Row(
         "SOPD (forward KL on references, JSD + mask on samples), a quarter on-policy, the labels once + the teacher's answers",
-        "mixed1", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25"), "sft-lr1e-3-375", seeds=(0, 1, 2)),
+        "mixed1", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25"), "sft-lr1e-3-375", seeds=(0, 1, 2, 3, 4)),
 }
 
 

@@ -1,0 +1,587 @@
+"""Reliability: load held with a bounded queue, replicas killed under a training run, hostile input.
+
+    .venv/bin/python benchmarks/reliability.py            # the must-hold sizes: 32 and 128 clients x 60 s (~6 min)
+    .venv/bin/python benchmarks/reliability.py --quick    # ~1.5 min, small sizes
+    .venv/bin/python benchmarks/reliability.py --write docs/RELIABILITY.md
+
+Scenarios (every process on loopback; the tiny xs teacher and student, one torch thread each):
+
+1. *Load*: `--clients` closed-loop clients (threads), each sending one small score request after
+   another for `--seconds`, against one `sopd teacher serve --max-queue Q` (HTTP). A refused
+   request (503) must carry Retry-After; the client then waits the body's `retry_after_s`, as
+   `TeacherClient` does. Every outcome is counted: 200, 503 with Retry-After, and anything else
+   (another status, a 503 without Retry-After, a dropped connection), which must be 0. p50/p99 of
+   the answered requests; the server's resident memory (VmRSS) after `--warmup` seconds and at the
+   end, which must stay within 10%.
+2. *The same load behind zenoh*: the largest client count through a router to the same replica
+   alone, then to it and a second replica (round robin over the replicas' keys, the same wait on
+   a refusal): with twice the queue in the pool, the share of refusals falls.
+3. *Faults over zenoh*: `sopd student train --teacher zenoh:ROUTER` against two `sopd teacher serve
+   --no-http` replicas (the README's two-replica journey); `--kills` times, a replica is SIGKILLed
+   (in turn, so one is always alive) and started again. Once every fault has happened the run is
+   stopped with SIGTERM (it checkpoints and exits 143), so its length does not depend on how fast
+   this machine restarts a replica. Steps lost: steps missing from metrics.jsonl or logged twice,
+   plus the checkpoint's step minus the last step logged. `tests/test_reliability.py` runs this
+   with 2 kills.
+4. *Hostile input*: benchmarks/hostile_input.py's generator over HTTP and zenoh, counts by kind.
+
+Every wait is bounded (process start-up, liveliness, steps, exits), so a fault that hangs the run
+fails the scenario with a message instead of hanging the script.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import datetime
+import json
+import os
+import platform
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "benchmarks"))
+
+import hostile_input  # noqa: E402 (benchmarks/ is not a package)
+from protocol import codec  # noqa: E402
+from protocol.client import make_request  # noqa: E402
+from protocol.errors import HTTP_STATUS, ErrorReply  # noqa: E402
+from protocol.zenoh_transport import NoReply, Router, ZenohPool, free_endpoint  # noqa: E402
+
+MARK_BEGIN, MARK_END = "<!-- reliability:begin -->", "<!-- reliability:end -->"
+SOPD = [sys.executable, "-m", "sopd.cli"]
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "TOKENIZERS_PARALLELISM": "false", "PYTHONUNBUFFERED": "1",
+       "PYTHONPATH": os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH")) if p)}
+
+
+def wait_for(cond: Callable[[], bool], timeout: float, what: str, alive: Callable[[], str | None] = lambda: None) -> None:
+    """Poll `cond` until true; TimeoutError naming `what` after `timeout` s, RuntimeError when
+    `alive()` says a process it depends on has died (its message)."""
+    deadline = time.monotonic() + timeout
+    while not cond():
+        if (dead := alive()) is not None:
+            raise RuntimeError(f"{what}: {dead}")
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"{what}: not within {timeout:.0f}s")
+        time.sleep(0.05)
+
+
+def rss_mb(pid: int) -> float:
+    """Resident memory of a process (VmRSS), MiB."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    raise RuntimeError(f"no VmRSS for pid {pid}")
+
+
+# ---- a router in this process and `sopd teacher serve` replicas ------------------------------
+
+
+class Replicas:
+    """A zenoh router in this process and `sopd teacher serve` replica processes connected to it.
+
+    A replica is ready when its liveliness token appears (it is declared once the model has
+    loaded), seen by a `ZenohPool` of our own, so `--no-http` replicas need no port to poll. Each
+    replica's output goes to `logs/<name>.log`; `close()` stops every one (SIGTERM, then SIGKILL)."""
+
+    def __init__(self, model: Path, logs: Path, *, args: tuple[str, ...] = (), ready_timeout: float = 180.0):
+        self.model, self.logs, self.args, self.ready_timeout = model, logs, args, ready_timeout
+        logs.mkdir(parents=True, exist_ok=True)
+        self.endpoint = free_endpoint()
+        self.address = "zenoh:" + self.endpoint
+        self.router = Router([self.endpoint])
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.urls: dict[str, str] = {}
+        self.prefixes: dict[str, str] = {}
+        self._live: set[str] = set()
+        self._lock = threading.Lock()
+        self.watch = ZenohPool(self.endpoint, self._seen)
+
+    def _seen(self, _pool, announced, alive: bool) -> None:
+        with self._lock:
+            (self._live.add if alive else self._live.discard)(announced.replica)
+            self.prefixes[announced.replica] = announced.prefix
+
+    def live(self, name: str) -> bool:
+        with self._lock:
+            return name in self._live
+
+    def start(self, *names: str, http: bool = False) -> None:
+        """Start replicas `names` side by side; return once each is announced (and, with `http`, listening)."""
+        for name in names:
+            (self.logs / f"{name}.port").unlink(missing_ok=True)
+            web = ["--port", "0", "--port-file", str(self.logs / f"{name}.port")] if http else ["--no-http"]
+            cmd = [*SOPD, "teacher", "serve", "--model", str(self.model), "--device", "cpu", "--zenoh-connect", self.endpoint,
+                   "--replica-id", name, "--log-level", "info", *web, *self.args]
+            with open(self.logs / f"{name}.log", "a") as log:
+                self.procs[name] = subprocess.Popen(cmd, env=ENV, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        for name in names:
+            proc, port_file = self.procs[name], self.logs / f"{name}.port"
+            exited = lambda: None if proc.poll() is None else f"replica {name} exited with {proc.returncode}: {self.tail(name)}"  # noqa: E731
+            wait_for(lambda: self.live(name) and (not http or port_file.exists()), self.ready_timeout, f"replica {name} announced", exited)
+            if http:
+                self.urls[name] = f"http://127.0.0.1:{port_file.read_text().strip()}"
+
+    def kill(self, name: str, timeout: float = 10.0) -> None:
+        """SIGKILL replica `name`; returns once it has exited and its token is gone."""
+        proc = self.procs[name]
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=timeout)
+        wait_for(lambda: not self.live(name), timeout, f"replica {name}'s token withdrawn after SIGKILL")
+
+    def tail(self, name: str, n: int = 2000) -> str:
+        return (self.logs / f"{name}.log").read_text(errors="replace")[-n:]
+
+    def close(self) -> dict[str, int]:
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in self.procs.values():
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(timeout=10)
+        self.watch.close()
+        self.router.close()
+        return {name: p.returncode for name, p in self.procs.items()}
+
+    def __enter__(self) -> "Replicas":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# ---- load ------------------------------------------------------------------------------------
+
+
+@dataclass
+class LoadResult:
+    target: str  # "HTTP, 1 replica", "zenoh, 2 replicas"
+    clients: int
+    seconds: float
+    max_queue: int
+    outcomes: dict[str, int]  # "200", "503" (with Retry-After), anything else by what it was
+    p50_ms: float | None
+    p99_ms: float | None
+    refusal_p99_ms: float | None  # a refusal should come at once
+    rss_warm_mb: float | None = None  # the server's VmRSS after the warm-up (the first replica's)
+    rss_end_mb: float | None = None
+
+    @property
+    def sent(self) -> int:
+        return sum(self.outcomes.values())
+
+    @property
+    def other(self) -> int:
+        return self.sent - self.outcomes.get("200", 0) - self.outcomes.get("503", 0)
+
+    @property
+    def refused_share(self) -> float:
+        return self.outcomes.get("503", 0) / max(1, self.sent)
+
+    @property
+    def rss_growth(self) -> float | None:
+        return None if not self.rss_warm_mb or self.rss_end_mb is None else self.rss_end_mb / self.rss_warm_mb - 1
+
+
+def score_body(i: int) -> bytes:
+    """A small score request (text prompt, 2 answers of 6 tokens, top_k 8), distinct per client."""
+    answers = [[(7 * i + 3 * t + a) % 200 + 5 for t in range(6)] for a in range(2)]
+    req = make_request([{"role": "user", "content": "Where should the robot go?"}], answers, top_k=8, logprobs_dtype="float32")
+    return codec.encode_request(req, codec.BINARY)
+
+
+# A sender makes one try: (outcome, seconds to wait before the next try). The outcome is "200",
+# "503" (refused, with Retry-After), or what else came back; a refusal waits its retry_after_s.
+
+
+def http_sender(url: str, clients: int, timeout: float = 60.0):
+    """One keep-alive connection per client; returns (send, close)."""
+    import httpx
+
+    http = httpx.Client(timeout=timeout, limits=httpx.Limits(max_connections=clients + 4, max_keepalive_connections=clients + 4))
+
+    def send(body: bytes, _i: int) -> tuple[str, float]:
+        try:
+            r = http.post(url + "/v1/score", content=body, headers={"content-type": codec.BINARY, codec.TIMEOUT_HEADER: f"{timeout:g}"})
+        except httpx.TransportError as e:
+            return f"dropped: {type(e).__name__}", 0.0
+        if r.status_code != 503:
+            return str(r.status_code), 0.0
+        if not r.headers.get("retry-after", "").isdigit():
+            return "503 without Retry-After", 0.0
+        return "503", ErrorReply.model_validate_json(r.content).error.retry_after_s or float(r.headers["retry-after"])
+
+    return send, http.close
+
+
+def zenoh_sender(pool: ZenohPool, prefixes: list[str], timeout: float = 60.0):
+    """Client i's n-th try goes to replica (i + n) mod R: round robin, as a client without load figures would."""
+    turn = Counter()
+
+    def send(body: bytes, i: int) -> tuple[str, float]:
+        prefix = prefixes[(i + turn[i]) % len(prefixes)]
+        turn[i] += 1
+        try:
+            r = pool.request(prefix, "score", body, codec.BINARY, timeout)
+        except NoReply as e:
+            return f"dropped: {e}", 0.0
+        if r.ok:
+            return "200", 0.0
+        err = ErrorReply.model_validate_json(r.content).error
+        if err.code != "overloaded":
+            return str(HTTP_STATUS[err.code]), 0.0
+        if err.retry_after_s is None:
+            return "503 without Retry-After", 0.0
+        return "503", err.retry_after_s
+
+    return send
+
+
+def run_load(send, target: str, *, clients: int, seconds: float, warmup: float, max_queue: int, pid: int | None) -> LoadResult:
+    """`clients` threads, each `send`ing one request after another for `seconds`; `pid`: the server
+    whose VmRSS is read after `warmup` seconds and at the end."""
+    stop = threading.Event()
+    lock = threading.Lock()
+    outcomes: Counter = Counter()
+    answered: list[float] = []
+    refused: list[float] = []
+
+    def client(i: int) -> None:
+        body = score_body(i)
+        while not stop.is_set():
+            t0 = time.perf_counter()
+            outcome, wait = send(body, i)
+            took = time.perf_counter() - t0
+            with lock:
+                outcomes[outcome] += 1
+                if outcome == "200":
+                    answered.append(took)
+                elif outcome == "503":
+                    refused.append(took)
+            if wait:
+                stop.wait(wait)
+
+    threads = [threading.Thread(target=client, args=(i,), daemon=True) for i in range(clients)]
+    for t in threads:
+        t.start()
+    time.sleep(min(warmup, seconds))
+    warm = rss_mb(pid) if pid else None
+    time.sleep(max(0.0, seconds - warmup))
+    end = rss_mb(pid) if pid else None
+    stop.set()
+    for t in threads:
+        t.join(timeout=90)  # a try in flight ends within its timeout
+    if any(t.is_alive() for t in threads):
+        raise TimeoutError(f"{target}: a client did not finish its last try within 90 s")
+
+    def pct(xs: list[float], q: float) -> float | None:
+        return 1e3 * statistics.quantiles(xs, n=100, method="inclusive")[q - 1] if len(xs) >= 2 else (1e3 * xs[0] if xs else None)
+
+    return LoadResult(target, clients, seconds, max_queue, dict(outcomes), pct(answered, 50), pct(answered, 99), pct(refused, 99), warm, end)
+
+
+def load_scenarios(teacher: Path, logs: Path, *, clients: list[int], seconds: float, warmup: float, max_queue: int) -> list[LoadResult]:
+    """HTTP to one replica at each client count; then the largest count over zenoh to that replica
+    alone, and to it and a second one."""
+    out = []
+    with Replicas(teacher, logs, args=("--max-queue", str(max_queue))) as pool:
+        pool.start("r0", http=True)
+        pid = pool.procs["r0"].pid
+        for n in clients:
+            send, close = http_sender(pool.urls["r0"], n)
+            try:
+                out.append(run_load(send, "HTTP, 1 replica", clients=n, seconds=seconds, warmup=warmup, max_queue=max_queue, pid=pid))
+            finally:
+                close()
+        n = max(clients)
+        send = zenoh_sender(pool.watch, [pool.prefixes["r0"]])
+        out.append(run_load(send, "zenoh, 1 replica", clients=n, seconds=seconds, warmup=warmup, max_queue=max_queue, pid=pid))
+        pool.start("r1")
+        send = zenoh_sender(pool.watch, [pool.prefixes["r0"], pool.prefixes["r1"]])
+        out.append(run_load(send, "zenoh, 2 replicas", clients=n, seconds=seconds, warmup=warmup, max_queue=max_queue, pid=pid))
+    return out
+
+
+# ---- faults over zenoh -----------------------------------------------------------------------
+
+
+@dataclass
+class FaultResult:
+    kills: list[dict] = field(default_factory=list)  # {"replica", "after_step", "restarted_s"} per SIGKILL
+    steps: list[int] = field(default_factory=list)  # the train steps in metrics.jsonl, in order
+    checkpoint_step: int | None = None
+    exit_code: int | None = None
+    max_teacher_wait_ms: float | None = None
+    served: dict[str, int] = field(default_factory=dict)  # score requests each replica answered since it last started
+    seconds: float = 0.0
+    log_tail: str = ""
+
+    @property
+    def lost(self) -> int:
+        """Steps missing or logged twice, plus checkpointed steps that were never logged."""
+        last = max(self.steps, default=0)
+        dup = len(self.steps) - len(set(self.steps))
+        return (last - len(set(self.steps))) + dup + max(0, (self.checkpoint_step or 0) - last)
+
+
+def _train_steps(out: Path) -> list[dict]:
+    """The train records of a run's metrics.jsonl so far (whole lines only: it may be mid-write)."""
+    path = out / "metrics.jsonl"
+    text = path.read_text() if path.exists() else ""
+    return [r for r in map(json.loads, text[: text.rfind("\n") + 1].splitlines()) if r.get("kind") == "train"]
+
+
+def requests_ok(pool: Replicas, name: str) -> int:
+    """Score requests replica `name` has answered, from its zenoh `stats` key."""
+    r = pool.watch.request(pool.prefixes[name], "stats", b"", codec.JSON, 10.0)
+    return int(json.loads(r.content)["requests_ok"])
+
+
+def fault_run(teacher: Path, student: Path, data: Path, work: Path, *, kills: int = 2, steps_between: int = 2,
+              step_timeout: float = 60.0, trainer_args: tuple[str, ...] = (), say: Callable[[str], None] = lambda _: None) -> FaultResult:
+    """Train against two `--no-http` replicas behind a router; SIGKILL them in turn `kills` times
+    (each restarted before the other is killed), `steps_between` steps apart; then SIGTERM the run."""
+    out, result = work / "run", FaultResult()
+    t0 = time.monotonic()
+    with Replicas(teacher, work / "logs") as pool:
+        pool.start("r0", "r1")
+        cmd = [*SOPD, "student", "train", "--teacher", pool.address, "--model", str(student), "--data", str(data), "--out", str(out),
+               "--max-steps", "100000", "--batch-size", "1", "--samples-per-prompt", "2", "--max-new-tokens", "8", "--lr", "1e-3",
+               "--no-progress", "--teacher-timeout", "20", "--teacher-deadline", "60", *trainer_args]
+        log_path = work / "logs" / "trainer.log"
+        with open(log_path, "w") as log:
+            trainer = subprocess.Popen(cmd, env=ENV, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        exited = lambda: None if trainer.poll() is None else f"the trainer exited with {trainer.returncode}"  # noqa: E731
+        try:
+            def reach(n: int, timeout: float) -> int:
+                wait_for(lambda: len(_train_steps(out)) >= n, timeout, f"step {n} logged", exited)
+                return len(_train_steps(out))
+
+            say("replicas up; trainer started")
+            done = reach(1, 240.0)  # start-up: imports, the student's load, the teacher's attach check
+            for k in range(kills):
+                victim = ("r0", "r1")[k % 2]
+                done = reach(done + steps_between, step_timeout)
+                say(f"step {done}: SIGKILL {victim}")
+                pool.kill(victim)
+                t_kill = time.monotonic()
+                pool.start(victim)
+                back = time.monotonic() - t_kill
+                # the trainer uses it again before the other one is killed: then one is always alive
+                wait_for(lambda: requests_ok(pool, victim) > 0, step_timeout, f"a request served by the restarted {victim}", exited)
+                say(f"{victim} back after {back:.1f}s and serving; {len(_train_steps(out))} steps logged")
+                result.kills.append({"replica": victim, "after_step": done, "restarted_s": round(back, 1)})
+                done = len(_train_steps(out))
+            reach(done + steps_between, step_timeout)  # the run goes on after the last fault
+            result.served = {name: requests_ok(pool, name) for name in ("r0", "r1")}
+            trainer.send_signal(signal.SIGTERM)
+            result.exit_code = trainer.wait(timeout=120)
+        finally:
+            if trainer.poll() is None:
+                trainer.kill()
+                trainer.wait(timeout=30)
+            result.log_tail = log_path.read_text(errors="replace")[-3000:]
+    records = _train_steps(out)
+    result.steps = [r["step"] for r in records]
+    result.max_teacher_wait_ms = max((r.get("teacher_wait_ms") or 0.0 for r in records), default=None)
+    from student_worker import checkpoint
+
+    with contextlib.suppress(checkpoint.CheckpointError):
+        result.checkpoint_step = checkpoint.read_trainer_state(checkpoint.resolve(out))["step"]
+    result.seconds = time.monotonic() - t0
+    return result
+
+
+# ---- hostile input ---------------------------------------------------------------------------
+
+
+def hostile_run(teacher: Path, n_http: int, n_zenoh: int) -> dict:
+    """benchmarks/hostile_input.py's inputs against an in-process tiny teacher: the first `n_http`
+    over HTTP, the first `n_zenoh` over zenoh; the histograms by kind, the bad ones, and the status
+    of a valid request afterwards."""
+    from teacher_server.serve import BackgroundServer
+
+    inputs = hostile_input.hostile_inputs(max(n_http, n_zenoh))
+    with BackgroundServer(hostile_input.server_config(teacher)) as srv:
+        over_http = hostile_input.send_http(srv.url, inputs[:n_http])
+        with hostile_input.zenoh_beside(srv) as (pool, prefix):
+            over_zenoh = hostile_input.send_zenoh(pool, prefix, inputs[:n_zenoh])
+        after = hostile_input.send_http(srv.url, inputs[:1], 1)[0][1]  # input 0 is a valid frame
+    return {"http": hostile_input.histogram(over_http), "zenoh": hostile_input.histogram(over_zenoh),
+            "bad": [(h.index, h.kind, s) for h, s in hostile_input.bad(over_http) + hostile_input.bad(over_zenoh)], "after": after}
+
+
+# ---- the report ------------------------------------------------------------------------------
+
+
+def _ms(x: float | None) -> str:
+    return "-" if x is None else f"{x:,.0f}" if x >= 100 else f"{x:.1f}"
+
+
+def load_table(rows: list[LoadResult]) -> list[str]:
+    out = ["| target | clients x s | requests | 200 | 503 + Retry-After | anything else | refused | p50 (ms) | p99 (ms) "
+           "| refusal p99 (ms) | server RSS after warm-up -> end (MiB) |",
+           "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+    for r in rows:
+        rss = "-" if r.rss_warm_mb is None else f"{r.rss_warm_mb:.0f} -> {r.rss_end_mb:.0f} ({100 * r.rss_growth:+.1f}%)"
+        other = ", ".join(f"{k}: {v}" for k, v in r.outcomes.items() if k not in ("200", "503")) or "0"
+        out.append(f"| {r.target} | {r.clients} x {r.seconds:g} | {r.sent:,} | {r.outcomes.get('200', 0):,} | {r.outcomes.get('503', 0):,} "
+                   f"| **{other}** | {100 * r.refused_share:.1f}% | {_ms(r.p50_ms)} | {_ms(r.p99_ms)} | {_ms(r.refusal_p99_ms)} | {rss} |")
+    return out
+
+
+def hostile_table(hist: dict[str, Counter]) -> list[str]:
+    statuses = sorted({s for c in hist.values() for s in c})
+    out = ["| kind | " + " | ".join(statuses) + " |", "|---|" + "---:|" * len(statuses)]
+    for kind, c in hist.items():
+        out.append(f"| {kind} | " + " | ".join(f"{c.get(s, 0):,}" for s in statuses) + " |")
+    total = Counter()
+    for c in hist.values():
+        total.update(c)
+    out.append("| **all** | " + " | ".join(f"**{total.get(s, 0):,}**" for s in statuses) + " |")
+    return out
+
+
+def verdicts(loads: list[LoadResult], fault: FaultResult, hostile: dict) -> list[tuple[str, bool]]:
+    """The must-hold statements and whether this run met them."""
+    one = [r for r in loads if r.target.endswith("1 replica")]
+    z1 = next(r for r in loads if r.target == "zenoh, 1 replica")
+    z2 = next(r for r in loads if r.target == "zenoh, 2 replicas")
+    http = [r for r in loads if r.target.startswith("HTTP")]
+    return [
+        ("every request answered 200 or refused 503 + Retry-After, nothing else", all(r.other == 0 for r in loads)),
+        ("the server's RSS at the end within 10% of after warm-up", all(r.rss_growth is not None and abs(r.rss_growth) <= 0.10 for r in one)),
+        ("the refusals fall with two replicas behind zenoh", z2.refused_share < z1.refused_share),
+        ("the queue bound was reached (some 503s at the largest load)", max(http, key=lambda r: r.clients).outcomes.get("503", 0) > 0),
+        ("every fault survived, no step lost", fault.lost == 0 and len(fault.kills) > 0 and fault.exit_code == 143),
+        ("hostile input: no 5xx, no dropped connection, a valid request answered afterwards", not hostile["bad"] and hostile["after"] == "200"),
+    ]
+
+
+def report(args: argparse.Namespace, loads: list[LoadResult], fault: FaultResult, hostile: dict, took: float, load_avg: tuple[float, float]) -> str:
+    import torch
+
+    n_http, n_zenoh = (sum(sum(c.values()) for c in hostile[k].values()) for k in ("http", "zenoh"))
+    steps = sorted(set(fault.steps))
+    lines = [
+        "## Reliability (`benchmarks/reliability.py`)",
+        "",
+        f"`{' '.join(['benchmarks/reliability.py', *sys.argv[1:]])}` on {datetime.date.today().isoformat()}: "
+        f"{platform.machine()}, {os.cpu_count()} cores (shared with other work: load average {load_avg[0]:.1f} at the start, "
+        f"{load_avg[1]:.1f} at the end), Python {platform.python_version()}, torch {torch.__version__}; {took / 60:.1f} minutes in all. "
+        "Every process on loopback: the tiny xs teacher (random weights, tiny vocabulary, float32 on CPU, one torch thread per "
+        "process), a small score request (text prompt, 2 answers x 6 tokens, top_k 8).",
+        "",
+        "### Must hold",
+        "",
+        *[f"- [{'x' if ok else ' '}] {what}" for what, ok in verdicts(loads, fault, hostile)],
+        "",
+        f"### Load: closed-loop clients against `sopd teacher serve --max-queue {args.max_queue}`",
+        "",
+        "Each client sends one request after another; a refused one waits the reply's `retry_after_s` (as `TeacherClient` "
+        "does) before its next try. Over zenoh the clients go round robin over the replicas' keys. \"Anything else\" is "
+        "another status, a 503 without Retry-After or a request that got no reply: it must be 0. p50/p99: answered "
+        f"requests, client side. RSS: the first replica's VmRSS after {args.warmup:g} s of the run and at its end.",
+        "",
+        *load_table(loads),
+        "",
+        "### Faults over zenoh: replicas SIGKILLed under a training run",
+        "",
+        "`sopd student train --teacher zenoh:ROUTER` (xs student, batch 1, 2 samples, 8 new tokens) against two "
+        "`sopd teacher serve --no-http` replicas; each SIGKILL is followed by a restart of that replica before the other "
+        "is killed, so one is always alive; once every fault has happened the run is stopped with SIGTERM (it checkpoints "
+        "and exits 143).",
+        "",
+        f"- faults survived: **{len(fault.kills)}** SIGKILL(s) (" + "; ".join(
+            f"{k['replica']} after step {k['after_step']}, back in {k['restarted_s']:.0f} s" for k in fault.kills) + ")",
+        f"- steps logged: {len(fault.steps)} ({steps[0] if steps else '-'}..{steps[-1] if steps else '-'}), each once: "
+        f"{len(steps) == len(fault.steps) == (steps[-1] if steps else 0)}; checkpoint at step {fault.checkpoint_step}; exit code {fault.exit_code}",
+        f"- **steps lost: {fault.lost}**; the longest wait for the teacher in one step: {_ms(fault.max_teacher_wait_ms)} ms; "
+        f"{fault.seconds:.0f} s in all",
+        "",
+        f"### Hostile input: {n_http:,} inputs over HTTP, {n_zenoh:,} over zenoh (`benchmarks/hostile_input.py`'s generator)",
+        "",
+        "Only 4xx, or 200 where a mutation stays valid; never a 5xx or a dropped connection. "
+        f"Bad: {len(hostile['bad'])}; a valid request afterwards: {hostile['after']}.",
+        "",
+        "HTTP:",
+        "",
+        *hostile_table(hostile["http"]),
+        "",
+        "zenoh:",
+        "",
+        *hostile_table(hostile["zenoh"]),
+    ]
+    return "\n".join(lines)
+
+
+QUICK = dict(clients=[4, 16], seconds=5.0, warmup=2.0, kills=1, hostile=130, hostile_zenoh=52)
+FULL = dict(clients=[32, 128], seconds=60.0, warmup=10.0, kills=2, hostile=2600, hostile_zenoh=390)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--quick", action="store_true", help=f"a short run: {QUICK}")
+    p.add_argument("--clients", type=int, nargs="+", default=None, help=f"client counts of the HTTP load (default {FULL['clients']})")
+    p.add_argument("--seconds", type=float, default=None, help=f"seconds per load point (default {FULL['seconds']:g})")
+    p.add_argument("--warmup", type=float, default=None, help=f"seconds into a load point at which RSS is first read (default {FULL['warmup']:g})")
+    p.add_argument("--max-queue", type=int, default=8, help="the teacher's --max-queue (requests)")
+    p.add_argument("--kills", type=int, default=None, help=f"replicas SIGKILLed under the training run (default {FULL['kills']})")
+    p.add_argument("--hostile", type=int, default=None, help=f"hostile inputs over HTTP (default {FULL['hostile']})")
+    p.add_argument("--hostile-zenoh", type=int, default=None, help=f"... and over zenoh (default {FULL['hostile_zenoh']})")
+    p.add_argument("--cache-dir", default=None, help="tiny models' cache (models.tiny.cached_tiny; 'tmp' = a fresh folder)")
+    p.add_argument("--write", type=Path, default=None, help="write the report between the markers of this file (docs/RELIABILITY.md)")
+    args = p.parse_args(argv)
+    for k, v in (QUICK if args.quick else FULL).items():
+        if getattr(args, k) is None:
+            setattr(args, k, v)
+    from models.tiny import cached_tiny
+    from task.synth import synthesize
+
+    def say(text: str) -> None:
+        print(f"[{time.monotonic() - t0:6.0f}s] {text}", file=sys.stderr, flush=True)
+
+    t0, load_avg = time.monotonic(), os.getloadavg()[0]
+    teacher, student = cached_tiny("teacher", "xs", cache_dir=args.cache_dir), cached_tiny("student", "xs", cache_dir=args.cache_dir)
+    with tempfile.TemporaryDirectory(prefix="sopd-reliability-") as tmp:
+        work = Path(tmp)
+        say(f"load: clients {args.clients} x {args.seconds:g} s, --max-queue {args.max_queue}")
+        loads = load_scenarios(teacher, work / "load", clients=args.clients, seconds=args.seconds, warmup=args.warmup, max_queue=args.max_queue)
+        for r in loads:
+            say(f"{r.target}, {r.clients} clients: {r.outcomes}, p50 {_ms(r.p50_ms)} ms, p99 {_ms(r.p99_ms)} ms")
+        say(f"faults: {args.kills} SIGKILLs under a training run")
+        synthesize(work / "data", n=16, seed=0, size=112)
+        fault = fault_run(teacher, student, work / "data" / "train.jsonl", work / "fault", kills=args.kills, say=say)
+        say(f"faults: {len(fault.kills)} survived, {fault.lost} steps lost, exit {fault.exit_code}")
+        say(f"hostile input: {args.hostile} over HTTP, {args.hostile_zenoh} over zenoh")
+        hostile = hostile_run(teacher, args.hostile, args.hostile_zenoh)
+    text = report(args, loads, fault, hostile, time.monotonic() - t0, (load_avg, os.getloadavg()[0]))
+    print(text)
+    held = verdicts(loads, fault, hostile)
+    print("SUMMARY reliability " + "; ".join(f"{r.target} x{r.clients}: {r.outcomes.get('200', 0)} ok, {r.outcomes.get('503', 0)} refused, "
+                                             f"{r.other} other" for r in loads)
+          + f"; faults {len(fault.kills)}, steps lost {fault.lost}; hostile bad {len(hostile['bad'])}; must-hold {sum(ok for _, ok in held)}/{len(held)}")
+    if args.write:
+        from compare_methods import write_section
+
+        write_section(args.write, text, MARK_BEGIN, MARK_END)
+        print(f"-> {args.write}", file=sys.stderr)
+    return 0 if all(ok for _, ok in held) else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,61 @@
+"""benchmarks/reliability.py's scenarios as tests: the load scenario at its smallest size against an
+in-process tiny teacher with a queue bound of 1 (every try answered 200 or refused 503 +
+Retry-After, over HTTP and zenoh), and, marked slow, the fault scenario: a `sopd student train`
+run over zenoh whose two `--no-http` replicas are SIGKILLed in turn (one always alive, the
+killed one restarted) completes every step exactly once.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+from student_fixtures import data_dir  # noqa: F401 (fixture)
+
+from teacher_server.engine import EngineConfig
+from teacher_server.serve import BackgroundServer, ServeConfig
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import hostile_input  # noqa: E402 (benchmarks/ is not a package)
+import reliability  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def busy_server(tiny_teacher):
+    """A teacher that takes one request at a time: 8 clients must find it full."""
+    with BackgroundServer(ServeConfig(EngineConfig(model=str(tiny_teacher), max_seq_len=128), port=0, max_queue=1, max_wait_ms=0)) as s:
+        yield s
+
+
+def assert_answered_or_refused(r: reliability.LoadResult) -> None:
+    assert set(r.outcomes) <= {"200", "503"}, r.outcomes  # nothing else: no 5xx, no 503 without Retry-After, no drop
+    assert r.outcomes.get("200", 0) > 0 and r.outcomes.get("503", 0) > 0, r.outcomes  # served, and the bound was met
+    assert r.other == 0 and r.p50_ms is not None and r.p50_ms <= r.p99_ms
+
+
+def test_a_full_queue_under_load_answers_or_refuses_with_retry_after_over_http_and_zenoh(busy_server):
+    send, close = reliability.http_sender(busy_server.url, clients=8)
+    try:
+        over_http = reliability.run_load(send, "HTTP, 1 replica", clients=8, seconds=1.5, warmup=0.5, max_queue=1, pid=None)
+    finally:
+        close()
+    assert_answered_or_refused(over_http)
+    with hostile_input.zenoh_beside(busy_server) as (pool, prefix):
+        send = reliability.zenoh_sender(pool, [prefix])
+        over_zenoh = reliability.run_load(send, "zenoh, 1 replica", clients=8, seconds=1.5, warmup=0.5, max_queue=1, pid=None)
+    assert_answered_or_refused(over_zenoh)
+    table = reliability.load_table([over_http, over_zenoh])
+    assert len(table) == 4 and f"| {over_http.sent:,} | {over_http.outcomes['200']:,} |" in table[2]
+
+
+@pytest.mark.slow
+def test_replicas_killed_in_turn_under_a_zenoh_training_run_lose_no_step(tiny_teacher, tiny_student, data_dir, tmp_path):  # noqa: F811
+    result = reliability.fault_run(tiny_teacher, tiny_student, data_dir / "train.jsonl", tmp_path, kills=2, steps_between=2)
+    assert [k["replica"] for k in result.kills] == ["r0", "r1"], result.log_tail  # each killed once, the other alive
+    assert result.exit_code == 143, result.log_tail  # stopped by our SIGTERM after the faults, not by an error
+    assert result.steps == list(range(1, len(result.steps) + 1)), result.steps  # every step once, none skipped
+    assert result.steps[-1] > result.kills[-1]["after_step"] and result.checkpoint_step == result.steps[-1]
+    assert result.lost == 0
+    assert result.served["r0"] > 0 and result.served["r1"] > 0, result.served  # the restarted replicas are used again
+    assert "Traceback" not in result.log_tail and "ERROR" not in result.log_tail, result.log_tail

@@ -37,6 +37,7 @@ import datetime
 import json
 import os
 import platform
+import shutil
 import signal
 import statistics
 import subprocess
@@ -143,16 +144,20 @@ class Replicas:
     def tail(self, name: str, n: int = 2000) -> str:
         return (self.logs / f"{name}.log").read_text(errors="replace")[-n:]
 
-    def close(self) -> dict[str, int]:
+    def close(self, grace: float = 60.0) -> dict[str, int | None]:
+        """SIGTERM every replica (each drains, then exits 0), SIGKILL one still there after `grace`
+        s; returns the exit codes (None: not gone even after SIGKILL, named on stderr). Never raises."""
         for p in self.procs.values():
             if p.poll() is None:
                 p.send_signal(signal.SIGTERM)
-        for p in self.procs.values():
+        for name, p in self.procs.items():
             try:
-                p.wait(timeout=30)
+                p.wait(timeout=grace)
             except subprocess.TimeoutExpired:
+                print(f"replica {name} still running {grace:.0f}s after SIGTERM: SIGKILL (log: {self.logs / name}.log)", file=sys.stderr)
                 p.kill()
-                p.wait(timeout=10)
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    p.wait(timeout=grace)
         self.watch.close()
         self.router.close()
         return {name: p.returncode for name, p in self.procs.items()}
@@ -294,25 +299,29 @@ def run_load(send, target: str, *, clients: int, seconds: float, warmup: float, 
     return LoadResult(target, clients, seconds, max_queue, dict(outcomes), pct(answered, 50), pct(answered, 99), pct(refused, 99), warm, end)
 
 
-def load_scenarios(teacher: Path, logs: Path, *, clients: list[int], seconds: float, warmup: float, max_queue: int) -> list[LoadResult]:
+def load_scenarios(teacher: Path, logs: Path, *, clients: list[int], seconds: float, warmup: float, max_queue: int,
+                   say: Callable[[str], None] = lambda _: None) -> list[LoadResult]:
     """HTTP to one replica at each client count; then the largest count over zenoh to that replica
-    alone, and to it and a second one."""
-    out = []
+    alone, and to it and a second one. RSS is the first replica's throughout."""
+    out: list[LoadResult] = []
     with Replicas(teacher, logs, args=("--max-queue", str(max_queue))) as pool:
         pool.start("r0", http=True)
-        pid = pool.procs["r0"].pid
+
+        def measure(send, target: str, n: int) -> None:
+            r = run_load(send, target, clients=n, seconds=seconds, warmup=warmup, max_queue=max_queue, pid=pool.procs["r0"].pid)
+            say(f"{target}, {n} clients: {r.outcomes}, p50 {_ms(r.p50_ms)} ms, p99 {_ms(r.p99_ms)} ms, RSS {r.rss_warm_mb:.0f} -> {r.rss_end_mb:.0f} MiB")
+            out.append(r)
+
         for n in clients:
             send, close = http_sender(pool.urls["r0"], n)
             try:
-                out.append(run_load(send, "HTTP, 1 replica", clients=n, seconds=seconds, warmup=warmup, max_queue=max_queue, pid=pid))
+                measure(send, "HTTP, 1 replica", n)
             finally:
                 close()
-        n = max(clients)
-        send = zenoh_sender(pool.watch, [pool.prefixes["r0"]])
-        out.append(run_load(send, "zenoh, 1 replica", clients=n, seconds=seconds, warmup=warmup, max_queue=max_queue, pid=pid))
+        measure(zenoh_sender(pool.watch, [pool.prefixes["r0"]]), "zenoh, 1 replica", max(clients))
         pool.start("r1")
-        send = zenoh_sender(pool.watch, [pool.prefixes["r0"], pool.prefixes["r1"]])
-        out.append(run_load(send, "zenoh, 2 replicas", clients=n, seconds=seconds, warmup=warmup, max_queue=max_queue, pid=pid))
+        measure(zenoh_sender(pool.watch, [pool.prefixes["r0"], pool.prefixes["r1"]]), "zenoh, 2 replicas", max(clients))
+        say(f"replicas stopped: exit codes {pool.close()}")
     return out
 
 
@@ -557,18 +566,17 @@ def main(argv: list[str] | None = None) -> int:
 
     t0, load_avg = time.monotonic(), os.getloadavg()[0]
     teacher, student = cached_tiny("teacher", "xs", cache_dir=args.cache_dir), cached_tiny("student", "xs", cache_dir=args.cache_dir)
-    with tempfile.TemporaryDirectory(prefix="sopd-reliability-") as tmp:
-        work = Path(tmp)
-        say(f"load: clients {args.clients} x {args.seconds:g} s, --max-queue {args.max_queue}")
-        loads = load_scenarios(teacher, work / "load", clients=args.clients, seconds=args.seconds, warmup=args.warmup, max_queue=args.max_queue)
-        for r in loads:
-            say(f"{r.target}, {r.clients} clients: {r.outcomes}, p50 {_ms(r.p50_ms)} ms, p99 {_ms(r.p99_ms)} ms")
-        say(f"faults: {args.kills} SIGKILLs under a training run")
-        synthesize(work / "data", n=16, seed=0, size=112)
-        fault = fault_run(teacher, student, work / "data" / "train.jsonl", work / "fault", kills=args.kills, say=say)
-        say(f"faults: {len(fault.kills)} survived, {fault.lost} steps lost, exit {fault.exit_code}")
-        say(f"hostile input: {args.hostile} over HTTP, {args.hostile_zenoh} over zenoh")
-        hostile = hostile_run(teacher, args.hostile, args.hostile_zenoh)
+    work = Path(tempfile.mkdtemp(prefix="sopd-reliability-"))  # kept when a scenario fails: the processes' logs are there
+    say(f"work folder {work}")
+    say(f"load: clients {args.clients} x {args.seconds:g} s, --max-queue {args.max_queue}")
+    loads = load_scenarios(teacher, work / "load", clients=args.clients, seconds=args.seconds, warmup=args.warmup,
+                           max_queue=args.max_queue, say=say)
+    say(f"faults: {args.kills} SIGKILLs under a training run")
+    synthesize(work / "data", n=16, seed=0, size=112)
+    fault = fault_run(teacher, student, work / "data" / "train.jsonl", work / "fault", kills=args.kills, say=say)
+    say(f"faults: {len(fault.kills)} survived, {fault.lost} steps lost, exit {fault.exit_code}")
+    say(f"hostile input: {args.hostile} over HTTP, {args.hostile_zenoh} over zenoh")
+    hostile = hostile_run(teacher, args.hostile, args.hostile_zenoh)
     text = report(args, loads, fault, hostile, time.monotonic() - t0, (load_avg, os.getloadavg()[0]))
     print(text)
     held = verdicts(loads, fault, hostile)
@@ -580,7 +588,11 @@ def main(argv: list[str] | None = None) -> int:
 
         write_section(args.write, text, MARK_BEGIN, MARK_END)
         print(f"-> {args.write}", file=sys.stderr)
-    return 0 if all(ok for _, ok in held) else 1
+    if not all(ok for _, ok in held):
+        print(f"a must-hold line failed: the processes' logs are in {work}", file=sys.stderr)
+        return 1
+    shutil.rmtree(work, ignore_errors=True)
+    return 0
 
 
 if __name__ == "__main__":

@@ -46,11 +46,19 @@ def bind(host: str, port: int) -> socket.socket:
     return sock
 
 
+# An idle keep-alive connection is closed by the client first: httpx (TeacherClient) drops its own
+# after 5 s, uvicorn's default is also 5 s, and with both at 5 s a client reusing a connection just
+# as the server closes it gets a ReadError (seen under load in benchmarks/reliability.py), retried
+# as a failure that benches a healthy replica.
+KEEP_ALIVE_S = 65
+
+
 def uvicorn_server(app, log_level: str = "info") -> uvicorn.Server:
     """uvicorn around `app` as every sopd server runs it: its lifespan on (the model loads there),
-    30 s to drain on SIGTERM, no access log."""
+    30 s to drain on SIGTERM, idle connections kept `KEEP_ALIVE_S`, no access log."""
     return uvicorn.Server(
-        uvicorn.Config(app, log_level=log_level, timeout_graceful_shutdown=30, access_log=False, lifespan="on")
+        uvicorn.Config(app, log_level=log_level, timeout_graceful_shutdown=30, timeout_keep_alive=KEEP_ALIVE_S, access_log=False,
+                       lifespan="on")
     )
 
 
@@ -124,6 +132,8 @@ def teacher_process(
     """`sopd teacher serve --model MODEL --port 0 ARGS...` as a child process; yields its URL once
     /readyz answers 200, and stops it with SIGTERM (it drains, then exits 0) when the block ends.
     `on_spawn` gets the process as soon as it starts (to signal it, or read its exit code)."""
+    if "--no-http" in args:  # it would write no port file: the wait below would last the whole timeout
+        raise ValueError("teacher_process waits for the HTTP port; a --no-http replica is ready when its zenoh liveliness token appears")
     with tempfile.TemporaryDirectory(prefix="sopd-teacher-") as tmp:
         port_file = Path(tmp) / "port"
         cmd = [sys.executable, "-m", "sopd.cli", "teacher", "serve", "--model", str(model), "--port", "0",

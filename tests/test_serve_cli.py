@@ -1,4 +1,5 @@
-"""`sopd teacher serve` start-up failures: the process exits non-zero with a message saying why."""
+"""`sopd teacher serve` start-up failures: the process exits non-zero with a message saying why; and
+`teacher_process` refuses at once what it could never see come up."""
 
 import subprocess
 import sys
@@ -37,3 +38,16 @@ def test_serve_on_a_port_in_use_says_so_in_one_line_and_exits_2(caplog, monkeypa
     assert len(errors) == 1 and errors[0].exc_info is None, [r.getMessage() for r in errors]
     line = errors[0].getMessage()
     assert "\n" not in line and f"port {port}" in line and "in use" in line and "--port" in line, line
+
+
+def test_teacher_process_refuses_a_no_http_replica_at_once():
+    """A --no-http replica writes no port file: waiting for one would last the whole timeout."""
+    import time
+
+    from teacher_server.serve import teacher_process
+
+    t0 = time.monotonic()
+    with pytest.raises(ValueError, match="liveliness token"):
+        with teacher_process("no-such-model", args=["--zenoh-connect", "tcp/127.0.0.1:1", "--no-http"], timeout=600):
+            pass
+    assert time.monotonic() - t0 < 5

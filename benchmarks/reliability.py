@@ -96,7 +96,7 @@ class Replicas:
     loaded), seen by a `ZenohPool` of our own, so `--no-http` replicas need no port to poll. Each
     replica's output goes to `logs/<name>.log`; `close()` stops every one (SIGTERM, then SIGKILL)."""
 
-    def __init__(self, model: Path, logs: Path, *, args: tuple[str, ...] = (), ready_timeout: float = 180.0):
+    def __init__(self, model: Path, logs: Path, *, args: tuple[str, ...] = (), ready_timeout: float = 600.0):
         self.model, self.logs, self.args, self.ready_timeout = model, logs, args, ready_timeout
         logs.mkdir(parents=True, exist_ok=True)
         self.endpoint = free_endpoint()

@@ -121,6 +121,9 @@ ROWS: dict[str, Row] = {
                                     "teacher_answers_3k", _flags("kd", 3e-3, 375), "sft-lr1e-3-375"),
     "kd-tanswers3k-lr3e-3-1125": Row("KD on the teacher's answers to 3,000 prompts (no labels), lr 3e-3, 1,125 updates (three passes)",
                                      "teacher_answers_3k", _flags("kd", 3e-3, 1125), "sft-lr1e-3-375"),
+    "sopd-refkl-mixed1-3k-f0.25-lr3e-3-1125": Row(
+        "SOPD as it ships, on the labels once + the teacher's answers to 3,000 prompts, 1,125 updates (three passes)",
+        "mixed1_3k", _flags("sopd", 3e-3, 1125, "--on-policy-fraction", "0.25"), "sft-lr1e-3-375"),
     "kd-tconfident-lr3e-3-375": Row("KD on the teacher's confident half of its answers (no labels), lr 3e-3, 375 updates",
                                     "teacher_confident", _flags("kd", 3e-3, 375), "sft-lr1e-3-375"),
     "kd-tanswers-t1-lr3e-3-375": Row("KD at lambda 1 on the teacher's answers (no labels), lr 3e-3, 375 updates",
@@ -179,6 +182,19 @@ def more_teacher_answers(b: Bench, url: str) -> Path:
     return folder
 
 
+def more_mixed(b: Bench, url: str) -> Path:
+    """`mixed1` (the labels once + the teacher's answers to the demo's prompts) with the teacher's
+    answers to the 2,000 more prompts of `more_teacher_answers` beside them."""
+    folder = b.work / "data" / "mixed1-3k"
+    if not (folder / "extra.jsonl").exists():
+        extra = more_teacher_answers(b, url) / "extra.jsonl"
+        folder.mkdir(parents=True, exist_ok=True)
+        for f in ("labelled.jsonl", "teacher.jsonl"):  # a sibling folder: their ../synth paths hold
+            (folder / f).write_text((mixed_data(b, teacher_labels(b)[0], copies=1) / f).read_text())
+        (folder / "extra.jsonl").write_text(extra.read_text())  # absolute image paths
+    return folder
+
+
 def data_files(b: Bench) -> dict[str, Path]:
     every, confident = teacher_labels(b)
     return {"labelled": b.files["student"], "distil": b.files["distil"], "unlabelled": b.files["unlabelled"],
@@ -203,6 +219,8 @@ def run_rows(b: Bench, slugs: list[str], seeds: list[int] | None) -> None:
     try:
         if any(ROWS[s].data == "teacher_answers_3k" for s, _ in todo):
             files["teacher_answers_3k"] = more_teacher_answers(b, url)
+        if any(ROWS[s].data == "mixed1_3k" for s, _ in todo):
+            files["mixed1_3k"] = more_mixed(b, url)
         for slug, seed in todo:
             row = ROWS[slug]
             run = f"remedy-{slug}-seed{seed}"

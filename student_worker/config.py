@@ -109,6 +109,7 @@ class TrainConfig:
     max_new_tokens: int = _f(256, "longest sampled answer, in tokens (EOS included)")
     skd_top_k: int = _f(25, "skd: K; a drafted token outside the teacher's top-K at its prefix is replaced by a sample from that top-K (1 = the teacher's greedy answer, vocabulary size = plain on-policy)")
     skd_draft: int = _f(5, "skd: tokens the student drafts between two teacher checks")
+    pipeline: bool = _f(True, "generate micro-batch i+1's rollouts on a worker thread while micro-batch i is scored by the teacher and trained on (same weights, same samples, same losses; off with --no-pipeline; in line under FSDP, dropout and skd)")
 
     # ---- optimisation ---------------------------------------------------------------------------
     epochs: int = _f(5, "passes over the training data (ignored when max_steps is set)")

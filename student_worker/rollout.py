@@ -151,7 +151,7 @@ def generate(model, prompts: Sequence[StudentPrompt], sampling: SamplingConfig, 
     config = generation_config(sampling.max_new_tokens, sampling.eos_ids, sampling.pad_id, output_logits=return_logits)
     # Eval mode (no dropout) only where it changes something: switching a HF model's mode walks
     # every module and cost ~10 ms each way on the tiny students, a few % of a step.
-    switch = model.training and _has_dropout(model)
+    switch = model.training and has_dropout(model)
     if switch:
         model.eval()
     # Each prompt n times as its own row (greedy `generate` refuses num_return_sequences > 1); the
@@ -175,7 +175,7 @@ def generate(model, prompts: Sequence[StudentPrompt], sampling: SamplingConfig, 
     return answers, [[logits[b * n + j, : len(a)] for j, a in enumerate(answers[b])] for b in range(len(prompts))]
 
 
-def _has_dropout(model) -> bool:
+def has_dropout(model) -> bool:
     """Whether train mode would drop anything: a Dropout with p > 0 (LoRA's included) or attention dropout."""
     return any((isinstance(m, torch.nn.Dropout) and m.p > 0) or (getattr(m, "attention_dropout", 0) or 0) > 0
                for m in model.modules())

@@ -343,6 +343,16 @@ class SelfScorer:
         self._prompts.clear()
 
 
+def check_shared(answers: list[list[list[int]]], suppress: set[int]) -> None:
+    """AttachError if a sampled answer holds an id of `suppress` (one the teacher does not share):
+    the sampler's suppression failed, and the teacher would read that id as another token."""
+    for prompt_answers in answers:
+        for ans in prompt_answers:
+            bad = [t for t in ans if t in suppress]
+            if bad:
+                raise AttachError(f"a sampled answer holds token {bad[0]}, which the teacher does not share")
+
+
 def _length_mismatch(mb: MicroBatch) -> SopdError | None:
     """A reply whose lengths differ from the answers sent: a protocol mismatch, not an outage."""
     for f, answers in zip(mb.futures, mb.answers):

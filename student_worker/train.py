@@ -10,8 +10,9 @@ One recipe, setup -> train -> cleanup, the same under `python` and `torchrun`:
 One optimizer step = `grad_accum` micro-batches; a micro-batch is `batch_size` prompts per rank:
 
 1. rollouts: n answers per prompt from the current student (sft/kd: the reference answer);
-2. the teacher requests go out (one per prompt, all in flight on a thread pool) ...
-3. ... while the student runs its own forward on prompt + answers;
+2. the teacher requests go out (one per prompt, all in flight on a thread pool), while
+3. the student runs its own forward on prompt + answers (with `--pipeline`, the default, steps
+   1-2 of micro-batch i+1 run on a worker thread during 3-5 of micro-batch i: pipeline.py);
 4. join the teacher replies (the client retries while the teacher is away; the step waits, it is
    never skipped); the objective (`loss/objective.py`): the divergence summed over the selected
    tokens, the positions left out at weight w, the SFT anchor on labelled records' references;
@@ -49,6 +50,7 @@ from student_worker.data import DataError, ShardedBatches, load_records, require
 from student_worker.heldout import HeldOut
 from student_worker.loss import METHODS, Objective, sft_loss
 from student_worker.metrics import MetricsLogger, NullLogger, StepTotals, plot_curves
+from student_worker.pipeline import RolloutAhead
 from student_worker.rollout import (
     MicroBatch,
     SamplingConfig,
@@ -102,6 +104,7 @@ class Recipe:
         self.dist = dist_utils.info()
         self.stop_requested = False
         self.scorer: TeacherScorer | None = None  # None: a method without a teacher (sft)
+        self.ahead = RolloutAhead(enabled=False)  # --pipeline: set with the student (setup step 5)
         self.log = NullLogger()
         self._old_handlers: dict = {}
 
@@ -191,6 +194,7 @@ class Recipe:
         cfg = self.cfg
         self.hf = load_student(cfg, self.ckpt, self.device)
         self.model = wrap_student(self.hf, cfg, self.dist, fsdp=self.fsdp, has_text_only_records=any(not r.images for r in self.records))
+        self.ahead = RolloutAhead.for_run(cfg, self.hf, fsdp=self.fsdp, say=dist_utils.print0)
         self.params = [p for p in self.hf.parameters() if p.requires_grad]
         n_train = sum(p.numel() for p in self.params)
         dist_utils.print0(f"student {cfg.model}: {n_train:,} trainable parameters; {self.dist.world_size} rank(s) on {self.device}"
@@ -323,57 +327,20 @@ class Recipe:
         t0 = time.perf_counter()
         totals = StepTotals()
         self.objective.begin_step()
-        for micro in range(cfg.grad_accum):
-            last = micro == cfg.grad_accum - 1
-            # 1. rollouts (or the reference answers)
+
+        def rollout() -> tuple[int, MicroBatch]:
+            # 1. rollouts (or the reference answers); 2. their teacher requests in flight. With
+            #    --pipeline, on the rollout thread: micro-batch i+1's while i trains (pipeline.py);
+            #    it writes only the rollout's fields of `totals`.
             epoch, indices = self.batches.next()
             mb = self._rollout(epoch, indices, totals)
-            # 2. teacher requests in flight ...
             if self.scorer is not None:
                 self.scorer.submit(mb, self.records)
-            # Gradients are reduced across ranks only on the last micro-batch.
-            sync = contextlib.nullcontext() if last or not self.dist.is_distributed else no_sync(self.model)
-            with sync:
-                # 3. ... while the student computes its own logits (rollouts, then the SFT anchor's
-                #    reference rows, in one forward)
-                batch = build_answer_batch(mb.prompts + mb.ref_prompts, mb.answers + mb.refs, self.pad_id, self.device)
-                with self.autocast():
-                    logits = answer_logits(self.model, batch)
-                n_roll = sum(len(a) for answers in mb.answers for a in answers)
-                n_answers = sum(len(answers) for answers in mb.answers)
-                # 4. join the teacher, then the summed per-token divergence
-                try:
-                    targets = self.scorer.join(mb, totals) if self.scorer is not None else None
-                except StepAborted:
-                    # Every rank aborts together: close the forward with a zero backward, so
-                    # DDP/FSDP are not left waiting for gradients when the checkpoint is written.
-                    (logits.sum() * 0.0).backward()
-                    raise
-                if targets is None:
-                    result = sft_loss(logits, batch.targets)
-                    loss_sum = result.loss_sum
-                else:
-                    # the mask is for the student's own samples: a reference answer counts whole
-                    is_ref = [not s for s, answers in zip(mb.sampled, mb.answers) for _ in answers] if self.cfg.on_policy else None
-                    result = self.objective.distill(logits[:n_roll], targets, lengths=batch.lengths[:n_answers], references=is_ref)
-                    loss_sum = result.loss_sum
-                    if mb.refs:
-                        anchor, ce_sum, anchor_count, ce_tokens = self.objective.anchor(logits[n_roll:], batch.targets[n_roll:])
-                        loss_sum = loss_sum + anchor
-                        totals.sft_sum += ce_sum
-                        totals.sft_tokens += ce_tokens
-                        totals.anchor_count += anchor_count
-                    if self.guard is not None:
-                        totals.nll_sum += float(sampled_nll(logits[:n_roll], batch.targets[:n_roll]).sum())
-                # 5. backward of the sum; world_size undoes DDP/FSDP's average over ranks
-                (loss_sum * world).backward()
-            totals.loss_sum += float(loss_sum.detach())
-            totals.n_selected += result.n_selected
-            totals.weighted_count += result.weighted_count
-            totals.n_tokens += result.n_tokens
-            totals.entropy_sum += (result.mean_teacher_entropy or 0.0) * result.n_tokens
-            totals.n_answers += n_answers
-            del logits, result, loss_sum
+            return epoch, mb
+
+        with self.ahead.micro_batches(rollout, cfg.grad_accum) as micro_batches:
+            for micro, (epoch, mb) in enumerate(micro_batches):
+                self._train_micro_batch(mb, totals, last=micro == cfg.grad_accum - 1)
 
         # 5b. one all-reduce of every count and sum (and the stop flag), then divide once
         *summed, stop = dist_utils.all_reduce(totals.as_list() + [float(self.stop_requested)])
@@ -398,6 +365,52 @@ class Recipe:
         reasons, collapsed = self._watch(g)
         return {"epoch": epoch, **stats, "lr": lr, "grad_norm": grad_norm, "collapse": reasons,
                 "collapsed": collapsed, "stop": stop > 0}
+
+    def _train_micro_batch(self, mb: MicroBatch, totals: StepTotals, *, last: bool) -> None:
+        """Steps 3-5 of one micro-batch whose teacher requests are in flight: forward, join, loss, backward."""
+        world = self.dist.world_size
+        # Gradients are reduced across ranks only on the last micro-batch.
+        sync = contextlib.nullcontext() if last or not self.dist.is_distributed else no_sync(self.model)
+        with sync:
+            # 3. while the student computes its own logits (rollouts, then the SFT anchor's
+            #    reference rows, in one forward)
+            batch = build_answer_batch(mb.prompts + mb.ref_prompts, mb.answers + mb.refs, self.pad_id, self.device)
+            with self.autocast():
+                logits = answer_logits(self.model, batch)
+            n_roll = sum(len(a) for answers in mb.answers for a in answers)
+            n_answers = sum(len(answers) for answers in mb.answers)
+            # 4. join the teacher, then the summed per-token divergence
+            try:
+                targets = self.scorer.join(mb, totals) if self.scorer is not None else None
+            except StepAborted:
+                # Every rank aborts together: close the forward with a zero backward, so
+                # DDP/FSDP are not left waiting for gradients when the checkpoint is written.
+                (logits.sum() * 0.0).backward()
+                raise
+            if targets is None:
+                result = sft_loss(logits, batch.targets)
+                loss_sum = result.loss_sum
+            else:
+                # the mask is for the student's own samples: a reference answer counts whole
+                is_ref = [not s for s, answers in zip(mb.sampled, mb.answers) for _ in answers] if self.cfg.on_policy else None
+                result = self.objective.distill(logits[:n_roll], targets, lengths=batch.lengths[:n_answers], references=is_ref)
+                loss_sum = result.loss_sum
+                if mb.refs:
+                    anchor, ce_sum, anchor_count, ce_tokens = self.objective.anchor(logits[n_roll:], batch.targets[n_roll:])
+                    loss_sum = loss_sum + anchor
+                    totals.sft_sum += ce_sum
+                    totals.sft_tokens += ce_tokens
+                    totals.anchor_count += anchor_count
+                if self.guard is not None:
+                    totals.nll_sum += float(sampled_nll(logits[:n_roll], batch.targets[:n_roll]).sum())
+            # 5. backward of the sum; world_size undoes DDP/FSDP's average over ranks
+            (loss_sum * world).backward()
+        totals.loss_sum += float(loss_sum.detach())
+        totals.n_selected += result.n_selected
+        totals.weighted_count += result.weighted_count
+        totals.n_tokens += result.n_tokens
+        totals.entropy_sum += (result.mean_teacher_entropy or 0.0) * result.n_tokens
+        totals.n_answers += n_answers
 
     def _watch(self, g: StepTotals) -> tuple[list[str], bool]:
         if self.guard is None or not g.n_sampled:
@@ -432,7 +445,7 @@ class Recipe:
                 else:
                     sampled = generate(self.hf, own, self.sampling, seeds)
             if self.suppress:
-                _check_shared(sampled, self.suppress)
+                teacher.check_shared(sampled, self.suppress)
             flat = [a for prompt_answers in sampled for a in prompt_answers]
             totals.n_sampled += len(flat)
             texts = parser = None
@@ -494,25 +507,13 @@ class Recipe:
     def cleanup(self) -> None:
         for sig, old in self._old_handlers.items():
             signal.signal(sig, old)
+        self.ahead.close()
         if self.scorer is not None:
             self.scorer.close()
         self.log.close()
         if isinstance(self.log, MetricsLogger):  # not when setup refused the folder: it is not ours
             plot_curves(self.out / "metrics.jsonl", self.out / "curves.png")
         dist_utils.cleanup()
-
-
-# ---------------------------------------------------------------------------------------------
-# Helpers
-# ---------------------------------------------------------------------------------------------
-
-
-def _check_shared(answers, suppress: set[int]) -> None:
-    for prompt_answers in answers:
-        for ans in prompt_answers:
-            bad = [t for t in ans if t in suppress]
-            if bad:
-                raise AttachError(f"a sampled answer holds token {bad[0]}, which the teacher does not share")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -280,6 +280,31 @@ def test_gradient_accumulation_equals_one_big_batch(tiny_student, teacher, data_
         assert a["grad_norm"] == pytest.approx(b["grad_norm"], rel=1e-4)
 
 
+def test_pipelined_micro_batches_equal_the_sequential_step(tiny_student, teacher, data_dir, tmp_path, monkeypatch):
+    """--pipeline rolls micro-batch i+1 out on a worker thread while i trains: the same samples
+    (per-prompt generators, same weights) and the same losses and gradients as --no-pipeline,
+    step for step (3 micro-batches a step, across an epoch's end; the sopd default, whose tau and
+    anchor carry over from step to step)."""
+    from student_worker.train import Recipe
+
+    threads: dict[bool, set[str]] = {True: set(), False: set()}
+    rollout = Recipe._rollout
+
+    def recorded(self, *a, **k):
+        threads[self.cfg.pipeline].add(threading.current_thread().name.split("_")[0])
+        return rollout(self, *a, **k)
+
+    monkeypatch.setattr(Recipe, "_rollout", recorded)
+    for pipeline in (False, True):
+        cfg = make_config(tiny_student, teacher.url, data_dir, tmp_path / str(pipeline), grad_accum=3, max_steps=2, pipeline=pipeline)
+        assert train(cfg) == 0
+    assert threads == {False: {"MainThread"}, True: {"rollout"}}
+    off, on = train_records(tmp_path / "False"), train_records(tmp_path / "True")
+    for a, b in zip(off, on, strict=True):
+        assert (a["n_tokens"], a["n_selected"], a["epoch"]) == (b["n_tokens"], b["n_selected"], b["epoch"])
+        assert a["loss"] == pytest.approx(b["loss"], rel=1e-6) and a["grad_norm"] == pytest.approx(b["grad_norm"], rel=1e-6)
+
+
 @pytest.mark.slow
 def test_two_rank_ddp_matches_one_process(tiny_student, teacher, data_dir, tmp_path):
     """torchrun, 2 ranks on gloo, 2 prompts each, against one process with the 4 prompts: the same

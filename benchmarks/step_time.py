@@ -139,6 +139,22 @@ def http_teacher(teacher: Path, how: str, threads: int, log: Path):
         yield url
 
 
+def teacher_batches(url: str) -> tuple[float, float]:
+    """(device batches, requests in them) the HTTP teacher has run so far: its /metrics'
+    `sopd_batch_requests` histogram, what the batcher actually put together."""
+    import httpx
+
+    from protocol.load import parse_metrics
+
+    samples = {name: v for name, labels, v in parse_metrics(httpx.get(url + "/metrics").text) if not labels}
+    return samples.get("sopd_batch_requests_count", 0.0), samples.get("sopd_batch_requests_sum", 0.0)
+
+
+def requests_per_batch(before: tuple[float, float], after: tuple[float, float]) -> float:
+    batches, requests = after[0] - before[0], after[1] - before[1]
+    return requests / batches if batches else float("nan")
+
+
 def run_job(args, student: Path, teacher_addr: str, data: Path, out: Path) -> list[dict]:
     cfg = TrainConfig(
         model=str(student), teacher=teacher_addr, data=str(data), out=str(out), method="sopd",
@@ -179,6 +195,7 @@ def main(argv=None) -> int:
         t_start = time.perf_counter()
         with http_teacher(teacher, args.server, args.threads, tmp / "server.log") as url:
             address = {"http": url, "local": f"local:{teacher}"}
+            before = teacher_batches(url)
             for r in range(args.rounds):
                 order = ("http", "local") if r % 2 == 0 else ("local", "http")
                 got = {mode: run_job(args, student, address[mode], data, tmp / f"round{r}-{mode}") for mode in order}
@@ -189,6 +206,7 @@ def main(argv=None) -> int:
                 med = {m: statistics.median(x["step_ms"] for x in got[m]) for m in order}
                 print(f"round {r + 1}/{args.rounds} ({' then '.join(order)}): median step http {med['http']:.0f} ms, "
                       f"in-process {med['local']:.0f} ms", flush=True)
+            per_batch = requests_per_batch(before, teacher_batches(url))
         wall = time.perf_counter() - t_start
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -215,11 +233,15 @@ def main(argv=None) -> int:
         fmt = "{:.1f}" if key in ("teacher_wait_ms",) else "{:.0f}"
         print(f"| {label}{suffix} | {fmt.format(h)} | {fmt.format(loc)} | {ratio:.2f} |")
     print()
+    print(f"HTTP teacher: {per_batch:.2f} requests per device batch (its /metrics sopd_batch_requests; "
+          f"{args.batch_size} prompts a micro-batch, one request each)")
+    print()
     ratio = median("http", "step_ms") / median("local", "step_ms")
     print(f"SUMMARY step_time size={args.size} server={args.server} http_step_ms={median('http', 'step_ms'):.1f} "
           f"local_step_ms={median('local', 'step_ms'):.1f} ratio={ratio:.3f} "
           f"http_teacher_ms={median('http', 'teacher_ms'):.1f} local_teacher_ms={median('local', 'teacher_ms'):.1f} "
-          f"http_wait_ms={median('http', 'teacher_wait_ms'):.1f} local_wait_ms={median('local', 'teacher_wait_ms'):.1f}")
+          f"http_wait_ms={median('http', 'teacher_wait_ms'):.1f} local_wait_ms={median('local', 'teacher_wait_ms'):.1f} "
+          f"http_requests_per_batch={per_batch:.2f}")
     return 0
 
 

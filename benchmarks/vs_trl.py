@@ -46,7 +46,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from step_time import QUESTIONS, http_teacher, write_data  # noqa: E402
+from step_time import QUESTIONS, http_teacher, requests_per_batch, teacher_batches, write_data  # noqa: E402
 
 from models import tiny  # noqa: E402
 from student_worker.config import TrainConfig  # noqa: E402
@@ -241,6 +241,7 @@ def main(argv=None) -> int:
         t_start = time.perf_counter()
         with (http_teacher(teacher, "process", args.threads, tmp / "server.log") if "http" in args.sides
               else contextlib.nullcontext(None)) as url:
+            before = teacher_batches(url) if url else None
             for r in range(args.rounds):
                 order = args.sides[r % len(args.sides):] + args.sides[: r % len(args.sides)]
                 for side in order:
@@ -255,6 +256,7 @@ def main(argv=None) -> int:
                                     for key in ("rollout_s", "wait_s") if key in got[0])
                     print(f"round {r + 1}/{args.rounds} {side}: median {statistics.median(x['step_s'] for x in got):.3f} s/step{parts}, "
                           f"{statistics.median(x['tokens'] for x in got):.0f} tokens/step", flush=True)
+            per_batch = requests_per_batch(before, teacher_batches(url)) if url else float("nan")
         wall = time.perf_counter() - t_start
         sizes = {"teacher": n_parameters(teacher), "student": n_parameters(student)}
     finally:
@@ -280,9 +282,14 @@ def main(argv=None) -> int:
         ratio = f"{step[s] / base:.2f}x" if base else "-"
         print(f"| {LABELS[s]} | {step[s]:.3f} | {tok_s[s]:.0f} | {ratio} | {first_loss[s]:.3f} |")
     print()
+    if "http" in args.sides:
+        print(f"HTTP teacher: {per_batch:.2f} requests per device batch (its /metrics sopd_batch_requests; "
+              f"batch {args.batch_size}, one request per prompt)")
+        print()
     summary = " ".join(f"{s}_s_per_step={step[s]:.3f} {s}_tok_s={tok_s[s]:.0f}" for s in args.sides)
     ratios = " ".join(f"{s}_vs_trl={step[s] / base:.3f}" for s in args.sides if base and s != "trl")
-    print(f"SUMMARY vs_trl {summary} {ratios}".rstrip())
+    per = f" http_requests_per_batch={per_batch:.2f}" if "http" in args.sides else ""
+    print(f"SUMMARY vs_trl {summary} {ratios}{per}".rstrip())
     return 0
 
 

@@ -5,7 +5,9 @@
   their liveliness tokens, picked up when they start and dropped when they vanish
   (protocol/zenoh_transport.py); over HTTP the list is fixed.
 - Load balancing: each call goes to the replica with the fewest requests outstanding from this
-  client (ties: round robin); a replica that fails is benched for a short back-off.
+  client (ties: round robin); a replica that fails is benched for a short back-off. The requests
+  of one `ScoreGroup` (a trainer's micro-batch) go to the replica the first one went to, which
+  batches them together; a replica from before groups gets them without the field.
 - Backpressure: a busy replica (503 `overloaded`) is benched for the `retry_after_s` it answered
   with (HTTP: the body's figure, else the Retry-After header), and the try goes at once to
   another replica that is not benched; when every one is, the client sleeps until the first is
@@ -38,6 +40,7 @@ import json as jsonlib
 import random
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TypeVar
@@ -55,6 +58,7 @@ from protocol.schema import (
     GenerateRequest,
     ImageBlob,
     Message,
+    ScoreGroup,
     ScoreReply,
     ScoreRequest,
     TeacherInfo,
@@ -105,6 +109,7 @@ class _Endpoint:
     images: set[str] = field(default_factory=set)  # hashes this replica has received from us
     served: int = 0  # replies received from it
     admitted: bool = False  # its info matched the pool's
+    groups: bool = False  # it batches request groups (its info has limits.max_group_wait_ms); else `group` is left out
     refused: str | None = None  # why it was refused
 
     @property
@@ -164,6 +169,9 @@ class _Balancer:
         self._rr = itertools.count()
         self._lock = threading.Lock()
         self.reference: TeacherInfo | None = None  # the first admitted replica's info
+        # group id -> the replica its first request went to: a group spread over replicas would
+        # make each wait for members that never come (bounded, oldest first out)
+        self._pins: OrderedDict[str, _Endpoint] = OrderedDict()
         self.endpoints = [_Endpoint(a) for a in self.addresses if not a.startswith(ZENOH_PREFIX)]
         self.pools = []
         try:
@@ -189,16 +197,24 @@ class _Balancer:
             elif all(e.url != announced.prefix for e in self.endpoints):
                 self.endpoints.append(_Endpoint(announced.prefix, pool=pool))
 
-    def pick(self) -> _Endpoint:
+    def pick(self, group: str | None = None) -> _Endpoint:
+        """The replica with the fewest outstanding requests, off the bench; the one a group's
+        first request went to for the rest of that group, while it is live."""
         with self._lock:
             usable = [e for e in self.endpoints if e.refused is None]
             if not usable:
                 raise NoReplica(self._none_reason())
             now = time.monotonic()
             live = [e for e in usable if e.benched_until <= now] or usable
-            low = min(e.outstanding for e in live)
-            cands = [e for e in live if e.outstanding == low]
-            ep = cands[next(self._rr) % len(cands)]
+            ep = self._pins.get(group) if group is not None else None
+            if ep not in live:
+                low = min(e.outstanding for e in live)
+                cands = [e for e in live if e.outstanding == low]
+                ep = cands[next(self._rr) % len(cands)]
+                if group is not None:
+                    self._pins[group] = ep
+                    while len(self._pins) > 1024:
+                        self._pins.popitem(last=False)
             ep.outstanding += 1
             return ep
 
@@ -233,10 +249,13 @@ class _Balancer:
                               f"the pool serves {ref.model} ({ref.model_type}, vocab {ref.vocab_size}, tokenizer {ref.tokenizer.sha256[:12]})")
                 raise ReplicaRefused(f"{ep.address} refused: {ep.refused}")
             ep.admitted = True
+            ep.groups = info.limits.max_group_wait_ms is not None
 
     def build(self, ep: _Endpoint, req: ScoreRequest | GenerateRequest, images: Mapping[str, bytes], force_images: bool) -> tuple[bytes | None, dict | None]:
         """(body, json) of one try: a score request in the client's encoding, a generate request as JSON."""
         req = with_images(req, images, held=ep.images, force=force_images)
+        if isinstance(req, ScoreRequest) and req.group is not None and not ep.groups:
+            req = req.model_copy(update={"group": None})  # a teacher from before groups refuses the field
         if isinstance(req, ScoreRequest):
             return codec.encode_request(req, self.content_type), None
         return None, req.model_dump(mode="json")
@@ -273,6 +292,7 @@ def make_request(
     top_k: int = 20,
     return_full_logprobs: bool = False,
     logprobs_dtype: str = "float16",
+    group: ScoreGroup | None = None,
 ) -> ScoreRequest:
     return ScoreRequest(
         messages=list(messages),
@@ -281,6 +301,7 @@ def make_request(
         top_k=top_k,
         return_full_logprobs=return_full_logprobs,
         logprobs_dtype=logprobs_dtype,
+        group=group,
     )
 
 
@@ -305,7 +326,7 @@ class _Attempts:
     def next(self) -> tuple[_Endpoint, str, str, bytes | None, dict | None]:
         """(replica, method, path, body, json) of the next try; raises NoReplica when none is usable."""
         self.ep = None
-        self.ep = ep = self.b.pick()
+        self.ep = ep = self.b.pick(group=self.req.group.id if isinstance(self.req, ScoreRequest) and self.req.group else None)
         self.probing = not ep.admitted
         if self.probing:
             return ep, "GET", INFO, None, None

@@ -106,9 +106,11 @@ def _validate(model: type[BaseModel], data: dict) -> BaseModel:
 
 
 def encode_request(req: ScoreRequest, content_type: str = BINARY) -> bytes:
+    # No `group` key without a group: the frame stays what a teacher from before groups reads.
+    unset = {"group"} if req.group is None else set()
     if content_type == JSON:
-        return req.model_dump_json().encode()
-    header = req.model_dump(mode="json", exclude={"images", "answers"})
+        return req.model_dump_json(exclude=unset).encode()
+    header = req.model_dump(mode="json", exclude={"images", "answers", *unset})
     header["images"] = [b.sha256 for b in req.images]
     tensors = {
         "answers": np.fromiter((t for a in req.answers for t in a), dtype=np.int32, count=req.n_answer_tokens),

@@ -129,6 +129,16 @@ class PromptRequest(BaseModel):
 # ---------------------------------------------------------------------------------------------
 
 
+class ScoreGroup(BaseModel):
+    """Score requests sent together (a trainer's micro-batch, one request per prompt), which the
+    teacher's batcher keeps in one forward: it waits up to its `limits.max_group_wait_ms` for the
+    `size` members of `id` (docs/WIRE.md, "Groups")."""
+
+    model_config = ConfigDict(extra="forbid")
+    id: str = Field(min_length=1, max_length=128)
+    size: int = Field(ge=1, le=4096, description="requests in the group, this one included")
+
+
 class ScoreRequest(PromptRequest):
     """One context and one or more answers (n samples of the same prompt) to score.
 
@@ -144,6 +154,8 @@ class ScoreRequest(PromptRequest):
     top_k: int = Field(default=20, ge=0, description="top-k entries per position; 0 = none (entropy, tail, sampled only)")
     return_full_logprobs: bool = Field(default=False, description="also the full tempered log-probs [N, V]")
     logprobs_dtype: Literal["float16", "float32"] = Field(default="float16", description="dtype of top-k/full log-probs")
+    group: ScoreGroup | None = Field(default=None, description="batch with the rest of this group; sent only to a teacher "
+                                     "whose limits have max_group_wait_ms (an older one refuses the field), left out when None")
 
     @field_validator("temperature")
     @classmethod
@@ -329,6 +341,7 @@ class Limits(BaseModel):
     max_new_tokens: int | None = Field(default=None, description="longest /v1/generate answer; None: a teacher from before /v1/generate")
     max_queue: int | None = Field(default=None, description="requests queued or on the device before 503 overloaded; None: a teacher from before the bound")
     max_queue_tokens: int | None = Field(default=None, description="tokens queued or on the device before 503 overloaded; None: no token bound")
+    max_group_wait_ms: float | None = Field(default=None, description="longest a batch waits for the rest of a request's group; None: a teacher from before groups, which refuses `group`")
 
 
 class TeacherInfo(BaseModel):

@@ -25,6 +25,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import time
+import uuid
 from collections.abc import Callable
 from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
 from dataclasses import dataclass
@@ -38,7 +39,7 @@ from protocol.auth import TokenError, read_token
 from protocol.client import RetryPolicy, TeacherClient
 from protocol.errors import ErrorCode, SopdError
 from protocol.fingerprint import compare, fingerprint, tokenizer_vocab
-from protocol.schema import ScoreReply, TeacherInfo
+from protocol.schema import ScoreGroup, ScoreReply, TeacherInfo
 from student_worker import distributed as dist_utils
 from student_worker.config import SELF_TEACHER, ConfigError, TrainConfig
 from models.distributions import entropy, tempered_logprobs
@@ -193,10 +194,10 @@ def attach(cfg: TrainConfig, device: torch.device, tokenizer, *, student_rows: i
 # ---------------------------------------------------------------------------------------------
 
 
-def timed_score(client, messages, answers, images, cfg: TrainConfig) -> tuple[ScoreReply, float]:
-    """One prompt's score request -> (reply, latency in ms)."""
+def timed_score(client, messages, answers, images, cfg: TrainConfig, group: ScoreGroup | None = None) -> tuple[ScoreReply, float]:
+    """One prompt's score request -> (reply, latency in ms); group: its micro-batch's."""
     t0 = time.perf_counter()
-    reply = client.score(messages, answers, images=images, temperature=cfg.temperature, top_k=cfg.top_k,
+    reply = client.score(messages, answers, images=images, temperature=cfg.temperature, top_k=cfg.top_k, group=group,
                          return_full_logprobs=cfg.full_logprobs,
                          # fp32 when the exact loss is asked for; fp16 (6 bytes an entry) otherwise
                          logprobs_dtype="float32" if cfg.full_logprobs else "float16")
@@ -216,12 +217,18 @@ class TeacherScorer:
         self.pool = ThreadPoolExecutor(max_workers=cfg.teacher_workers, thread_name_prefix="teacher")
 
     def submit(self, mb: MicroBatch, records) -> None:
-        """One request per prompt of `mb` (`records`: the list its prompts index), in flight."""
+        """One request per prompt of `mb` (`records`: the list its prompts index), in flight, as one
+        `ScoreGroup`: the teacher batches the micro-batch together."""
         privileged = METHODS[self.cfg.method].privileged  # OPSD from a served frozen copy
-        for prompt, answers in zip(mb.prompts, mb.answers):
+        # A group no larger than the requests the pool keeps in flight, or its last members would
+        # wait on the client for the first ones, and the teacher for them.
+        width = self.cfg.teacher_workers
+        for i, (prompt, answers) in enumerate(zip(mb.prompts, mb.answers)):
+            if i % width == 0:
+                group = ScoreGroup(id=uuid.uuid4().hex, size=min(width, len(mb.prompts) - i))
             record = records[prompt.index]
             messages, images = teacher_messages(privileged_record(record) if privileged else record, prompt.image_bytes)
-            mb.futures.append(self.pool.submit(timed_score, self.client, messages, answers, images, self.cfg))
+            mb.futures.append(self.pool.submit(timed_score, self.client, messages, answers, images, self.cfg, group))
 
     def join(self, mb: MicroBatch, totals: StepTotals | None = None) -> TeacherTargets:
         """Wait for every reply of the micro-batch -> its targets, in answer order.

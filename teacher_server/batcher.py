@@ -12,6 +12,11 @@ retry after". An item whose caller went away (its future cancelled: an HTTP clie
 disconnected) or whose deadline passed while it waited is dropped on the device thread just
 before its batch runs: no device time goes to an answer nobody will read. `on_shed(reason)` counts
 each turned away or dropped item: "queue_full", "queue_tokens", "deadline", "client_gone".
+
+Groups: items submitted with the same `group` (id, size), a trainer's micro-batch, are kept in one
+batch: a batch that holds part of a group waits up to `max_group_wait_ms` (instead of
+`max_wait_ms`) for the members still to come, within the token budget. A group's members arrive
+one request each and are rendered at different speeds, so the 2 ms window alone split them.
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
+from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -37,6 +43,7 @@ class _Queued(Generic[T]):
     cost: int
     future: asyncio.Future
     deadline: float | None = None  # time.perf_counter() after which nobody waits for the result
+    group: tuple[str, int] | None = None  # (id, size): batched with the rest of its group
     enqueued: float = field(default_factory=time.perf_counter)
 
 
@@ -48,6 +55,7 @@ class Batcher(Generic[T, R]):
         *,
         max_batch_tokens: int,
         max_wait_ms: float = 2.0,
+        max_group_wait_ms: float = 50.0,
         max_queue: int = 1024,
         max_queue_tokens: int | None = None,
         executor: ThreadPoolExecutor | None = None,
@@ -59,6 +67,9 @@ class Batcher(Generic[T, R]):
         self.on_shed = on_shed or (lambda reason: None)  # called on the loop or the device thread
         self.max_batch_tokens = max_batch_tokens
         self.max_wait = max_wait_ms / 1e3
+        self.max_group_wait = max_group_wait_ms / 1e3
+        # group id -> members not batched yet; a bounded memory (a client may send fewer than it said)
+        self._group_left: OrderedDict[str, int] = OrderedDict()
         self.max_queue = max_queue
         self.max_queue_tokens = max_queue_tokens
         self._tokens = 0  # tokens queued or on the device
@@ -114,14 +125,15 @@ class Batcher(Generic[T, R]):
         raise SopdError(ErrorCode.OVERLOADED, f"busy: the queue is full ({what}); retry after {wait:.2f}s or on another replica",
                         retry_after=wait)
 
-    async def submit(self, item: T, deadline: float | None = None) -> R:
-        """The result of `item`; deadline: a `time.perf_counter()` past which it is dropped, not run."""
+    async def submit(self, item: T, deadline: float | None = None, group: tuple[str, int] | None = None) -> R:
+        """The result of `item`; deadline: a `time.perf_counter()` past which it is dropped, not run;
+        group: (id, size) of the requests to batch together (see the module docstring)."""
         assert self._queue is not None, "Batcher.start() was not called"
         cost = self.cost(item)
         self.check_room(cost)
         fut = asyncio.get_running_loop().create_future()
         self._tokens += cost
-        await self._queue.put(_Queued(item, cost, fut, deadline))
+        await self._queue.put(_Queued(item, cost, fut, deadline, group))
         return await fut
 
     async def _loop(self) -> None:
@@ -130,10 +142,11 @@ class Batcher(Generic[T, R]):
         while True:
             first = await self._queue.get()
             batch, tokens = [first], first.cost
-            deadline = first.enqueued + self.max_wait
-            # Gather until the budget is full or the oldest item has waited max_wait.
+            incomplete = self._take_member(first)
+            # Gather until the budget is full or the oldest item has waited max_wait (max_group_wait
+            # while a group in the batch has members still to come).
             while tokens < self.max_batch_tokens:
-                timeout = deadline - time.perf_counter()
+                timeout = first.enqueued + (self.max_group_wait if incomplete else self.max_wait) - time.perf_counter()
                 if timeout <= 0 and self._queue.empty():
                     break
                 try:
@@ -146,6 +159,8 @@ class Batcher(Generic[T, R]):
                     break
                 batch.append(nxt)
                 tokens += nxt.cost
+                self._take_member(nxt)
+                incomplete = any(q.group is not None and q.group[0] in self._group_left for q in batch)
             self._inflight = len(batch)
             try:
                 await loop.run_in_executor(self.executor, self._run_batch, batch)
@@ -154,6 +169,18 @@ class Batcher(Generic[T, R]):
                 for q in batch:
                     self._tokens -= q.cost
                     self._queue.task_done()
+
+    def _take_member(self, q: _Queued[T]) -> bool:
+        """Count `q` out of its group -> whether members of that group are still to come."""
+        if q.group is None:
+            return False
+        gid, size = q.group
+        left = self._group_left.pop(gid, size) - 1
+        if left > 0:
+            self._group_left[gid] = left
+            while len(self._group_left) > 4096:
+                self._group_left.popitem(last=False)
+        return left > 0
 
     async def _requeue_front(self, q: _Queued[T]) -> None:
         # asyncio.Queue has no push-front: rebuild it with q first so its place in line is kept.

@@ -192,6 +192,8 @@ def add_cli(subparsers) -> None:
     p.add_argument("--max-batch-tokens", type=int, default=16_384, help="token budget of one device batch")
     p.add_argument("--max-new-tokens", type=int, default=512, help="longest answer of POST /v1/generate (reported in /v1/info limits)")
     p.add_argument("--max-wait-ms", type=float, default=2.0, help="longest a request waits for batch-mates")
+    p.add_argument("--max-group-wait-ms", type=float, default=50.0,
+                   help="longest a batch holding part of a request group (a trainer's micro-batch) waits for the rest (reported in /v1/info limits)")
     p.add_argument("--max-queue", type=int, default=1024, metavar="REQUESTS",
                    help="requests queued or on the device; past it 503 overloaded + Retry-After (reported in /v1/info limits)")
     p.add_argument("--max-queue-tokens", type=int, default=None, metavar="TOKENS",
@@ -242,7 +244,7 @@ def serve_main(args: argparse.Namespace) -> int:
         log.error("--max-queue and --max-queue-tokens must be at least 1")
         return 2
     config = ServeConfig(engine, host=args.host, port=args.port, max_body_bytes=int(args.max_body_mb * 2**20), max_wait_ms=args.max_wait_ms,
-                         max_queue=args.max_queue, max_queue_tokens=args.max_queue_tokens, token=token)
+                         max_group_wait_ms=args.max_group_wait_ms, max_queue=args.max_queue, max_queue_tokens=args.max_queue_tokens, token=token)
     if token:
         log.info("HTTP requires a bearer token (all but /healthz and /readyz)")  # never the token itself
     elif not args.no_http and args.host not in ("127.0.0.1", "localhost", "::1"):

@@ -56,6 +56,7 @@ class ServiceConfig:
     engine: EngineConfig
     max_body_bytes: int | None = 256 << 20  # a request body, on every transport; None: no transport (LocalTeacher)
     max_wait_ms: float = 2.0  # longest a request waits for batch-mates
+    max_group_wait_ms: float = 50.0  # longest a batch holding part of a request group waits for the rest (ScoreGroup)
     max_queue: int = 1024  # requests queued or on the device before OVERLOADED (503 + Retry-After)
     max_queue_tokens: int | None = None  # tokens queued or on the device before OVERLOADED; None: no token bound
 
@@ -170,6 +171,7 @@ class TeacherService:
         # generation never runs next to a forward on the same model.
         batcher: Batcher[Prepared | PreparedGeneration, ScoreReply | GenerateReply] = Batcher(
             engine.run, lambda p: p.n_tokens, max_batch_tokens=engine.config.max_batch_tokens, max_wait_ms=self.config.max_wait_ms,
+            max_group_wait_ms=self.config.max_group_wait_ms,
             max_queue=self.config.max_queue, max_queue_tokens=self.config.max_queue_tokens, executor=self.device,
             on_batch=lambda n, tok, dt: (m.batch_size.observe(n), m.batch_tokens.observe(tok), m.batch_seconds.observe(dt)),
             on_shed=lambda reason: m.shed.labels(reason=reason).inc(),
@@ -210,7 +212,8 @@ class TeacherService:
         batcher.check_room()  # busy: refuse before spending CPU on rendering
         prepared = await asyncio.to_thread(prepare, req)  # image decode and rendering: CPU, any thread
         self.metrics.queue_depth.set(batcher.depth + 1)
-        reply = await batcher.submit(prepared, deadline)
+        group = (req.group.id, req.group.size) if isinstance(req, ScoreRequest) and req.group is not None else None
+        reply = await batcher.submit(prepared, deadline, group)
         self.metrics.queue_depth.set(batcher.depth)
         return reply
 
@@ -281,6 +284,7 @@ class TeacherService:
         # the service's own limits, not the engine's
         out.limits.max_body_bytes = self.config.max_body_bytes
         out.limits.max_queue, out.limits.max_queue_tokens = self.config.max_queue, self.config.max_queue_tokens
+        out.limits.max_group_wait_ms = self.config.max_group_wait_ms
         return out
 
     def vocab(self) -> VocabReply:

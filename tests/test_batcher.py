@@ -115,3 +115,31 @@ def test_stop_drains_what_is_queued():
         return [t.result() for t in tasks]
 
     assert run(main()) == ["D0", "D1", "D2", "D3"]
+
+
+def test_a_group_waits_for_its_members_and_others_do_not():
+    """A trainer's micro-batch, one request per prompt, arriving 20 ms apart: past the 2 ms window
+    plain items go one batch each; a group of the same arrivals runs as one batch, and its last
+    member does not wait for members already batched."""
+    async def arrivals(b, group):
+        async def one(i):
+            await asyncio.sleep(0.02 * i)
+            return await b.submit(f"x{i}", group=(("g", 3) if group else None))
+        return await asyncio.gather(*(one(i) for i in range(3)))
+
+    async def main(group):
+        rec = Recorder()
+        b = Batcher(rec, cost, max_batch_tokens=100, max_wait_ms=2, max_group_wait_ms=500)
+        b.start()
+        out = await arrivals(b, group)
+        t0 = asyncio.get_running_loop().time()
+        late = await b.submit("y", group=("g2", 2))  # one member of two: the other never comes
+        waited = asyncio.get_running_loop().time() - t0
+        await b.stop()
+        return out, rec.batches, waited
+
+    out, batches, _ = run(main(group=False))
+    assert out == ["X0", "X1", "X2"] and [len(x) for x in batches[:3]] == [1, 1, 1]
+    out, batches, waited = run(main(group=True))
+    assert out == ["X0", "X1", "X2"] and batches[0] == ["x0", "x1", "x2"]
+    assert batches[1] == ["y"] and 0.4 < waited < 2  # a missing member costs max_group_wait, no more

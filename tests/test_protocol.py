@@ -184,3 +184,25 @@ def test_an_unreachable_teacher_is_unavailable_not_a_refusal():
             c.info()
     assert not e.value.is_refusal and e.value.status == 503 and e.value.code == ErrorCode.OVERLOADED
     assert isinstance(e.value.last_error, httpx.TransportError) and f"127.0.0.1:{port}" in e.value.message
+
+
+def test_a_group_travels_only_to_a_teacher_that_batches_groups():
+    """`group` is a versioned addition: without one, the frame and the JSON carry no `group` key
+    (a teacher from before groups forbids unknown fields); with one, both carry it; the client
+    leaves it out for a replica whose info has no `max_group_wait_ms`, and keeps a group's
+    requests on the replica its first went to."""
+    from protocol.client import _Balancer
+    from protocol.schema import ScoreGroup
+
+    plain, grouped = _request(), _request(group=ScoreGroup(id="mb-1", size=4))
+    assert b'"group"' not in codec.encode_request(plain, codec.BINARY) and '"group"' not in codec.encode_request(plain, codec.JSON).decode()
+    for content_type in (codec.BINARY, codec.JSON):
+        assert codec.decode_request(codec.encode_request(grouped, content_type), content_type).group == grouped.group
+    b = _Balancer(["http://a:1", "http://b:1"], None, "binary")
+    old, new = b.endpoints
+    new.groups = True
+    assert b'"group"' not in b.build(old, grouped, {h.sha256: h.data for h in grouped.images}, False)[0]
+    assert b'"mb-1"' in b.build(new, grouped, {h.sha256: h.data for h in grouped.images}, False)[0]
+    first = b.pick(group="mb-1")
+    assert all(b.pick(group="mb-1") is first for _ in range(3))  # though it has the most outstanding
+    assert first.outstanding == 4 and b.pick() is not first  # an ungrouped request still goes to the least loaded

@@ -451,11 +451,11 @@ def test_a_teacher_refusal_stops_with_a_checkpoint_and_exit_2(tiny_student, teac
     bad_id = min(forbidden_answer_ids(load_processor(tiny_student).tokenizer))
     real, calls = teacher_module.timed_score, []
 
-    def after_two_steps(client, messages, answers, images, cfg):
+    def after_two_steps(client, messages, answers, images, cfg, group=None):
         calls.append(1)
         if len(calls) > 4:  # two prompts a step: steps 1 and 2 are scored as usual
             answers = [[bad_id, *a[1:]] for a in answers] if how == "refused" else answers[:-1]
-        return real(client, messages, answers, images, cfg)
+        return real(client, messages, answers, images, cfg, group)
 
     monkeypatch.setattr(teacher_module, "timed_score", after_two_steps)
     out = tmp_path / "run"

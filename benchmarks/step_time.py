@@ -160,7 +160,7 @@ def run_job(args, student: Path, teacher_addr: str, data: Path, out: Path) -> li
         model=str(student), teacher=teacher_addr, data=str(data), out=str(out), method="sopd",
         max_steps=args.warmup + args.steps, batch_size=args.batch_size, samples_per_prompt=args.samples,
         max_new_tokens=args.max_new_tokens, top_k=args.top_k, lr=1e-4, seed=args.seed,
-        progress=False, keep_last=1,
+        progress=False, keep_last=1, cpu_threads=args.threads,
     )
     sink = io.StringIO()
     with contextlib.ExitStack() as quiet:

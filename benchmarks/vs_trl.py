@@ -143,7 +143,7 @@ def run_sopd(args, teacher_address: str, student: Path, data: Path, out: Path) -
         model=str(student), teacher=teacher_address, data=str(data), out=str(out),
         method="gkd", beta=0.5, temperature=args.temperature, sample_temperature=args.temperature,
         full_logprobs=True, batch_size=args.batch_size, samples_per_prompt=1, max_new_tokens=args.max_new_tokens,
-        lr=1e-4, schedule="constant", warmup=0.0, max_grad_norm=1.0, weight_decay=0.0,
+        lr=1e-4, schedule="constant", warmup=0.0, max_grad_norm=1.0, weight_decay=0.0, cpu_threads=args.threads,
         max_steps=args.warmup + args.steps, seed=args.seed, progress=False, keep_last=1,
     )
     with _quiet(args.verbose) as sink:

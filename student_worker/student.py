@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
 from pathlib import Path
 
 import torch
@@ -12,6 +13,24 @@ import torch
 from models.sampling import eos_ids
 from student_worker.config import ConfigError, TrainConfig
 from student_worker.distributed import DistInfo
+
+
+LOOPBACK = ("127.0.0.1", "localhost", "::1")
+
+
+def set_cpu_threads(cfg: TrainConfig) -> int:
+    """Set the trainer's torch intra-op threads on the CPU (`--cpu-threads`, `models.loading.cpu_threads`);
+    returns the count before. The local ranks (torchrun's LOCAL_WORLD_SIZE) split the cores, and
+    with the teacher served on this machine it keeps half (two OpenMP teams as wide as the machine
+    ran 2-3x slower)."""
+    from urllib.parse import urlsplit
+
+    from models.loading import cpu_threads
+
+    served_here = any(urlsplit(a.strip()).hostname in LOOPBACK for a in (cfg.teacher or "").split(",") if a.strip().startswith("http"))
+    before = torch.get_num_threads()
+    torch.set_num_threads(cpu_threads(cfg.cpu_threads, share=int(os.environ.get("LOCAL_WORLD_SIZE", 1)) * (2 if served_here else 1)))
+    return before
 
 
 def load_student(cfg: TrainConfig, ckpt: Path | None, device: torch.device):

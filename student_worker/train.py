@@ -65,7 +65,7 @@ from student_worker.rollout import (
 )
 from models.sampling import mix_seed
 from student_worker.speculative import speculative_generate
-from student_worker.student import build_optimizer, clip_grad_norm, eos_and_pad, load_student, lr_factor, no_sync, unsharded, wrap_student
+from student_worker.student import build_optimizer, clip_grad_norm, eos_and_pad, load_student, lr_factor, no_sync, set_cpu_threads, unsharded, wrap_student
 from student_worker.teacher import AttachError, StepAborted, TeacherScorer
 
 EXIT_OK, EXIT_USAGE, EXIT_TEACHER, EXIT_COLLAPSE, EXIT_SAVE, EXIT_SIGNAL = 0, 2, 3, 4, 5, 143
@@ -107,6 +107,7 @@ class Recipe:
         self.ahead = RolloutAhead(enabled=False)  # --pipeline: set with the student (setup step 5)
         self.log = NullLogger()
         self._old_handlers: dict = {}
+        self.threads_before: int | None = None  # torch's thread count before setup, given back at cleanup
 
     # =========================================================================================
     # setup
@@ -142,6 +143,8 @@ class Recipe:
         cfg = self.cfg
         self.dist = dist_utils.init(cfg.device, timeout_s=max(1800.0, 2 * cfg.teacher_deadline))
         self.device = self.dist.device
+        if self.device.type == "cpu":  # split the cores with the local ranks and a teacher served here
+            self.threads_before = set_cpu_threads(cfg)
         # the same seed on every rank, so LoRA init agrees across ranks
         torch.manual_seed(cfg.seed)
         np.random.seed(cfg.seed)
@@ -514,6 +517,8 @@ class Recipe:
         if isinstance(self.log, MetricsLogger):  # not when setup refused the folder: it is not ours
             plot_curves(self.out / "metrics.jsonl", self.out / "curves.png")
         dist_utils.cleanup()
+        if self.threads_before is not None:
+            torch.set_num_threads(self.threads_before)
 
 
 # ---------------------------------------------------------------------------------------------

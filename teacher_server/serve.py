@@ -29,6 +29,7 @@ import uvicorn
 
 from protocol.auth import TOKEN_ENV, TOKEN_FILE_ENV, TokenError, read_token
 from protocol.flags import TOKEN_FILE_FLAG, DeprecatedAlias, add_token_file_flag
+from models.loading import cpu_threads, resolve_device
 from teacher_server.engine import EngineConfig
 from teacher_server.http import ServeConfig, create_app
 from teacher_server.service import TeacherService
@@ -184,6 +185,9 @@ def add_cli(subparsers) -> None:
     p.add_argument("--port-file", type=Path, default=None, help="write the bound port here once listening")
     p.add_argument("--dtype", default="auto", choices=["auto", "float32", "bfloat16", "float16"])
     p.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1, ...")
+    p.add_argument("--threads", type=int, default=0, metavar="N",
+                   help="torch intra-op threads on the CPU (0 = $OMP_NUM_THREADS if set, else half the cores: a trainer on "
+                        "this machine gets the other half, see README 'Threads')")
     p.add_argument("--max-seq-len", type=int, default=None, help="prompt + answer tokens (default: the model's, capped at 32768)")
     p.add_argument("--max-top-k", type=int, default=256)
     p.add_argument("--max-answers", type=int, default=64, help="answers per request")
@@ -218,6 +222,11 @@ def add_cli(subparsers) -> None:
 
 def serve_main(args: argparse.Namespace) -> int:
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if resolve_device(args.device) == "cpu":
+        import torch
+
+        torch.set_num_threads(cpu_threads(args.threads, share=2))
+        log.info("%d torch threads of %d cores", torch.get_num_threads(), os.cpu_count() or 1)
     engine = EngineConfig(
         model=args.model,
         dtype=args.dtype,

@@ -184,3 +184,37 @@ def test_every_flag_help_renders_as_written():
     add_arguments(parser)
     shown = parser.format_help()
     assert "option_strings" not in shown and "~30% slower" in " ".join(shown.split())
+
+
+def test_cpu_threads_split_the_cores_with_local_ranks_and_a_teacher_served_here(monkeypatch):
+    """The trainer's default thread count: all the cores, halved for a teacher on a loopback
+    address (`sopd teacher serve` takes the other half), split between torchrun's local ranks;
+    --cpu-threads and OMP_NUM_THREADS win; the count before is handed back for cleanup."""
+    import os
+
+    import torch
+
+    from models.loading import cpu_threads
+    from student_worker.student import set_cpu_threads
+
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
+    monkeypatch.setattr(os, "cpu_count", lambda: 8)
+    assert [cpu_threads(0), cpu_threads(0, share=2), cpu_threads(3, share=2), cpu_threads(0, share=16)] == [8, 4, 3, 1]
+    start = torch.get_num_threads()
+    try:
+        got = {}
+        for name, teacher, ranks in [("remote", "http://t:8000", "1"), ("here", "http://t:8000,http://127.0.0.1:8001", "1"),
+                                     ("here-2-ranks", "http://localhost:8000", "2"), ("local", "local:/models/t", "1")]:
+            monkeypatch.setenv("LOCAL_WORLD_SIZE", ranks)
+            before = torch.get_num_threads()
+            assert set_cpu_threads(TrainConfig(**{**REQUIRED, "teacher": teacher})) == before
+            got[name] = torch.get_num_threads()
+        assert got == {"remote": 8, "here": 4, "here-2-ranks": 2, "local": 8}
+        monkeypatch.setenv("OMP_NUM_THREADS", "1")
+        set_cpu_threads(TrainConfig(**REQUIRED))
+        assert torch.get_num_threads() == 1
+        set_cpu_threads(TrainConfig(**REQUIRED, cpu_threads=3))
+        assert torch.get_num_threads() == 3
+    finally:
+        torch.set_num_threads(start)

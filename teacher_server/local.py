@@ -85,11 +85,12 @@ class LocalTeacher:
     threads: None = render and score on the batcher's own thread with torch's thread setting;
     N = on one dedicated thread (`device`) limited to N intra-op threads (see the module docstring).
     max_wait_ms: how long the first request of a batch waits for batch-mates (as the server's
-    `--max-wait-ms`). Thread-safe: the service takes one batch at a time to the engine.
+    `--max-wait-ms`); max_group_wait_ms: how long it waits for the rest of a request group
+    (`--max-group-wait-ms`). Thread-safe: the service takes one batch at a time to the engine.
     """
 
     def __init__(self, teacher: str | Path | EngineConfig | TeacherEngine, *, threads: int | None = None,
-                 max_wait_ms: float = 2.0, **engine_kw):
+                 max_wait_ms: float = 2.0, max_group_wait_ms: float = 50.0, **engine_kw):
         if threads is not None and threads < 1:
             raise ValueError(f"threads must be >= 1, got {threads}")
         if isinstance(teacher, TeacherEngine):
@@ -106,7 +107,8 @@ class LocalTeacher:
             self.device = ThreadPoolExecutor(1, thread_name_prefix="local-teacher", initializer=_set_threads, initargs=(threads,))
             self.device.submit(int).result()  # start the thread: its count is set now ...
             torch.set_num_threads(before)  # ... so the process default can go back (the thread keeps its own)
-        self.service = TeacherService(ServiceConfig(engine.config, max_body_bytes=None, max_wait_ms=max_wait_ms), device=self.device)
+        config = ServiceConfig(engine.config, max_body_bytes=None, max_wait_ms=max_wait_ms, max_group_wait_ms=max_group_wait_ms)
+        self.service = TeacherService(config, device=self.device)
         self._loop = asyncio.new_event_loop()
         if self.device is not None:
             self._loop.set_default_executor(self.device)  # the service's rendering (asyncio.to_thread) runs there too

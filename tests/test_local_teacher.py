@@ -148,6 +148,28 @@ def test_concurrent_requests_share_a_forward_and_fail_alone(tiny_teacher, data_d
         assert scored == 3 and batches < 3, (batches, scored)
 
 
+def test_a_micro_batch_is_one_teacher_batch(tiny_teacher, data_dir):
+    """The trainer's scorer sends a micro-batch as one request group: the batcher runs the three
+    requests as one batch, though its own window (0 ms here) would take them as they come."""
+    from student_worker.data import load_records
+    from student_worker.rollout import MicroBatch, StudentPrompt
+    from student_worker.teacher import TeacherScorer
+
+    records = load_records(str(data_dir / "train.jsonl"))[:3]
+    prompts = [StudentPrompt(r.index, None, None, None, None, tuple(p.read_bytes() for p in r.images)) for r in records]
+    cfg = make_config(tiny_teacher, f"local:{tiny_teacher}", data_dir, data_dir / "unused", top_k=4, full_logprobs=False)
+    with LocalTeacher(tiny_teacher, threads=1, max_wait_ms=0, max_group_wait_ms=5000) as t:
+        registry = t.service.metrics.registry
+        before = [registry.get_sample_value(f"sopd_batch_requests_{s}") or 0.0 for s in ("count", "sum")]
+        scorer = TeacherScorer(t, cfg, stopping=lambda: False)
+        mb = MicroBatch(prompts, [[[5, 17, 42]], [[7, 7]], [[9]]])
+        scorer.submit(mb, records)
+        targets = scorer.join(mb)
+        scorer.pool.shutdown()
+        batches, scored = (registry.get_sample_value(f"sopd_batch_requests_{s}") - b for s, b in zip(("count", "sum"), before))
+    assert (batches, scored) == (1, 3) and targets.entropy.shape[0] == 6
+
+
 def test_dedicated_thread(tiny_teacher, local, data_dir):
     """threads=N: the engine runs on its own thread with N intra-op threads; the caller's own
     thread count is left alone, and the replies are the same."""

@@ -129,7 +129,7 @@ def main(args: argparse.Namespace) -> int:
         # minor page faults per call there vs 7k-9k on a worker, measured). `--local-thread main`.
         # `device` (default): the very thread the server scores on. Each thread that runs torch ops
         # gets its own OpenMP pool; two pools on 2 cores made whichever forward ran second slower.
-        local_pool = {"device": state.batcher._executor, "worker": ThreadPoolExecutor(1, thread_name_prefix="in-process"), "main": None}[args.local_thread]
+        local_pool = {"device": server.service.batcher.executor, "worker": ThreadPoolExecutor(1, thread_name_prefix="in-process"), "main": None}[args.local_thread]
         rows = []
         for k in args.top_k:
             req = make_request(messages, answers, temperature=1.0, top_k=k)

@@ -22,8 +22,9 @@ demo: $(STAMP)
 	$(PY) -m sopd.cli demo
 
 # `make test` leaves out the few multi-process end-to-end runs marked slow (the quick demo, DDP,
-# FSDP, kill-and-resume, teacher restart, `cluster up`, two served-teacher start-ups): about 6
-# minutes of process starts on 2 cores. CI runs both (.ci/run); a plain `pytest` runs everything.
+# FSDP, kill-and-resume, teacher restart, `cluster up`, two served-teacher start-ups, the
+# benchmarks' smoke runs at their smallest size in tests/test_benchmarks.py; `make test` still
+# starts every benchmark's --help): about 6 minutes of process starts on 2 cores, plus the smoke runs. CI runs both (.ci/run); a plain `pytest` runs everything.
 test: $(STAMP)
 	$(PY) -m pytest -q -m "not slow"
 

@@ -23,8 +23,9 @@ demo: $(STAMP)
 
 # `make test` leaves out the few multi-process end-to-end runs marked slow (the quick demo, DDP,
 # FSDP, kill-and-resume, teacher restart, zenoh replicas killed under a run, `cluster up`, two
-# served-teacher start-ups, the README's torchrun and pool journeys): about 10 minutes of process
-# starts on 2 cores. CI runs both (.ci/run); a plain `pytest` runs everything.
+# served-teacher start-ups, the README's torchrun and pool journeys, the benchmarks' smoke runs at
+# their smallest size; `make test` still runs every benchmark's --help): about 10 minutes of
+# process starts on 2 cores. CI runs both (.ci/run); a plain `pytest` runs everything.
 test: $(STAMP)
 	$(PY) -m pytest -q -m "not slow"
 

@@ -109,6 +109,7 @@ class TrainConfig:
     max_new_tokens: int = _f(256, "longest sampled answer, in tokens (EOS included)")
     skd_top_k: int = _f(25, "skd: K; a drafted token outside the teacher's top-K at its prefix is replaced by a sample from that top-K (1 = the teacher's greedy answer, vocabulary size = plain on-policy)")
     skd_draft: int = _f(5, "skd: tokens the student drafts between two teacher checks")
+    pipeline: bool = _f(True, "generate micro-batch i+1's rollouts on a worker thread while micro-batch i is scored by the teacher and trained on (same weights, same samples, same losses; off with --no-pipeline; in line under FSDP, dropout and skd)")
 
     # ---- optimisation ---------------------------------------------------------------------------
     epochs: int = _f(5, "passes over the training data (ignored when max_steps is set)")
@@ -127,6 +128,7 @@ class TrainConfig:
 
     # ---- model and precision --------------------------------------------------------------------
     device: str = _f("auto", "auto | cpu | cuda (auto = cuda:LOCAL_RANK when available)")
+    cpu_threads: int = _f(0, "torch intra-op threads per rank on the CPU (0 = $OMP_NUM_THREADS if set, else the cores split between the local ranks, and halved when the teacher is served on this machine (a loopback address), whose `sopd teacher serve` takes the other half)")
     autocast_bf16: bool = _f(True, "bf16 autocast for forward passes on GPU (weights and optimizer stay fp32)")
     gradient_checkpointing: bool = _f(False, "recompute activations in backward (less memory, ~30% slower)")
     freeze_vision: bool = _f(False, "train the language model only; the vision tower stays fixed")

@@ -29,6 +29,7 @@ import uvicorn
 
 from protocol.auth import TOKEN_ENV, TOKEN_FILE_ENV, TokenError, read_token
 from protocol.flags import TOKEN_FILE_FLAG, DeprecatedAlias, add_token_file_flag
+from models.loading import cpu_threads, resolve_device
 from teacher_server.engine import EngineConfig
 from teacher_server.http import ServeConfig, create_app
 from teacher_server.service import TeacherService
@@ -194,6 +195,9 @@ def add_cli(subparsers) -> None:
     p.add_argument("--port-file", type=Path, default=None, help="write the bound port here once listening")
     p.add_argument("--dtype", default="auto", choices=["auto", "float32", "bfloat16", "float16"])
     p.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1, ...")
+    p.add_argument("--threads", type=int, default=0, metavar="N",
+                   help="torch intra-op threads on the CPU (0 = $OMP_NUM_THREADS if set, else half the cores: a trainer on "
+                        "this machine gets the other half, see README 'Threads')")
     p.add_argument("--max-seq-len", type=int, default=None, help="prompt + answer tokens (default: the model's, capped at 32768)")
     p.add_argument("--max-top-k", type=int, default=256)
     p.add_argument("--max-answers", type=int, default=64, help="answers per request")
@@ -202,6 +206,8 @@ def add_cli(subparsers) -> None:
     p.add_argument("--max-batch-tokens", type=int, default=16_384, help="token budget of one device batch")
     p.add_argument("--max-new-tokens", type=int, default=512, help="longest answer of POST /v1/generate (reported in /v1/info limits)")
     p.add_argument("--max-wait-ms", type=float, default=2.0, help="longest a request waits for batch-mates")
+    p.add_argument("--max-group-wait-ms", type=float, default=50.0,
+                   help="longest a batch holding part of a request group (a trainer's micro-batch) waits for the rest (reported in /v1/info limits)")
     p.add_argument("--max-queue", type=int, default=1024, metavar="REQUESTS",
                    help="requests queued or on the device; past it 503 overloaded + Retry-After (reported in /v1/info limits)")
     p.add_argument("--max-queue-tokens", type=int, default=None, metavar="TOKENS",
@@ -226,6 +232,11 @@ def add_cli(subparsers) -> None:
 
 def serve_main(args: argparse.Namespace) -> int:
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if resolve_device(args.device) == "cpu":
+        import torch
+
+        torch.set_num_threads(cpu_threads(args.threads, share=2))
+        log.info("%d torch threads of %d cores", torch.get_num_threads(), os.cpu_count() or 1)
     engine = EngineConfig(
         model=args.model,
         dtype=args.dtype,
@@ -252,7 +263,7 @@ def serve_main(args: argparse.Namespace) -> int:
         log.error("--max-queue and --max-queue-tokens must be at least 1")
         return 2
     config = ServeConfig(engine, host=args.host, port=args.port, max_body_bytes=int(args.max_body_mb * 2**20), max_wait_ms=args.max_wait_ms,
-                         max_queue=args.max_queue, max_queue_tokens=args.max_queue_tokens, token=token)
+                         max_group_wait_ms=args.max_group_wait_ms, max_queue=args.max_queue, max_queue_tokens=args.max_queue_tokens, token=token)
     if token:
         log.info("HTTP requires a bearer token (all but /healthz and /readyz)")  # never the token itself
     elif not args.no_http and args.host not in ("127.0.0.1", "localhost", "::1"):

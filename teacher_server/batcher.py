@@ -142,6 +142,9 @@ class Batcher(Generic[T, R]):
         while True:
             first = await self._queue.get()
             batch, tokens = [first], first.cost
+            # taken off the queue but held here (a group's wait): counted by `depth` all the same,
+            # or a forming batch would take requests past max_queue
+            self._inflight = 1
             incomplete = self._take_member(first)
             # Gather until the budget is full or the oldest item has waited max_wait (max_group_wait
             # while a group in the batch has members still to come).
@@ -158,6 +161,7 @@ class Batcher(Generic[T, R]):
                     await self._requeue_front(nxt)
                     break
                 batch.append(nxt)
+                self._inflight = len(batch)
                 tokens += nxt.cost
                 self._take_member(nxt)
                 incomplete = any(q.group is not None and q.group[0] in self._group_left for q in batch)

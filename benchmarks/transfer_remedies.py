@@ -157,7 +157,7 @@ def mixed_data(b: Bench, every: Path, copies: int = 5) -> Path:
 EXTRA_SEED, EXTRA_PROMPTS = 777, 2000  # a seed no other data of the project uses
 
 
-def more_teacher_answers(b: Bench, url: str) -> Path:
+def more_teacher_answers(b: Bench, url: str, files: dict[str, Path]) -> Path:
     """The teacher's answers to 2,000 more prompts (`sopd data synth` from another seed, then
     `sopd teacher label`), beside its answers to the demo's 1,000: 3,000 prompts, no labels. Is
     transfer bound by the number of prompts the teacher answers? Both commands are cached stages."""
@@ -172,7 +172,7 @@ def more_teacher_answers(b: Bench, url: str) -> Path:
     folder = b.work / "data" / "teacher_answers_3k"
     if not (folder / "extra.jsonl").exists():
         folder.mkdir(parents=True, exist_ok=True)
-        for name, src in (("demo.jsonl", data_files(b)["teacher_answers"]), ("extra.jsonl", synth / "labelled" / "teacher.jsonl")):
+        for name, src in (("demo.jsonl", files["teacher_answers"]), ("extra.jsonl", synth / "labelled" / "teacher.jsonl")):
             rows = []
             for line in src.read_text().splitlines():
                 r = json.loads(line)
@@ -182,15 +182,15 @@ def more_teacher_answers(b: Bench, url: str) -> Path:
     return folder
 
 
-def more_mixed(b: Bench, url: str) -> Path:
+def more_mixed(b: Bench, url: str, files: dict[str, Path]) -> Path:
     """`mixed1` (the labels once + the teacher's answers to the demo's prompts) with the teacher's
     answers to the 2,000 more prompts of `more_teacher_answers` beside them."""
     folder = b.work / "data" / "mixed1-3k"
     if not (folder / "extra.jsonl").exists():
-        extra = more_teacher_answers(b, url) / "extra.jsonl"
+        extra = more_teacher_answers(b, url, files) / "extra.jsonl"
         folder.mkdir(parents=True, exist_ok=True)
         for f in ("labelled.jsonl", "teacher.jsonl"):  # a sibling folder: their ../synth paths hold
-            (folder / f).write_text((mixed_data(b, teacher_labels(b)[0], copies=1) / f).read_text())
+            (folder / f).write_text((files["mixed1"] / f).read_text())
         (folder / "extra.jsonl").write_text(extra.read_text())  # absolute image paths
     return folder
 
@@ -218,9 +218,9 @@ def run_rows(b: Bench, slugs: list[str], seeds: list[int] | None) -> None:
     url = teacher.__enter__() if teacher else None
     try:
         if any(ROWS[s].data == "teacher_answers_3k" for s, _ in todo):
-            files["teacher_answers_3k"] = more_teacher_answers(b, url)
+            files["teacher_answers_3k"] = more_teacher_answers(b, url, files)
         if any(ROWS[s].data == "mixed1_3k" for s, _ in todo):
-            files["mixed1_3k"] = more_mixed(b, url)
+            files["mixed1_3k"] = more_mixed(b, url, files)
         for slug, seed in todo:
             row = ROWS[slug]
             run = f"remedy-{slug}-seed{seed}"

@@ -284,27 +284,25 @@ def verdict(results: dict[str, dict]) -> list[str]:
     t, w, s, d = (results[k]["accuracy"] for k in ("teacher", "warm", "sft", "sopd"))
     n = results["sopd"]["n"]
 
-    def resolved(a: str, b: str) -> str:
+    def compare(a: str, b: str) -> tuple[str, bool]:
+        """(the difference as printed, whether it exceeds two standard errors)."""
         diff, se = paired(results[a]["correct"], results[b]["correct"])
-        return f"{diff:+.3f}, {diff / se:+.1f} SE" if se else f"{diff:+.3f}"
+        return (f"{diff:+.3f}, {diff / se:+.1f} SE", abs(diff) > 2 * se) if se else (f"{diff:+.3f}", diff != 0)
 
-    def clear(a: str, b: str) -> bool:
-        diff, se = paired(results[a]["correct"], results[b]["correct"])
-        return abs(diff) > 2 * se if se else diff != 0
-
-    out = [f"teacher vs SFT-only student, Action accuracy: {t:.3f} vs {s:.3f} ({resolved('teacher', 'sft')}) -> "
+    (ts, ts_clear), (dw, dw_clear), (ds, ds_clear) = compare("teacher", "sft"), compare("sopd", "warm"), compare("sopd", "sft")
+    out = [f"teacher vs SFT-only student, Action accuracy: {t:.3f} vs {s:.3f} ({ts}) -> "
            + ("the teacher knows more than the student's labels teach" if t > s else "NOT shown: the teacher is not ahead")
-           + ("" if clear("teacher", "sft") else f" (within noise on {n} scenes)")]
+           + ("" if ts_clear else f" (within noise on {n} scenes)")]
     moved = abs(t - d) < abs(t - w)
-    out.append(f"SOPD student from its warm start: {w:.3f} -> {d:.3f} ({resolved('sopd', 'warm')}; teacher {t:.3f}) -> "
+    out.append(f"SOPD student from its warm start: {w:.3f} -> {d:.3f} ({dw}; teacher {t:.3f}) -> "
                + ("moved towards the teacher" if moved else "did NOT move towards the teacher")
-               + ("" if clear("sopd", "warm") else f" (within noise on {n} scenes)")
+               + ("" if dw_clear else f" (within noise on {n} scenes)")
                + (f"; {d / t:.0%} of the teacher's accuracy" if t else ""))
-    if clear("sopd", "sft"):
+    if ds_clear:
         tail = "SOPD ahead" if d > s else "SFT-only ahead"
     else:
         tail = f"a tie on {n} scenes (the difference is under two standard errors)"
-    out.append(f"SOPD vs SFT-only with the same updates: {d:.3f} vs {s:.3f} ({resolved('sopd', 'sft')}) -> {tail}")
+    out.append(f"SOPD vs SFT-only with the same updates: {d:.3f} vs {s:.3f} ({ds}) -> {tail}")
     return out
 
 

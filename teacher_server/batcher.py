@@ -165,7 +165,6 @@ class Batcher(Generic[T, R]):
                 tokens += nxt.cost
                 self._take_member(nxt)
                 incomplete = any(q.group is not None and q.group[0] in self._group_left for q in batch)
-            self._inflight = len(batch)
             try:
                 await loop.run_in_executor(self.executor, self._run_batch, batch)
             finally:

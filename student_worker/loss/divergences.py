@@ -171,6 +171,11 @@ class DivergenceConfig:
         if self.chunk_size is not None and self.chunk_size < 1:
             raise ValueError(f"chunk_size must be >= 1 or None, got {self.chunk_size}")
 
+    @property
+    def splits_references(self) -> bool:
+        """Reference positions (``whole``) get a divergence of their own."""
+        return self.reference_divergence not in (None, self.divergence)
+
     @classmethod
     def for_method(cls, method: str, **overrides: Any) -> DivergenceConfig:
         """The config of a named method (`methods.METHODS`), e.g. ``for_method("gkd", beta=0.9)``."""
@@ -393,7 +398,7 @@ def distillation_loss(
     if whole is not None:
         mask = mask | (whole.to(mask.device, torch.bool) & valid)
     reference = None
-    if whole is not None and config.reference_divergence not in (None, config.divergence):
+    if whole is not None and config.splits_references:
         reference = whole.to(mask.device, torch.bool) & valid
     rows = (mask & ~reference if reference is not None else mask).nonzero().squeeze(1)  # host sync: the chunk loop needs the count
 

@@ -109,8 +109,7 @@ class Objective:
         if self.prefix < 1.0 and lengths is not None:
             eligible = answer_prefix(lengths, self.prefix, logits.device)
         whole = None
-        if references is not None and any(references) and (
-                div.select != "all" or div.reference_divergence not in (None, div.divergence)):
+        if references is not None and any(references) and (div.select != "all" or div.splits_references):
             whole = torch.cat([torch.full((n,), bool(r), dtype=torch.bool) for n, r in zip(lengths, references)]).to(logits.device)
         return distillation_loss(logits, targets, div, quantile_pool=pool if div.select == "quantile" else None,
                                  eligible=eligible, whole=whole)

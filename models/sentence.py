@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import threading
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -56,9 +57,16 @@ class SentenceEncoder:
         self.tokenizer = AutoTokenizer.from_pretrained(str(self.path), local_files_only=True)
         self.model = AutoModel.from_pretrained(str(self.path), local_files_only=True).to(device).eval()
         self.device, self.batch_size = device, batch_size
+        # One encoder serves evaluations running in several threads (the demo's two lanes), and a
+        # fast tokenizer used from two threads at once fails ("Already borrowed").
+        self._lock = threading.Lock()
 
     @torch.no_grad()
     def encode(self, texts: Sequence[str]) -> np.ndarray:
+        with self._lock:
+            return self._encode(texts)
+
+    def _encode(self, texts: Sequence[str]) -> np.ndarray:
         out = [np.zeros((0, self.model.config.hidden_size), dtype=np.float32)]
         for start in range(0, len(texts), self.batch_size):
             enc = self.tokenizer(list(texts[start : start + self.batch_size]), padding=True, truncation=True,

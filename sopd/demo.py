@@ -29,7 +29,9 @@ import json
 import math
 import shlex
 import sys
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -119,17 +121,23 @@ def _rebase(line: str, src: Path, copy: int = 0) -> str:
     return json.dumps(record)
 
 
+_SAY = threading.Lock()
+
+
 def _say(msg: str) -> None:
-    print(f"[demo] {msg}", flush=True)
+    with _SAY:  # the two lanes print from two threads: one line each, never interleaved
+        sys.stdout.write(f"[demo] {msg}\n")
+        sys.stdout.flush()
 
 
 def train_stage(cfg: DemoConfig, folder: Path, model: Path, data: Path, flags: list[str], title: str, *,
                 teacher: str | None = None, curves: Path | None = None, eval_every: int | None = None,
-                quiet: bool = False) -> Path:
+                quiet: bool = False, stream: bool = True) -> Path:
     """One `sopd student train` stage with the demo's common flags; returns the trained model.
     `teacher` is the served teacher's URL (kept out of the cache key: it changes per run);
     `curves` is the validation file the task figures are logged on, every `eval_every` steps
-    (default the config's)."""
+    (default the config's). `stream=False` prints the command but sends the output to its log only
+    (a stage running beside another that streams)."""
     args = ["student", "train", "--model", str(model), "--data", str(data), "--out", str(folder), *flags,
             "--batch-size", str(cfg.batch_size), "--max-new-tokens", str(cfg.max_new_tokens), "--warmup", "0.05",
             "--seed", str(cfg.seed), "--save-every", "0", "--log-every", "10", "--no-progress"]
@@ -141,51 +149,80 @@ def train_stage(cfg: DemoConfig, folder: Path, model: Path, data: Path, flags: l
         args += ["--teacher", teacher, "--samples-per-prompt", str(cfg.samples_per_prompt)]
         key += ["--teacher", "SERVED-TEACHER", "--samples-per-prompt", str(cfg.samples_per_prompt)]
     if not quiet:
-        state = "cached, not redone" if stages.cached(folder, key) else "running"
+        log = folder.parent / f"{folder.name}.log"
+        state = "cached, not redone" if stages.cached(folder, key) else "running" if stream else f"running beside, log {log}"
         _say(f"{title} ({state}):\n       {shlex.join(['sopd', *args])}")
-    stages.run(folder, args, key=key, quiet=quiet)
+    done = stages.run(folder, args, key=key, quiet=quiet or not stream)
+    if not quiet and not stream and not done["cached"]:
+        _say(f"{title.split(':')[0]}: done in {done['seconds']:.0f} s")
     return stages.model_of(folder)
 
 
-def prepare_models(cfg: DemoConfig, root: Path, *, quiet: bool = False) -> tuple[dict[str, Path], dict[str, Path]]:
-    """The data, the SFT'd teacher and the student's warm start: (files, models)."""
+def _data(cfg: DemoConfig, root: Path, *, quiet: bool) -> tuple[dict[str, Path], dict[str, int]]:
     from models.tiny import cached_tiny
 
     root.mkdir(parents=True, exist_ok=True)
-    teacher_init = cached_tiny("teacher", cfg.teacher_size)
-    student_init = cached_tiny("student", cfg.student_size)
+    for role, size in (("teacher", cfg.teacher_size), ("student", cfg.student_size)):
+        cached_tiny(role, size)  # built here, before two lanes that share the cache start
     files = prepare_data(cfg, root)
     n = {k: sum(1 for _ in open(v)) for k, v in files.items() if v.is_file()}
     if not quiet:
         _say("data: " + ", ".join(f"{k} {c}" for k, c in n.items()) + f" records ({cfg.balance} actions, "
              f"{cfg.image_size}px) in {files['teacher'].parent}")
-    runs = root / "runs"
-    models = {
-        "teacher": train_stage(cfg, runs / "teacher", teacher_init, files["teacher"],
-                               ["--method", "sft", "--lr", str(cfg.teacher_lr), "--max-steps", str(cfg.teacher_steps)],
-                               f"1/5 teacher SFT: tiny Qwen3-VL ({cfg.teacher_size}) on {n['teacher']} labelled scenes",
-                               curves=files["validation"], eval_every=cfg.teacher_eval_every, quiet=quiet),
-        # warm_steps 0 (QUICK): the initial student is the warm start
-        "warm": train_stage(cfg, runs / "warm", student_init, files["student"],
-                            ["--method", "sft", "--lr", str(cfg.warm_lr), "--max-steps", str(cfg.warm_steps)],
-                            f"2/5 student warm start: tiny Qwen2.5-VL ({cfg.student_size}), SFT on {n['student']} labelled scenes",
-                            quiet=quiet) if cfg.warm_steps else student_init,
-    }
-    return files, models
+    return files, n
 
 
-def label_stage(cfg: DemoConfig, folder: Path, files: dict[str, Path], url: str) -> Path:
+def _teacher_stage(cfg: DemoConfig, root: Path, files: dict[str, Path], n: dict[str, int], *, quiet: bool) -> Path:
+    from models.tiny import cached_tiny
+
+    return train_stage(cfg, root / "runs" / "teacher", cached_tiny("teacher", cfg.teacher_size), files["teacher"],
+                       ["--method", "sft", "--lr", str(cfg.teacher_lr), "--max-steps", str(cfg.teacher_steps)],
+                       f"1/5 teacher SFT: tiny Qwen3-VL ({cfg.teacher_size}) on {n['teacher']} labelled scenes",
+                       curves=files["validation"], eval_every=cfg.teacher_eval_every, quiet=quiet)
+
+
+def _warm_stage(cfg: DemoConfig, root: Path, files: dict[str, Path], n: dict[str, int], *, quiet: bool) -> Path:
+    """Runs beside the teacher's stage: its output goes to its log only."""
+    from models.tiny import cached_tiny
+
+    student_init = cached_tiny("student", cfg.student_size)
+    if not cfg.warm_steps:  # QUICK: the initial student is the warm start
+        return student_init
+    return train_stage(cfg, root / "runs" / "warm", student_init, files["student"],
+                       ["--method", "sft", "--lr", str(cfg.warm_lr), "--max-steps", str(cfg.warm_steps)],
+                       f"2/5 student warm start: tiny Qwen2.5-VL ({cfg.student_size}), SFT on {n['student']} labelled scenes",
+                       quiet=quiet, stream=False)
+
+
+def prepare_models(cfg: DemoConfig, root: Path, *, quiet: bool = False) -> tuple[dict[str, Path], dict[str, Path]]:
+    """The data, the SFT'd teacher and the student's warm start: (files, models). The two trainings
+    run at once, one core each (a stage's child is single-threaded: `sopd.stages`)."""
+    files, n = _data(cfg, root, quiet=quiet)
+    with ThreadPoolExecutor(1) as side:
+        warm = side.submit(_warm_stage, cfg, root, files, n, quiet=quiet)
+        teacher = _teacher_stage(cfg, root, files, n, quiet=quiet)
+        return files, {"teacher": teacher, "warm": warm.result()}
+
+
+def label_stage(cfg: DemoConfig, folder: Path, files: dict[str, Path], url: str, teacher: Path) -> Path:
     """SOPD's data: the teacher's greedy answers to the unlabelled prompts (`sopd teacher label`,
     marked as the teacher's, so they get no SFT term) beside the student's labelled scenes, once.
     Every prompt then has a reference; `--on-policy-fraction` decides, per record and epoch,
     whether the student trains on it or on its own samples. (The labels' five copies of the
     distillation data, there to give half its prompts a reference, would now only repeat spent
-    labels: measured, 0.497 with them against 0.537 without, docs/RESULTS.md.)"""
+    labels: measured, 0.497 with them against 0.537 without, docs/RESULTS.md.) The served teacher at
+    `url` labels with a second replica of `teacher` started beside it, one core each (the student's
+    lane is done by then), spread by `sopd teacher label`; the second stops when the labels are in."""
     args = ["teacher", "label", "--data", str(files["distil"] / "unlabelled.jsonl"), "--out", str(folder / "teacher.jsonl"),
             "--max-new-tokens", str(cfg.max_new_tokens)]
-    _say(f"4/5 the teacher answers the {sum(1 for _ in open(files['distil'] / 'unlabelled.jsonl'))} unlabelled prompts:\n"
+    _say(f"4/5 the teacher answers the {sum(1 for _ in open(files['distil'] / 'unlabelled.jsonl'))} unlabelled prompts "
+         "(on this replica and a second one):\n"
          f"       {shlex.join(['sopd', *args[:2], '--teacher', url, *args[2:]])}")
-    stages.run(folder, [*args[:2], "--teacher", url, *args[2:]], key=args, quiet=True)
+    if stages.cached(folder, args) is None:
+        from teacher_server.serve import teacher_process
+
+        with teacher_process(teacher, log=folder.parent / "teacher-serve-2.log", timeout=300) as second:
+            stages.run(folder, [*args[:2], "--teacher", f"{url},{second}", *args[2:]], key=args, quiet=True)
     labelled = files["student"].read_text().splitlines()
     (folder / "student.jsonl").write_text("".join(_rebase(line, files["student"].parent) + "\n" for line in labelled))
     return folder
@@ -213,41 +250,63 @@ def _query(url: str, files: dict[str, Path]) -> None:
 
 
 def run_demo(cfg: DemoConfig, root: Path) -> dict:
-    """Every stage in order; returns the results that `write_report` turns into report.md."""
+    """Every stage; returns the results that `write_report` turns into report.md.
+
+    Two lanes, one core each (every stage's child is single-threaded, and so is each in-process
+    evaluation): the teacher's lane (SFT, serving, labelling, SOPD against it) is the long one and
+    streams its output; the student's lane (warm start, SFT-only, their evaluations) runs beside
+    it, into its logs. Each model is evaluated as soon as it is trained."""
+    import torch
+
     t0 = time.monotonic()
     _say(f"run folder {root}; building or reusing the tiny models and the data")
-    files, models = prepare_models(cfg, root)
-    n = {k: sum(1 for _ in open(v)) for k, v in files.items() if v.is_file()}
+    files, n = _data(cfg, root, quiet=False)
     runs = root / "runs"
-    models["sft"] = train_stage(cfg, runs / "sft", models["warm"], files["student"],
-                                ["--method", "sft", "--lr", str(cfg.sft_lr), "--max-steps", str(cfg.steps)],
-                                f"3/5 SFT-only student: {cfg.steps} more steps on the same {n['student']} labelled scenes",
-                                curves=files["validation"])
+    evaluator = stages.Evaluator(files["test"], limit=cfg.eval_records, max_new_tokens=cfg.max_new_tokens)
+    models: dict[str, Path] = {}
+
+    def evaluate(name: str) -> dict:
+        _say(f"5/5 evaluating {name} on {min(cfg.eval_records, n['test'])} held-out test scenes (greedy answers):\n"
+             f"       {shlex.join(['sopd', *evaluator.command(models[name])])}")
+        result = evaluator(root / "eval" / name, models[name])
+        # per scene, in the test file's order: what the paired comparisons of `verdict` need
+        answers = [json.loads(line) for line in (root / "eval" / name / "answers.jsonl").read_text().splitlines()]
+        return {**result, "correct": [int(a["pred"] == a["gold"]) for a in answers]}
+
+    def student_lane() -> dict[str, dict]:
+        models["warm"] = _warm_stage(cfg, root, files, n, quiet=False)
+        warm_ready.set()
+        models["sft"] = train_stage(cfg, runs / "sft", models["warm"], files["student"],
+                                    ["--method", "sft", "--lr", str(cfg.sft_lr), "--max-steps", str(cfg.steps)],
+                                    f"3/5 SFT-only student: {cfg.steps} more steps on the same {n['student']} labelled scenes",
+                                    curves=files["validation"], stream=False)
+        return {name: evaluate(name) for name in ("warm", "sft")}
 
     from teacher_server.serve import teacher_process
 
-    _say(f"4/5 serving the teacher: sopd teacher serve --model {models['teacher']} --port 0 (loopback)")
-    with teacher_process(models["teacher"], log=root / "teacher-serve.log", timeout=300) as url:
-        _say(f"teacher ready at {url}")
-        _query(url, files)
-        data = label_stage(cfg, root / "data" / "sopd", files, url)
-        models["sopd"] = train_stage(
-            cfg, runs / "sopd", models["warm"], data,
-            ["--method", "sopd", "--lr", str(cfg.lr), "--max-steps", str(cfg.steps),
-             "--on-policy-fraction", str(cfg.on_policy_fraction)],
-            f"4/5 SOPD student: {cfg.steps} steps from the warm start against the live teacher, on "
-            f"{n['student']} labelled + {n['unlabelled']} teacher-labelled prompts, "
-            f"{cfg.on_policy_fraction:.0%} of them on the student's own samples", teacher=url, curves=files["validation"])
-
-    _say(f"5/5 evaluating on {min(cfg.eval_records, n['test'])} held-out test scenes (greedy answers)")
-    evaluator = stages.Evaluator(files["test"], limit=cfg.eval_records, max_new_tokens=cfg.max_new_tokens)
-    results = {}
-    for name in ("teacher", "warm", "sft", "sopd"):
-        _say(f"  {name}: {shlex.join(['sopd', *evaluator.command(models[name])])}")
-        results[name] = evaluator(root / "eval" / name, models[name])
-        # per scene, in the test file's order: what the paired comparisons of `verdict` need
-        answers = [json.loads(line) for line in (root / "eval" / name / "answers.jsonl").read_text().splitlines()]
-        results[name]["correct"] = [int(a["pred"] == a["gold"]) for a in answers]
+    warm_ready = threading.Event()
+    with ThreadPoolExecutor(2, initializer=torch.set_num_threads, initargs=(1,)) as lanes:
+        side = lanes.submit(student_lane)
+        models["teacher"] = _teacher_stage(cfg, root, files, n, quiet=False)
+        # on the core the student's lane has given up by now, while the teacher labels on the other
+        ends = {"teacher": lanes.submit(evaluate, "teacher")}
+        _say(f"4/5 serving the teacher: sopd teacher serve --model {models['teacher']} --port 0 (loopback)")
+        with teacher_process(models["teacher"], log=root / "teacher-serve.log", timeout=300) as url:
+            _say(f"teacher ready at {url}")
+            _query(url, files)
+            data = label_stage(cfg, root / "data" / "sopd", files, url, models["teacher"])
+            while not warm_ready.wait(5):
+                if side.done():  # the student's lane failed before its warm start: raise its error
+                    side.result()
+            models["sopd"] = train_stage(
+                cfg, runs / "sopd", models["warm"], data,
+                ["--method", "sopd", "--lr", str(cfg.lr), "--max-steps", str(cfg.steps),
+                 "--on-policy-fraction", str(cfg.on_policy_fraction)],
+                f"4/5 SOPD student: {cfg.steps} steps from the warm start against the live teacher, on "
+                f"{n['student']} labelled + {n['unlabelled']} teacher-labelled prompts, "
+                f"{cfg.on_policy_fraction:.0%} of them on the student's own samples", teacher=url, curves=files["validation"])
+        ends["sopd"] = lanes.submit(evaluate, "sopd")
+        results = {"teacher": ends["teacher"].result(), **side.result(), "sopd": ends["sopd"].result()}
     return {"config": dataclasses.asdict(cfg), "results": results, "runs": {k: str(v) for k, v in models.items()},
             "seconds": round(time.monotonic() - t0), "selected": stages.mean_selected(runs / "sopd")}
 

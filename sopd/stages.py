@@ -18,6 +18,7 @@ import shlex
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -110,6 +111,7 @@ class Evaluator:
     def __init__(self, data: Path, *, limit: int | None, max_new_tokens: int, batch_size: int = 16):
         self.data, self.limit, self.max_new_tokens, self.batch_size = Path(data), limit, max_new_tokens, batch_size
         self._records = self._encoder = None
+        self._loading = threading.Lock()  # evaluations may run in several threads (the demo's lanes)
 
     def command(self, model: Path) -> list[str]:
         """The equivalent command line (what a user would run for the same figures)."""
@@ -127,9 +129,10 @@ class Evaluator:
             from student_worker.task_eval import evaluate, write_outputs
 
             t0 = time.monotonic()
-            if self._records is None:
-                self._records = load_records(self.data, limit=self.limit)
-                self._encoder = SentenceEncoder()
+            with self._loading:
+                if self._records is None:
+                    self._records = load_records(self.data, limit=self.limit)
+                    self._encoder = SentenceEncoder()
             result = evaluate(load_model(str(model)), load_processor(str(model)), self._records,
                               max_new_tokens=self.max_new_tokens, batch_size=self.batch_size, encoder=self._encoder,
                               progress=False)

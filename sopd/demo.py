@@ -204,25 +204,21 @@ def prepare_models(cfg: DemoConfig, root: Path, *, quiet: bool = False) -> tuple
         return files, {"teacher": teacher, "warm": warm.result()}
 
 
-def label_stage(cfg: DemoConfig, folder: Path, files: dict[str, Path], url: str, teacher: Path) -> Path:
+def label_stage(cfg: DemoConfig, folder: Path, files: dict[str, Path], url: str) -> Path:
     """SOPD's data: the teacher's greedy answers to the unlabelled prompts (`sopd teacher label`,
     marked as the teacher's, so they get no SFT term) beside the student's labelled scenes, once.
     Every prompt then has a reference; `--on-policy-fraction` decides, per record and epoch,
     whether the student trains on it or on its own samples. (The labels' five copies of the
     distillation data, there to give half its prompts a reference, would now only repeat spent
-    labels: measured, 0.497 with them against 0.537 without, docs/RESULTS.md.) The served teacher at
-    `url` labels with a second replica of `teacher` started beside it, one core each (the student's
-    lane is done by then), spread by `sopd teacher label`; the second stops when the labels are in."""
+    labels: measured, 0.497 with them against 0.537 without, docs/RESULTS.md.) One replica: the
+    labels are then the same bytes on every run (two replicas form different batches, and the
+    greedy answers of a few prompts change), and a second one gained nothing measurable here,
+    its core being busy with the teacher's evaluation."""
     args = ["teacher", "label", "--data", str(files["distil"] / "unlabelled.jsonl"), "--out", str(folder / "teacher.jsonl"),
             "--max-new-tokens", str(cfg.max_new_tokens)]
-    _say(f"4/5 the teacher answers the {sum(1 for _ in open(files['distil'] / 'unlabelled.jsonl'))} unlabelled prompts "
-         "(on this replica and a second one):\n"
+    _say(f"4/5 the teacher answers the {sum(1 for _ in open(files['distil'] / 'unlabelled.jsonl'))} unlabelled prompts:\n"
          f"       {shlex.join(['sopd', *args[:2], '--teacher', url, *args[2:]])}")
-    if stages.cached(folder, args) is None:
-        from teacher_server.serve import teacher_process
-
-        with teacher_process(teacher, log=folder.parent / "teacher-serve-2.log", timeout=300) as second:
-            stages.run(folder, [*args[:2], "--teacher", f"{url},{second}", *args[2:]], key=args, quiet=True)
+    stages.run(folder, [*args[:2], "--teacher", url, *args[2:]], key=args, quiet=True)
     labelled = files["student"].read_text().splitlines()
     (folder / "student.jsonl").write_text("".join(_rebase(line, files["student"].parent) + "\n" for line in labelled))
     return folder
@@ -294,7 +290,7 @@ def run_demo(cfg: DemoConfig, root: Path) -> dict:
         with teacher_process(models["teacher"], log=root / "teacher-serve.log", timeout=300) as url:
             _say(f"teacher ready at {url}")
             _query(url, files)
-            data = label_stage(cfg, root / "data" / "sopd", files, url, models["teacher"])
+            data = label_stage(cfg, root / "data" / "sopd", files, url)
             while not warm_ready.wait(5):
                 if side.done():  # the student's lane failed before its warm start: raise its error
                     side.result()

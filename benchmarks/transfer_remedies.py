@@ -7,6 +7,7 @@ teacher labels it reuses), so a rerun redoes nothing that finished; `--rows` pic
 
     .venv/bin/python benchmarks/transfer_remedies.py --work runs/demo --rows . --write docs/RESULTS.md \
         --fresh-test runs/demo/data/fresh-seed424242/test.jsonl   # every row, each with its own seeds
+    # --fresh-test without --rows rescores only the rows already scored on that split
 
 The table gives mean ± sample sd over seeds and, for every row, its difference from the SFT-only row
 of the same budget in standard errors of the difference (SE = sqrt(sd_a^2/n_a + sd_b^2/n_b)).
@@ -120,7 +121,7 @@ ROWS: dict[str, Row] = {
     "kd-tanswers3k-lr3e-3-375": Row("KD on the teacher's answers to 3,000 prompts (no labels), lr 3e-3, 375 updates (one pass)",
                                     "teacher_answers_3k", _flags("kd", 3e-3, 375), "sft-lr1e-3-375"),
     "kd-tanswers3k-lr3e-3-1125": Row("KD on the teacher's answers to 3,000 prompts (no labels), lr 3e-3, 1,125 updates (three passes)",
-                                     "teacher_answers_3k", _flags("kd", 3e-3, 1125), "sft-lr1e-3-375"),
+                                     "teacher_answers_3k", _flags("kd", 3e-3, 1125), "sft-lr1e-3-375", seeds=(0, 1, 2)),
     "sopd-refkl-mixed1-3k-f0.25-lr3e-3-1125": Row(
         "SOPD as it ships, on the labels once + the teacher's answers to 3,000 prompts, 1,125 updates (three passes)",
         "mixed1_3k", _flags("sopd", 3e-3, 1125, "--on-policy-fraction", "0.25"), "sft-lr1e-3-375"),
@@ -313,7 +314,9 @@ def main(argv: list[str] | None = None) -> int:
             f"{reference['teacher']['n']} test scenes, greedy answers; mean ± sample sd over seeds.\n\n"
             + table(b.results.get("remedies", {}), reference))
     if args.fresh_test:
-        fresh, fresh_ref = fresh_split(b, args.fresh_test.resolve(), slugs or list(ROWS), seeds)
+        # Without --rows, only the rows already scored there: scoring every row is hours.
+        scored = {key.rsplit("|", 1)[0] for key in b.results.get("remedies_fresh", {}).get(args.fresh_test.parent.name, {})}
+        fresh, fresh_ref = fresh_split(b, args.fresh_test.resolve(), slugs or [s for s in ROWS if s in scored], seeds)
         text += (f"\n\nThe same students on a fresh test split (`{args.fresh_test.parent.name}`, "
                  f"{fresh_ref['teacher']['n']} scenes):\n\n" + table(fresh, fresh_ref))
     print(text)

@@ -34,6 +34,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from diagnose_transfer import Bench, fmt, teacher_labels  # noqa: E402
 from compare_methods import write_section  # noqa: E402
+from student_worker.data import rebase_images  # noqa: E402
 
 BEGIN, END = "<!-- transfer_remedies:begin -->", "<!-- transfer_remedies:end -->"
 
@@ -145,9 +146,8 @@ def mixed_data(b: Bench, every: Path, copies: int = 5) -> Path:
         folder.mkdir(parents=True, exist_ok=True)
         rows = []
         for line in (every / "answers.jsonl").read_text().splitlines():
-            r = json.loads(line)
+            r = rebase_images(json.loads(line), every, folder)
             r["teacher"] = {"model": "demo teacher (greedy)", "via": "benchmarks/diagnose_transfer.py teacher_labels"}
-            r["images"] = [p.replace("../../synth", "../synth") for p in r["images"]]
             rows.append(json.dumps(r))
         labelled = (b.files["distil"] / "student.jsonl").read_text().splitlines()
         (folder / "labelled.jsonl").write_text("\n".join(labelled[: len(labelled) * copies // 5]) + "\n")
@@ -174,11 +174,7 @@ def more_teacher_answers(b: Bench, url: str, files: dict[str, Path]) -> Path:
     if not (folder / "extra.jsonl").exists():
         folder.mkdir(parents=True, exist_ok=True)
         for name, src in (("demo.jsonl", files["teacher_answers"]), ("extra.jsonl", synth / "labelled" / "teacher.jsonl")):
-            rows = []
-            for line in src.read_text().splitlines():
-                r = json.loads(line)
-                r["images"] = [str((src.parent / p).resolve()) for p in r["images"]]
-                rows.append(json.dumps(r))
+            rows = [json.dumps(rebase_images(json.loads(line), src.parent, folder)) for line in src.read_text().splitlines()]
             (folder / name).write_text("\n".join(rows) + "\n")
     return folder
 
@@ -192,7 +188,7 @@ def more_mixed(b: Bench, url: str, files: dict[str, Path]) -> Path:
         folder.mkdir(parents=True, exist_ok=True)
         for f in ("labelled.jsonl", "teacher.jsonl"):  # a sibling folder: their ../synth paths hold
             (folder / f).write_text((files["mixed1"] / f).read_text())
-        (folder / "extra.jsonl").write_text(extra.read_text())  # absolute image paths
+        (folder / "extra.jsonl").write_text(extra.read_text())  # a sibling of its folder too
     return folder
 
 

@@ -103,19 +103,20 @@ def prepare_data(cfg: DemoConfig, root: Path) -> dict[str, Path]:
     distil.mkdir(exist_ok=True)
     # The labelled set is repeated so that about half the prompts carry a reference (the SFT term):
     # measured, a student that meets a labelled prompt in one batch of six drifted off the format.
-    labelled = [_rebase(line, synth, copy) for copy in range(cfg.labelled_repeat)
+    labelled = [_rebase(line, synth, distil, copy) for copy in range(cfg.labelled_repeat)
                 for line in files["student"].read_text().splitlines()]
     (distil / "student.jsonl").write_text("".join(line + "\n" for line in labelled))
-    unlabelled = [_rebase(line, synth) for line in files["unlabelled"].read_text().splitlines()]
+    unlabelled = [_rebase(line, synth, distil) for line in files["unlabelled"].read_text().splitlines()]
     (distil / "unlabelled.jsonl").write_text("".join(line + "\n" for line in unlabelled))
     files["distil"] = distil
     return files
 
 
-def _rebase(line: str, src: Path, copy: int = 0) -> str:
-    """A record of SRC/*.jsonl as written in a sibling folder (its image paths, a unique id per copy)."""
-    record = json.loads(line)
-    record["images"] = [p if Path(p).is_absolute() else str(Path("..") / src.name / p) for p in record["images"]]
+def _rebase(line: str, src: Path, dst: Path, copy: int = 0) -> str:
+    """A record of SRC/*.jsonl as written in DST (its image paths, a unique id per copy)."""
+    from student_worker.data import rebase_images
+
+    record = rebase_images(json.loads(line), src, dst)
     if copy:
         record["id"] = f"{record.get('id', 'record')}-copy{copy}"
     return json.dumps(record)
@@ -220,7 +221,7 @@ def label_stage(cfg: DemoConfig, folder: Path, files: dict[str, Path], url: str)
          f"       {shlex.join(['sopd', *args[:2], '--teacher', url, *args[2:]])}")
     stages.run(folder, [*args[:2], "--teacher", url, *args[2:]], key=args, quiet=True)
     labelled = files["student"].read_text().splitlines()
-    (folder / "student.jsonl").write_text("".join(_rebase(line, files["student"].parent) + "\n" for line in labelled))
+    (folder / "student.jsonl").write_text("".join(_rebase(line, files["student"].parent, folder) + "\n" for line in labelled))
     return folder
 
 

@@ -22,6 +22,7 @@ the number of ranks (one process with batch 4 sees what two ranks with batch 2 s
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -107,6 +108,13 @@ def require_references(records: list[Record], why: str) -> None:
     if missing:
         raise DataError(f"{missing[0].source}: no reference answer (the record ends with a user turn), "
                         f"but {why}; {len(missing)} of {len(records)} records are unlabelled")
+
+
+def rebase_images(record: dict, src: Path, dst: Path) -> dict:
+    """RECORD, read from a file in folder SRC, as written to a file in folder DST: its relative
+    image paths (which resolve against the file's folder) rewritten to resolve the same from DST."""
+    images = [p if Path(p).is_absolute() else os.path.relpath(Path(src) / p, dst) for p in record.get("images", [])]
+    return {**record, "images": images}
 
 
 def data_files(path: str | Path) -> list[Path]:

@@ -109,6 +109,7 @@ class TrainConfig:
     max_new_tokens: int = _f(256, "longest sampled answer, in tokens (EOS included)")
     skd_top_k: int = _f(25, "skd: K; a drafted token outside the teacher's top-K at its prefix is replaced by a sample from that top-K (1 = the teacher's greedy answer, vocabulary size = plain on-policy)")
     skd_draft: int = _f(5, "skd: tokens the student drafts between two teacher checks")
+    async_rollouts: int = _f(0, "0 | 1: steps the rollouts may run ahead of the weights. 1: the next step's rollouts are generated during this step, with its weights (before its update): one step off-policy, as verl's async mode; a step then costs about max(rollouts, the rest) instead of their sum (in line under FSDP, dropout and skd)")
     pipeline: bool = _f(True, "generate micro-batch i+1's rollouts on a worker thread while micro-batch i is scored by the teacher and trained on (same weights, same samples, same losses; off with --no-pipeline; in line under FSDP, dropout and skd)")
 
     # ---- optimisation ---------------------------------------------------------------------------
@@ -200,6 +201,8 @@ class TrainConfig:
         for name in ("beta", "warmup", "min_lr_ratio", "on_policy_fraction"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ConfigError(f"{name}: must be in [0, 1], got {getattr(self, name)}")
+        if self.async_rollouts not in (0, 1):
+            raise ConfigError(f"async_rollouts: {self.async_rollouts} is not 0 (on-policy) or 1 (one step ahead)")
         if len(self.adam_betas) != 2 or not all(0 <= b < 1 for b in self.adam_betas):
             raise ConfigError(f"adam_betas: two numbers in [0, 1), got {self.adam_betas}")
         if self.top_k == 0 and not self.full_logprobs and self.needs_teacher:

@@ -12,7 +12,8 @@ One optimizer step = `grad_accum` micro-batches; a micro-batch is `batch_size` p
 1. rollouts: n answers per prompt from the current student (sft/kd: the reference answer);
 2. the teacher requests go out (one per prompt, all in flight on a thread pool), while
 3. the student runs its own forward on prompt + answers (with `--pipeline`, the default, steps
-   1-2 of micro-batch i+1 run on a worker thread during 3-5 of micro-batch i: pipeline.py);
+   1-2 of micro-batch i+1 run on a worker thread during 3-5 of micro-batch i; with
+   `--async-rollouts 1`, the next step's 1-2 run during this step, one step off-policy: pipeline.py);
 4. join the teacher replies (the client retries while the teacher is away; the step waits, it is
    never skipped); the objective (`loss/objective.py`): the divergence summed over the selected
    tokens, the positions left out at weight w, the SFT anchor on labelled records' references;
@@ -104,7 +105,7 @@ class Recipe:
         self.dist = dist_utils.info()
         self.stop_requested = False
         self.scorer: TeacherScorer | None = None  # None: a method without a teacher (sft)
-        self.ahead = RolloutAhead(enabled=False)  # --pipeline: set with the student (setup step 5)
+        self.ahead = RolloutAhead(pipeline=False)  # --pipeline, --async-rollouts: set with the student (setup 5)
         self.log = NullLogger()
         self._old_handlers: dict = {}
         self.threads_before: int | None = None  # torch's thread count before setup, given back at cleanup
@@ -279,7 +280,7 @@ class Recipe:
             if self.heldout is not None and self.step == 0:
                 self.log.log(self.heldout.measure(self.step))
             while self.step < self.total_steps:
-                position, rng = self.batches.state_dict(), checkpoint.rng_state()
+                position, rng = self.ahead.position(self.batches), checkpoint.rng_state()
                 try:
                     stats = self._train_step()
                 except StepAborted:
@@ -328,20 +329,22 @@ class Recipe:
         """One optimizer step over grad_accum micro-batches; returns the step's global metrics."""
         cfg, world = self.cfg, self.dist.world_size
         t0 = time.perf_counter()
-        totals = StepTotals()
         self.objective.begin_step()
 
-        def rollout() -> tuple[int, MicroBatch]:
-            # 1. rollouts (or the reference answers); 2. their teacher requests in flight. With
-            #    --pipeline, on the rollout thread: micro-batch i+1's while i trains (pipeline.py);
-            #    it writes only the rollout's fields of `totals`.
+        def rollout(totals: StepTotals) -> tuple[int, MicroBatch]:
+            # 1. rollouts (or the reference answers); 2. their teacher requests in flight. On the
+            #    rollout thread with --pipeline / --async-rollouts 1 (pipeline.py); writes only
+            #    the rollout's fields of its step's `totals`.
             epoch, indices = self.batches.next()
             mb = self._rollout(epoch, indices, totals)
             if self.scorer is not None:
                 self.scorer.submit(mb, self.records)
             return epoch, mb
 
-        with self.ahead.micro_batches(rollout, cfg.grad_accum) as micro_batches:
+        # No rollouts ahead of the last step, nor of one a checkpoint follows (a resumed run makes its own)
+        ahead = self.step + 1 < self.total_steps and not (cfg.save_every and (self.step + 1) % cfg.save_every == 0)
+        with self.ahead.step(rollout, cfg.grad_accum, StepTotals, batches=self.batches, ahead=ahead) as micro_batches:
+            totals = micro_batches.totals
             for micro, (epoch, mb) in enumerate(micro_batches):
                 self._train_micro_batch(mb, totals, last=micro == cfg.grad_accum - 1)
 
@@ -492,6 +495,7 @@ class Recipe:
 
     def _save(self) -> Path:
         # What a resume reads back (`_resume`); the method, LoRA and step count are in config.yaml.
+        self.ahead.discard(self.batches)  # rollouts made for the next step: a resumed run makes its own
         state = {"data": self.batches.state_dict(), "objective": self.objective.state_dict(),
                  "guard": self.guard.state_dict() if self.guard is not None else None}
         return checkpoint.save_checkpoint(

@@ -140,6 +140,7 @@ def test_bad_yaml(tmp_path, yaml_text, message):
         (dict(report_to=["none", "wandb"]), "report_to: none with trackers"),
         (dict(run_name="a/b"), "run_name: 'a/b' must be a non-empty name"),
         (dict(run_name=" "), "run_name: ' ' must be a non-empty name"),
+        (dict(async_rollouts=2), r"async_rollouts: 2 is not 0 \(on-policy\) or 1"),
     ],
 )
 def test_validation_names_the_field(overrides, message):
@@ -218,3 +219,21 @@ def test_cpu_threads_split_the_cores_with_local_ranks_and_a_teacher_served_here(
         assert torch.get_num_threads() == 3
     finally:
         torch.set_num_threads(start)
+
+
+@pytest.mark.parametrize("method, fsdp, said", [("skd", False, "skd's rollouts wait on the teacher"),
+                                                ("sopd", True, "FSDP gathers the weights"), ("sopd", False, None)])
+def test_async_rollouts_run_in_line_where_they_cannot_run_ahead_and_say_why(method, fsdp, said):
+    import torch
+
+    from student_worker.pipeline import RolloutAhead
+
+    told = []
+    ahead = RolloutAhead.for_run(TrainConfig(**{**REQUIRED, "method": method, "async_rollouts": 1}), torch.nn.Linear(2, 2),
+                                 fsdp=fsdp, say=told.append)
+    try:
+        assert ahead.async_rollouts is (said is None) and ahead.pipeline is (said is None)
+        assert told == ([] if said is None else [told[0]]) and (said is None or told[0].startswith(
+            "--pipeline and --async-rollouts 1: the rollouts run in line with the loss: " + said))
+    finally:
+        ahead.close()

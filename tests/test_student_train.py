@@ -305,6 +305,87 @@ def test_pipelined_micro_batches_equal_the_sequential_step(tiny_student, teacher
         assert a["loss"] == pytest.approx(b["loss"], rel=1e-6) and a["grad_norm"] == pytest.approx(b["grad_norm"], rel=1e-6)
 
 
+def _generations(monkeypatch) -> list[tuple[list[int], float]]:
+    """Every `generate` call of the trainer: its prompts' indices and a checksum of the weights that sampled."""
+    from student_worker import train as train_module
+
+    calls, real = [], train_module.generate
+
+    def recorded(model, prompts, *a, **k):
+        with torch.no_grad():
+            calls.append(([p.index for p in prompts], float(sum(p.double().sum() for p in model.parameters()))))
+        return real(model, prompts, *a, **k)
+
+    monkeypatch.setattr(train_module, "generate", recorded)
+    return calls
+
+
+def test_async_rollouts_sample_with_the_weights_of_the_step_before(tiny_student, teacher, data_dir, tmp_path, monkeypatch):
+    """--async-rollouts 1: the first step is the synchronous one; step s >= 1 samples the same
+    prompts in the same order, with the weights step s-1 started with; the last step makes
+    nothing ahead."""
+    from student_worker.train import Recipe
+
+    calls, starts, step = _generations(monkeypatch), [], Recipe._train_step
+
+    def recorded(self):
+        with torch.no_grad():
+            starts.append(float(sum(p.double().sum() for p in self.hf.parameters())))
+        return step(self)
+
+    monkeypatch.setattr(Recipe, "_train_step", recorded)
+    runs = {}
+    for mode in (0, 1):
+        calls.clear()
+        starts.clear()
+        cfg = make_config(tiny_student, teacher.url, data_dir, tmp_path / str(mode), max_steps=4, async_rollouts=mode)
+        assert train(cfg) == 0
+        runs[mode] = (list(calls), list(starts), train_records(tmp_path / str(mode)))
+    (sync_calls, sync_starts, sync), (async_calls, w, asyn) = runs[0], runs[1]
+    assert [c[0] for c in async_calls] == [c[0] for c in sync_calls] and len(sync_calls) == 4  # the data order
+    assert [c[1] for c in sync_calls] == pytest.approx(sync_starts, rel=1e-12) and len(set(w)) == 4  # on-policy; every update moved the weights
+    assert [c[1] for c in async_calls] == pytest.approx([w[0], w[0], w[1], w[2]], rel=1e-12)
+    assert sync[0]["loss"] == pytest.approx(asyn[0]["loss"], rel=1e-6) and sync[0]["n_tokens"] == asyn[0]["n_tokens"]
+    assert sync[0]["grad_norm"] == pytest.approx(asyn[0]["grad_norm"], rel=1e-6)
+
+
+def test_async_rollouts_resume_from_a_checkpoint_reproduces_the_run(tiny_student, teacher, data_dir, tmp_path, monkeypatch):
+    """A step a checkpoint follows makes no rollouts ahead, so the step after it samples with the
+    checkpoint's weights in the uninterrupted run too: stopped there and resumed, the run has the
+    same samples and losses."""
+    from student_worker.train import Recipe
+
+    calls = _generations(monkeypatch)
+    whole = make_config(tiny_student, teacher.url, data_dir, tmp_path / "whole", max_steps=6, save_every=3, async_rollouts=1)
+    assert train(whole) == 0
+    whole_calls = list(calls)
+    calls.clear()
+    step = Recipe._train_step
+
+    def stop_in_4(self):
+        # as SIGTERM during step 4 (whose rollouts are in line, after the checkpoint of step 3, and
+        # which makes step 5's ahead): the step aborts, drops step 5's, and the checkpoint is step 3's
+        self.stop_requested = self.step == 3
+        return step(self)
+
+    monkeypatch.setattr(Recipe, "_train_step", stop_in_4)
+    cut = dataclasses.replace(whole, out=str(tmp_path / "cut"))
+    assert train(cut) == EXIT_SIGNAL
+    assert checkpoint.read_trainer_state(checkpoint.resolve(tmp_path / "cut"))["step"] == 3
+    assert [c[0] for c in calls[:4]] == [c[0] for c in whole_calls[:4]]  # steps 1-4, the aborted one's too
+    monkeypatch.setattr(Recipe, "_train_step", step)
+    calls.clear()
+    parser = argparse.ArgumentParser()
+    add_cli(parser.add_subparsers())
+    assert run_cli(parser.parse_args(["train", "--resume", str(tmp_path / "cut")])) == 0
+    assert [c[0] for c in calls] == [c[0] for c in whole_calls[3:]]  # steps 4-6: the same prompts, the same weights
+    assert [c[1] for c in calls] == pytest.approx([c[1] for c in whole_calls[3:]], rel=1e-12)
+    a, b = train_records(tmp_path / "whole"), train_records(tmp_path / "cut")
+    assert [r["step"] for r in b] == list(range(1, 7))
+    for x, y in zip(a[3:], b[3:], strict=True):
+        assert x["n_tokens"] == y["n_tokens"] and x["loss"] == pytest.approx(y["loss"], rel=1e-5, abs=1e-7)
+
+
 @pytest.mark.slow
 def test_two_rank_ddp_matches_one_process(tiny_student, teacher, data_dir, tmp_path):
     """torchrun, 2 ranks on gloo, 2 prompts each, against one process with the 4 prompts: the same

@@ -53,8 +53,10 @@ from student_worker.config import TrainConfig  # noqa: E402
 from student_worker.metrics import read_jsonl  # noqa: E402
 from student_worker.train import train  # noqa: E402
 
-SIDES = ("trl", "local", "http")
+SIDES = ("trl", "local", "http", "local-async", "http-async")
 LABELS = {"trl": "TRL `DistillationTrainer`, co-located", "local": "sopd `--teacher local:DIR --full-logprobs`",
+          "local-async": "sopd `--teacher local:DIR --full-logprobs --async-rollouts 1`",
+          "http-async": "sopd `--teacher http://... --async-rollouts 1`",
           "http": "sopd `--teacher http://...` (`sopd teacher serve` child)"}
 # The issue's student: between the xs (0.24M) and s (4.0M) presets.
 STUDENT_PRESET = tiny.SizePreset(hidden=128, layers=2, heads=4, kv_heads=2, intermediate=256,
@@ -70,7 +72,10 @@ def _parse(argv=None) -> argparse.Namespace:
     p.add_argument("--batch-size", type=int, default=4)
     p.add_argument("--max-new-tokens", type=int, default=32)
     p.add_argument("--temperature", type=float, default=2.0)
-    p.add_argument("--threads", type=int, default=2, help="torch intra-op threads (trainer; the HTTP teacher gets as many)")
+    p.add_argument("--threads", type=int, default=2, help="torch intra-op threads of the trainers")
+    p.add_argument("--teacher-threads", type=int, default=None, help="the HTTP teacher's torch threads (default: --threads)")
+    p.add_argument("--teacher-size", default="s", choices=("s", "m"),
+                   help="the teacher's preset: s (4.55M, TRL's peer setting) or m (the larger-teacher setting)")
     p.add_argument("--sides", nargs="+", default=list(SIDES), choices=SIDES)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--verbose", action="store_true", help="show the trainers' own output")
@@ -82,9 +87,9 @@ def _parse(argv=None) -> argparse.Namespace:
 # ---------------------------------------------------------------------------------------------
 
 
-def build_models(folder: Path, seed: int) -> tuple[Path, Path]:
-    """(teacher, student) folders: the size-s Qwen3-VL teacher re-made with patch 14 and the
-    student's image processor, and the Qwen2.5-VL student of STUDENT_PRESET."""
+def build_models(folder: Path, seed: int, teacher_size: str = "s") -> tuple[Path, Path]:
+    """(teacher, student) folders: the Qwen3-VL teacher of `teacher_size` re-made with patch 14 and
+    the student's image processor, and the Qwen2.5-VL student of STUDENT_PRESET."""
     import torch
     from transformers import AutoConfig
 
@@ -96,7 +101,7 @@ def build_models(folder: Path, seed: int) -> tuple[Path, Path]:
         student = tiny.build_tiny("student", folder / "student", size="vs-trl", seed=seed)
     finally:
         tiny.SIZES = sizes
-    base = tiny.build_tiny("teacher", folder / "teacher-p16", size="s", seed=seed)
+    base = tiny.build_tiny("teacher", folder / "teacher-p16", size=teacher_size, seed=seed)
     config = AutoConfig.from_pretrained(base)
     config.vision_config.patch_size = 14
     torch.manual_seed(seed)  # the new patch embedding's random init
@@ -137,14 +142,14 @@ def _quiet(verbose: bool):
             raise
 
 
-def run_sopd(args, teacher_address: str, student: Path, data: Path, out: Path) -> list[dict]:
+def run_sopd(args, teacher_address: str, student: Path, data: Path, out: Path, async_rollouts: int = 0) -> list[dict]:
     """One `sopd student train` job; per measured step {"step_s", "tokens", "loss"}."""
     cfg = TrainConfig(
         model=str(student), teacher=teacher_address, data=str(data), out=str(out),
         method="gkd", beta=0.5, temperature=args.temperature, sample_temperature=args.temperature,
         full_logprobs=True, batch_size=args.batch_size, samples_per_prompt=1, max_new_tokens=args.max_new_tokens,
         lr=1e-4, schedule="constant", warmup=0.0, max_grad_norm=1.0, weight_decay=0.0, cpu_threads=args.threads,
-        max_steps=args.warmup + args.steps, seed=args.seed, progress=False, keep_last=1,
+        max_steps=args.warmup + args.steps, seed=args.seed, progress=False, keep_last=1, async_rollouts=async_rollouts,
     )
     with _quiet(args.verbose) as sink:
         code = train(cfg)
@@ -233,13 +238,14 @@ def main(argv=None) -> int:
     load0 = os.getloadavg()
     tmp = Path(tempfile.mkdtemp(prefix="sopd-vs-trl-"))
     rows: dict[str, list[dict]] = {s: [] for s in args.sides}
+    http = any(s.startswith("http") for s in args.sides)
     first_loss: dict[str, float] = {}
     try:
         with _quiet(args.verbose):
-            teacher, student = build_models(tmp / "models", args.seed)
+            teacher, student = build_models(tmp / "models", args.seed, args.teacher_size)
         data = write_data(tmp / "data", args.prompts)
         t_start = time.perf_counter()
-        with (http_teacher(teacher, "process", args.threads, tmp / "server.log") if "http" in args.sides
+        with (http_teacher(teacher, "process", args.teacher_threads or args.threads, tmp / "server.log") if http
               else contextlib.nullcontext(None)) as url:
             before = teacher_batches(url) if url else None
             for r in range(args.rounds):
@@ -249,7 +255,8 @@ def main(argv=None) -> int:
                     if side == "trl":
                         got = run_trl(args, teacher, student, data, out)
                     else:
-                        got = run_sopd(args, url if side == "http" else f"local:{teacher}", student, data, out)
+                        got = run_sopd(args, url if side.startswith("http") else f"local:{teacher}", student, data, out,
+                                       async_rollouts=int(side.endswith("-async")))
                     rows[side] += got
                     first_loss.setdefault(side, got[0]["loss"] if got else float("nan"))
                     parts = "".join(f", {key.removesuffix('_s')} {statistics.median(x[key] for x in got):.3f} s"
@@ -272,7 +279,8 @@ def main(argv=None) -> int:
     print(f"sopd vs TRL {trl.__version__} `DistillationTrainer`: tiny Qwen3-VL teacher ({sizes['teacher'] / 1e6:.2f}M, patch 14) and "
           f"Qwen2.5-VL student ({sizes['student'] / 1e6:.2f}M), same tokenizer; {args.prompts} image prompts, batch {args.batch_size}, "
           f"1 sample/prompt, {args.max_new_tokens} new tokens, temperature {args.temperature}, generalised JSD beta 0.5 on all tokens, "
-          f"full vocabulary, AdamW 1e-4 constant, fp32, {args.threads} threads, CPU ({os.cpu_count()} cores); medians of "
+          f"full vocabulary, AdamW 1e-4 constant, fp32, {args.threads} trainer threads"
+          f"{f', {args.teacher_threads or args.threads} for the HTTP teacher' if http else ''}, CPU ({os.cpu_count()} cores); medians of "
           f"{len(next(iter(rows.values())))} steps per side ({args.rounds} rounds x {args.steps}, {args.warmup} warm-up steps dropped per job); "
           f"load average {load0[0]:.2f} at start, {os.getloadavg()[0]:.2f} at end; {wall:.0f} s.")
     print()
@@ -282,13 +290,19 @@ def main(argv=None) -> int:
         ratio = f"{step[s] / base:.2f}x" if base else "-"
         print(f"| {LABELS[s]} | {step[s]:.3f} | {tok_s[s]:.0f} | {ratio} | {first_loss[s]:.3f} |")
     print()
-    if "http" in args.sides:
+    if http:
         print(f"HTTP teacher: {per_batch:.2f} requests per device batch (its /metrics sopd_batch_requests; "
               f"batch {args.batch_size}, one request per prompt)")
         print()
-    summary = " ".join(f"{s}_s_per_step={step[s]:.3f} {s}_tok_s={tok_s[s]:.0f}" for s in args.sides)
-    ratios = " ".join(f"{s}_vs_trl={step[s] / base:.3f}" for s in args.sides if base and s != "trl")
-    per = f" http_requests_per_batch={per_batch:.2f}" if "http" in args.sides else ""
+    if base:  # the issue's targets: HTTP <= 0.6x, local <= 0.8x of TRL's step
+        for side, target in (("http-async", 0.6), ("local-async", 0.8), ("http", 0.6), ("local", 0.8)):
+            if side in step:
+                print(f"target {side} <= {target}x TRL: {step[side] / base:.2f}x, {'met' if step[side] / base <= target else 'NOT met'}")
+        print()
+    key = {s: s.replace("-", "_") for s in args.sides}
+    summary = " ".join(f"{key[s]}_s_per_step={step[s]:.3f} {key[s]}_tok_s={tok_s[s]:.0f}" for s in args.sides)
+    ratios = " ".join(f"{key[s]}_vs_trl={step[s] / base:.3f}" for s in args.sides if base and s != "trl")
+    per = f" http_requests_per_batch={per_batch:.2f}" if http else ""
     print(f"SUMMARY vs_trl {summary} {ratios}{per}".rstrip())
     return 0
 

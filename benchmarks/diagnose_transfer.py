@@ -1,6 +1,6 @@
 """Why distillation does or does not move the demo's student towards its teacher: the measurements.
 
-Four sections, each cached under WORK/diagnose/ (a rerun redoes nothing that finished), each a
+Five sections, each cached under WORK/diagnose/ (a rerun redoes nothing that finished), each a
 table in docs/RESULTS.md (`--write`):
 
 - identity: the served model against the same model run locally (max |log-prob difference| per
@@ -13,7 +13,10 @@ table in docs/RESULTS.md (`--write`):
   capacity-bound?);
 - seqkd: the upper reference of transfer: SFT of the warm start on the teacher's own greedy
   answers to the unlabelled prompts (with and without a teacher-confidence filter), next to SFT on
-  the labels alone, with the same updates.
+  the labels alone, with the same updates;
+- privileged: OPSD's teacher prompt (the test prompt with its reference answer appended, as
+  `--teacher self` builds it) read by the teacher and the warm start, against the plain prompt:
+  whether a "privileged" copy of the student knows more than the student.
 
     .venv/bin/python benchmarks/diagnose_transfer.py --work runs/demo --write docs/RESULTS.md
 
@@ -44,7 +47,7 @@ from sopd.demo import DemoConfig, prepare_models, train_stage  # noqa: E402
 from compare_methods import write_section  # noqa: E402
 
 BEGIN, END = "<!-- diagnose_transfer:begin -->", "<!-- diagnose_transfer:end -->"
-SECTIONS = ("identity", "parts", "labels", "seqkd")
+SECTIONS = ("identity", "parts", "labels", "seqkd", "privileged")
 # The continuations' budget: the demo's before the remedies (benchmarks/transfer_remedies.py), kept
 # so that the diagnosis's tables stay what they measured.
 DIAGNOSIS_STEPS, DIAGNOSIS_LR = 100, 3e-4
@@ -316,6 +319,48 @@ def seqkd_table(res: dict, reference: dict, steps: int) -> str:
     return "\n".join(lines)
 
 
+# ---- privileged -------------------------------------------------------------------------------
+
+def privileged(b: Bench, n: int) -> None:
+    """The teacher and the warm start greedy on the first `n` test prompts, plain and with the
+    reference appended as OPSD's self-teacher sees it (`student_worker.teacher.PRIVILEGED_CONTEXT`)."""
+    from student_worker.data import load_records, read_objects, rebase_images
+    from student_worker.teacher import PRIVILEGED_CONTEXT
+
+    folder = b.root / "data" / "privileged"
+    test = folder / "test.jsonl"
+    if not test.exists():
+        folder.mkdir(parents=True, exist_ok=True)
+        lines = []
+        for (obj, base, _), record in zip(read_objects(b.files["test"]), load_records(b.files["test"]), strict=True):
+            messages = obj["messages"][:-1]  # the reference turn stays last, as the evaluator expects
+            last = max(i for i, m in enumerate(messages) if m["role"] == "user")
+            hint = {"type": "text", "text": PRIVILEGED_CONTEXT.format(reference=record.reference)}
+            messages = [{**m, "content": [*m["content"], hint]} if i == last else m for i, m in enumerate(messages)]
+            lines.append(json.dumps(rebase_images({**obj, "messages": [*messages, obj["messages"][-1]]}, base, folder)))
+        test.write_text("\n".join(lines) + "\n")
+    out = b.results.setdefault("privileged", {}).setdefault(str(n), {})
+    keep = ("accuracy", "unparseable", "n")
+    for prompt, file in (("plain", b.files["test"]), ("privileged", test)):
+        evaluator = stages.Evaluator(file, limit=n, max_new_tokens=b.cfg.max_new_tokens)
+        for name in ("teacher", "warm"):
+            if f"{name}|{prompt}" not in out:
+                r = evaluator(b.root / f"eval-{prompt}-{n}" / name, b.models[name])
+                out[f"{name}|{prompt}"] = {k: r[k] for k in keep}
+                b.save()
+
+
+def privileged_table(res: dict) -> str:
+    lines = ["| model | test scenes | plain prompt: Acc | unparseable | the reference appended (OPSD's teacher prompt): Acc | unparseable |",
+             "|---|---:|---:|---:|---:|---:|"]
+    for n, r in sorted(res.items(), key=lambda kv: int(kv[0])):
+        for name, label in (("teacher", "the teacher (Qwen3-VL xs)"), ("warm", "the warm start (Qwen2.5-VL xs), OPSD's self-teacher at step 0")):
+            if f"{name}|plain" in r and f"{name}|privileged" in r:
+                p, q = r[f"{name}|plain"], r[f"{name}|privileged"]
+                lines.append(f"| {label} | {n} | {p['accuracy']:.3f} | {p['unparseable']}/{p['n']} | {q['accuracy']:.3f} | {q['unparseable']}/{q['n']} |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=ROOT / "runs" / "demo", help="the demo's run folder (reused)")
@@ -326,6 +371,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--parts-records", type=int, default=96, help="test scenes of the per-part analysis")
     ap.add_argument("--labels", default="200,500,1000,1900", help="label counts of the plateau section")
     ap.add_argument("--label-steps", type=int, default=800, help="SFT steps of each label count")
+    ap.add_argument("--privileged-records", type=int, default=100,
+                    help="test scenes of the privileged-prompt section (default 100, Table 1's)")
     ap.add_argument("--write", type=Path, default=None, help="markdown file to write the tables into (between markers)")
     args = ap.parse_args(argv)
     os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
@@ -342,6 +389,8 @@ def main(argv: list[str] | None = None) -> int:
         labels(b, [int(n) for n in args.labels.split(",")], args.label_steps)
     if "seqkd" in todo:
         seqkd(b, seeds)
+    if "privileged" in todo:
+        privileged(b, args.privileged_records)
     text = [f"Produced by `benchmarks/diagnose_transfer.py` (last call: `{shlex.join(sys.argv[1:])}`) on "
             f"{platform.machine()} ({os.cpu_count()} cores, CPU only), {time.strftime('%Y-%m-%d')}, from the demo's "
             f"teacher and warm start; {reference['teacher']['n']} test scenes, greedy answers; mean ± sample sd over seeds.", ""]
@@ -353,6 +402,8 @@ def main(argv: list[str] | None = None) -> int:
         text += ["#### Data- or capacity-bound", "", labels_table(b.results["labels"], reference), ""]
     if "seqkd" in b.results:
         text += ["#### The upper reference: sequence-level KD", "", seqkd_table(b.results["seqkd"], reference, args.steps), ""]
+    if "privileged" in b.results:
+        text += ["#### OPSD's teacher prompt, read by these models", "", privileged_table(b.results["privileged"]), ""]
     print("\n".join(text))
     if args.write:
         write_section(args.write, "\n".join(text), BEGIN, END)

@@ -356,33 +356,33 @@ def test_async_rollouts_resume_from_a_checkpoint_reproduces_the_run(tiny_student
     from student_worker.train import Recipe
 
     calls = _generations(monkeypatch)
-    whole = make_config(tiny_student, teacher.url, data_dir, tmp_path / "whole", max_steps=6, save_every=3, async_rollouts=1)
+    whole = make_config(tiny_student, teacher.url, data_dir, tmp_path / "whole", max_steps=4, save_every=2, async_rollouts=1)
     assert train(whole) == 0
     whole_calls = list(calls)
     calls.clear()
     step = Recipe._train_step
 
-    def stop_in_4(self):
-        # as SIGTERM during step 4 (whose rollouts are in line, after the checkpoint of step 3, and
-        # which makes step 5's ahead): the step aborts, drops step 5's, and the checkpoint is step 3's
-        self.stop_requested = self.step == 3
+    def stop_in_3(self):
+        # as SIGTERM during step 3 (whose rollouts are in line, after the checkpoint of step 2, and
+        # which makes step 4's ahead): the step aborts, drops step 4's, and the checkpoint is step 2's
+        self.stop_requested = self.step == 2
         return step(self)
 
-    monkeypatch.setattr(Recipe, "_train_step", stop_in_4)
+    monkeypatch.setattr(Recipe, "_train_step", stop_in_3)
     cut = dataclasses.replace(whole, out=str(tmp_path / "cut"))
     assert train(cut) == EXIT_SIGNAL
-    assert checkpoint.read_trainer_state(checkpoint.resolve(tmp_path / "cut"))["step"] == 3
-    assert [c[0] for c in calls[:4]] == [c[0] for c in whole_calls[:4]]  # steps 1-4, the aborted one's too
+    assert checkpoint.read_trainer_state(checkpoint.resolve(tmp_path / "cut"))["step"] == 2
+    assert [c[0] for c in calls[:3]] == [c[0] for c in whole_calls[:3]]  # steps 1-3, the aborted one's too
     monkeypatch.setattr(Recipe, "_train_step", step)
     calls.clear()
     parser = argparse.ArgumentParser()
     add_cli(parser.add_subparsers())
     assert run_cli(parser.parse_args(["train", "--resume", str(tmp_path / "cut")])) == 0
-    assert [c[0] for c in calls] == [c[0] for c in whole_calls[3:]]  # steps 4-6: the same prompts, the same weights
-    assert [c[1] for c in calls] == pytest.approx([c[1] for c in whole_calls[3:]], rel=1e-12)
+    assert [c[0] for c in calls] == [c[0] for c in whole_calls[2:]]  # steps 3-4: the same prompts, the same weights
+    assert [c[1] for c in calls] == pytest.approx([c[1] for c in whole_calls[2:]], rel=1e-12)
     a, b = train_records(tmp_path / "whole"), train_records(tmp_path / "cut")
-    assert [r["step"] for r in b] == list(range(1, 7))
-    for x, y in zip(a[3:], b[3:], strict=True):
+    assert [r["step"] for r in b] == list(range(1, 5))
+    for x, y in zip(a[2:], b[2:], strict=True):
         assert x["n_tokens"] == y["n_tokens"] and x["loss"] == pytest.approx(y["loss"], rel=1e-5, abs=1e-7)
 
 

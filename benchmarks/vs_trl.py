@@ -72,8 +72,9 @@ def _parse(argv=None) -> argparse.Namespace:
     p.add_argument("--batch-size", type=int, default=4)
     p.add_argument("--max-new-tokens", type=int, default=32)
     p.add_argument("--temperature", type=float, default=2.0)
-    p.add_argument("--threads", type=int, default=2, help="torch intra-op threads of the trainers")
-    p.add_argument("--teacher-threads", type=int, default=None, help="the HTTP teacher's torch threads (default: --threads)")
+    p.add_argument("--threads", type=int, default=2, help="torch intra-op threads of TRL's trainer (and sopd's, unless --sopd-threads)")
+    p.add_argument("--sopd-threads", type=int, default=None, help="torch intra-op threads of sopd's trainers (default: --threads)")
+    p.add_argument("--teacher-threads", type=int, default=None, help="the HTTP teacher's torch threads (default: --sopd-threads)")
     p.add_argument("--teacher-size", default="s", choices=("s", "m"),
                    help="the teacher's preset: s (4.55M, TRL's peer setting) or m (the larger-teacher setting)")
     p.add_argument("--sides", nargs="+", default=list(SIDES), choices=SIDES)
@@ -148,7 +149,7 @@ def run_sopd(args, teacher_address: str, student: Path, data: Path, out: Path, a
         model=str(student), teacher=teacher_address, data=str(data), out=str(out),
         method="gkd", beta=0.5, temperature=args.temperature, sample_temperature=args.temperature,
         full_logprobs=True, batch_size=args.batch_size, samples_per_prompt=1, max_new_tokens=args.max_new_tokens,
-        lr=1e-4, schedule="constant", warmup=0.0, max_grad_norm=1.0, weight_decay=0.0, cpu_threads=args.threads,
+        lr=1e-4, schedule="constant", warmup=0.0, max_grad_norm=1.0, weight_decay=0.0, cpu_threads=args.sopd_threads,
         max_steps=args.warmup + args.steps, seed=args.seed, progress=False, keep_last=1, async_rollouts=async_rollouts,
     )
     with _quiet(args.verbose) as sink:
@@ -222,6 +223,8 @@ def run_trl(args, teacher: Path, student: Path, data: Path, out: Path) -> list[d
 
 def main(argv=None) -> int:
     args = _parse(argv)
+    args.sopd_threads = args.sopd_threads or args.threads
+    args.teacher_threads = args.teacher_threads or args.sopd_threads
     try:
         import trl
     except ImportError:
@@ -245,7 +248,7 @@ def main(argv=None) -> int:
             teacher, student = build_models(tmp / "models", args.seed, args.teacher_size)
         data = write_data(tmp / "data", args.prompts)
         t_start = time.perf_counter()
-        with (http_teacher(teacher, "process", args.teacher_threads or args.threads, tmp / "server.log") if http
+        with (http_teacher(teacher, "process", args.teacher_threads, tmp / "server.log") if http
               else contextlib.nullcontext(None)) as url:
             before = teacher_batches(url) if url else None
             for r in range(args.rounds):
@@ -279,8 +282,8 @@ def main(argv=None) -> int:
     print(f"sopd vs TRL {trl.__version__} `DistillationTrainer`: tiny Qwen3-VL teacher ({sizes['teacher'] / 1e6:.2f}M, patch 14) and "
           f"Qwen2.5-VL student ({sizes['student'] / 1e6:.2f}M), same tokenizer; {args.prompts} image prompts, batch {args.batch_size}, "
           f"1 sample/prompt, {args.max_new_tokens} new tokens, temperature {args.temperature}, generalised JSD beta 0.5 on all tokens, "
-          f"full vocabulary, AdamW 1e-4 constant, fp32, {args.threads} trainer threads"
-          f"{f', {args.teacher_threads or args.threads} for the HTTP teacher' if http else ''}, CPU ({os.cpu_count()} cores); medians of "
+          f"full vocabulary, AdamW 1e-4 constant, fp32, threads: TRL {args.threads}, sopd's trainer {args.sopd_threads}"
+          f"{f', the HTTP teacher {args.teacher_threads}' if http else ''}, CPU ({os.cpu_count()} cores); medians of "
           f"{len(next(iter(rows.values())))} steps per side ({args.rounds} rounds x {args.steps}, {args.warmup} warm-up steps dropped per job); "
           f"load average {load0[0]:.2f} at start, {os.getloadavg()[0]:.2f} at end; {wall:.0f} s.")
     print()

@@ -1,20 +1,26 @@
 """sopd against TRL's `DistillationTrainer`, side by side in one run: median s/step and tokens/s.
 
-    .venv/bin/python benchmarks/vs_trl.py                 # 2 rounds x 16 steps per side (~3 min on 2 cores)
-    .venv/bin/python benchmarks/vs_trl.py --rounds 1 --steps 8
+    .venv/bin/python benchmarks/vs_trl.py                     # 2 rounds x 14 steps per side (~2.5 min idle)
+    .venv/bin/python benchmarks/vs_trl.py --teacher-size m    # the larger teacher (31.8M)
 
 Needs TRL (`pip install -e '.[bench]'`, never a runtime dependency). The setting of issue 6, on
 TRL's own terms: a tiny Qwen3-VL teacher (~4.55M parameters) and a tiny Qwen2.5-VL student
 (~0.62M) with the same tokenizer, 64 image prompts (224x224 synthetic scenes), batch 4, one sample
 per prompt, 32 new tokens, sampling and loss temperature 2.0, generalised JSD beta 0.5 on all
-tokens over the full vocabulary, AdamW lr 1e-4 constant (no warm-up), clip 1.0, fp32, 2 threads.
-Three sides, each a real training job of `--steps` measured steps after `--warmup` ones:
+tokens over the full vocabulary, AdamW lr 1e-4 constant (no warm-up), clip 1.0, fp32.
+Five sides, each a real training job of `--steps` measured steps after `--warmup` ones:
 
 - *TRL*: `trl.DistillationTrainer`, the teacher co-located in the trainer's process;
 - *sopd local*: `sopd student train --teacher local:DIR --full-logprobs --method gkd --beta 0.5`
   (the teacher engine in the trainer's process, like TRL);
 - *sopd HTTP*: the same with `--teacher http://...` against `sopd teacher serve` as a child
-  process (its own interpreter, 2 threads; it competes for the same 2 cores).
+  process (its own interpreter, `--teacher-threads`; it competes for the same 2 cores);
+- *sopd local / HTTP async*: the two above with `--async-rollouts 1` (the next step's rollouts
+  generated during this step, one step off-policy).
+
+Threads: TRL gets `--threads`; sopd's trainers and served teacher their own defaults (the cores
+split between the processes that compute, `--cpu-threads 0`), or `--sopd-threads` and
+`--teacher-threads`, so that each side runs at its own placement in one run.
 
 TRL feeds the student processor's pixel tensors to the teacher, so it runs only with a teacher of
 patch 14 (FIELD-NOTES; a patch-16 teacher fails on the first step). So that all three sides do the
@@ -73,8 +79,10 @@ def _parse(argv=None) -> argparse.Namespace:
     p.add_argument("--max-new-tokens", type=int, default=32)
     p.add_argument("--temperature", type=float, default=2.0)
     p.add_argument("--threads", type=int, default=2, help="torch intra-op threads of TRL's trainer (and sopd's, unless --sopd-threads)")
-    p.add_argument("--sopd-threads", type=int, default=None, help="torch intra-op threads of sopd's trainers (default: --threads)")
-    p.add_argument("--teacher-threads", type=int, default=None, help="the HTTP teacher's torch threads (default: --sopd-threads)")
+    p.add_argument("--sopd-threads", type=int, default=0,
+                   help="torch intra-op threads of sopd's trainers (default 0: the trainer's own, --cpu-threads 0)")
+    p.add_argument("--teacher-threads", type=int, default=0,
+                   help="the HTTP teacher's torch threads (default 0: `sopd teacher serve`'s own, half the cores)")
     p.add_argument("--teacher-size", default="s", choices=("s", "m"),
                    help="the teacher's preset: s (4.55M, TRL's peer setting) or m (the larger-teacher setting)")
     p.add_argument("--sides", nargs="+", default=list(SIDES), choices=SIDES)
@@ -223,8 +231,6 @@ def run_trl(args, teacher: Path, student: Path, data: Path, out: Path) -> list[d
 
 def main(argv=None) -> int:
     args = _parse(argv)
-    args.sopd_threads = args.sopd_threads or args.threads
-    args.teacher_threads = args.teacher_threads or args.sopd_threads
     try:
         import trl
     except ImportError:
@@ -278,12 +284,14 @@ def main(argv=None) -> int:
     step = {s: med(s, "step_s") for s in args.sides}
     tok_s = {s: statistics.median(x["tokens"] / x["step_s"] for x in rows[s]) for s in args.sides}
     base = step.get("trl")
+    threads = f"threads: TRL {args.threads}, sopd's trainer {args.sopd_threads or 'its default'}"
+    if http:
+        threads += f", the HTTP teacher {args.teacher_threads or 'its default'}"
     print()
     print(f"sopd vs TRL {trl.__version__} `DistillationTrainer`: tiny Qwen3-VL teacher ({sizes['teacher'] / 1e6:.2f}M, patch 14) and "
           f"Qwen2.5-VL student ({sizes['student'] / 1e6:.2f}M), same tokenizer; {args.prompts} image prompts, batch {args.batch_size}, "
           f"1 sample/prompt, {args.max_new_tokens} new tokens, temperature {args.temperature}, generalised JSD beta 0.5 on all tokens, "
-          f"full vocabulary, AdamW 1e-4 constant, fp32, threads: TRL {args.threads}, sopd's trainer {args.sopd_threads}"
-          f"{f', the HTTP teacher {args.teacher_threads}' if http else ''}, CPU ({os.cpu_count()} cores); medians of "
+          f"full vocabulary, AdamW 1e-4 constant, fp32, {threads}, CPU ({os.cpu_count()} cores); medians of "
           f"{len(next(iter(rows.values())))} steps per side ({args.rounds} rounds x {args.steps}, {args.warmup} warm-up steps dropped per job); "
           f"load average {load0[0]:.2f} at start, {os.getloadavg()[0]:.2f} at end; {wall:.0f} s.")
     print()

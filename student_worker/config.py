@@ -129,7 +129,7 @@ class TrainConfig:
 
     # ---- model and precision --------------------------------------------------------------------
     device: str = _f("auto", "auto | cpu | cuda (auto = cuda:LOCAL_RANK when available)")
-    cpu_threads: int = _f(0, "torch intra-op threads per rank on the CPU (0 = $OMP_NUM_THREADS if set, else the cores split between the local ranks, and halved when the teacher is served on this machine (a loopback address), whose `sopd teacher serve` takes the other half)")
+    cpu_threads: int = _f(0, "torch intra-op threads per rank on the CPU (0 = $OMP_NUM_THREADS if set, else the cores split between the local ranks, halved when the teacher is served on this machine (a loopback address), whose `sopd teacher serve` takes the other half, and halved again with --async-rollouts 1, whose rollout thread computes beside the main one)")
     autocast_bf16: bool = _f(True, "bf16 autocast for forward passes on GPU (weights and optimizer stay fp32)")
     gradient_checkpointing: bool = _f(False, "recompute activations in backward (less memory, ~30% slower)")
     freeze_vision: bool = _f(False, "train the language model only; the vision tower stays fixed")

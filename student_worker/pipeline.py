@@ -75,7 +75,7 @@ class RolloutAhead:
     def __init__(self, pipeline: bool, async_rollouts: bool = False):
         self.pipeline, self.async_rollouts = pipeline, async_rollouts
         self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rollout") if pipeline or async_rollouts else None
-        self._next: tuple[Future, dict] | None = None  # the next step's rollouts, and the data position they began at
+        self.made_ahead: tuple[Future, dict] | None = None  # the next step's rollouts, and the data position they began at
 
     @classmethod
     def for_run(cls, cfg: TrainConfig, model: torch.nn.Module, *, fsdp: bool, say: Callable[[str], None]) -> "RolloutAhead":
@@ -89,7 +89,7 @@ class RolloutAhead:
 
     def position(self, batches) -> dict:
         """Where the coming step's data begins: before its rollouts, if they were made ahead."""
-        return self._next[1] if self._next is not None else batches.state_dict()
+        return self.made_ahead[1] if self.made_ahead is not None else batches.state_dict()
 
     def step(self, produce: Callable[[S], T], n: int, new_totals: Callable[[], S], *, batches, ahead: bool) -> "Step[S, T]":
         """This step's n results of `produce(totals)`, in order (made during the last step if they
@@ -99,9 +99,9 @@ class RolloutAhead:
     def discard(self, batches) -> None:
         """Drop the rollouts made ahead and rewind `batches` to where they began: a checkpoint holds
         the state after the last completed step, and the next step will make its own."""
-        if self._next is not None:
-            future, position = self._next
-            self._next = None
+        if self.made_ahead is not None:
+            future, position = self.made_ahead
+            self.made_ahead = None
             wait([future])
             batches.load_state_dict(position)
 
@@ -123,7 +123,7 @@ class Step(Generic[S, T]):
         self._pending: Future | None = None
 
     def __enter__(self) -> "Step[S, T]":
-        made, self.owner._next = self.owner._next, None
+        made, self.owner.made_ahead = self.owner.made_ahead, None
         if made is not None:  # finished: the last step waited for it before its update
             self.items, self.totals = made[0].result()  # the worker's exception (AttachError), raised here
             self._make_next()
@@ -135,7 +135,7 @@ class Step(Generic[S, T]):
         """Start the next step's rollouts on the worker (idle now: this step's are all made)."""
         if self.ahead:
             position = self.batches.state_dict()
-            self.owner._next = (self.owner.pool.submit(self._make_step), position)
+            self.owner.made_ahead = (self.owner.pool.submit(self._make_step), position)
 
     def _make_step(self) -> tuple[list[T], S]:
         totals = self.new_totals()
@@ -162,7 +162,7 @@ class Step(Generic[S, T]):
         if self._pending is not None:  # the step ended early: a rollout still running is finished, unused
             wait([self._pending])
             self._pending = None
-        if self.owner._next is not None:
-            wait([self.owner._next[0]])  # before the optimizer step, which writes the weights it reads
+        if self.owner.made_ahead is not None:
+            wait([self.owner.made_ahead[0]])  # before the optimizer step, which writes the weights it reads
             if exc_type is not None:  # the step failed: train() rewinds the data to its start
-                self.owner._next = None
+                self.owner.made_ahead = None

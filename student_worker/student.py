@@ -20,16 +20,18 @@ LOOPBACK = ("127.0.0.1", "localhost", "::1")
 
 def set_cpu_threads(cfg: TrainConfig) -> int:
     """Set the trainer's torch intra-op threads on the CPU (`--cpu-threads`, `models.loading.cpu_threads`);
-    returns the count before. The local ranks (torchrun's LOCAL_WORLD_SIZE) split the cores, and
-    with the teacher served on this machine it keeps half (two OpenMP teams as wide as the machine
-    ran 2-3x slower)."""
+    returns the count before. The local ranks (torchrun's LOCAL_WORLD_SIZE) split the cores; with
+    the teacher served on this machine a rank keeps half (two OpenMP teams as wide as the machine
+    ran 2-3x slower), and with --async-rollouts 1 half again, for the rollout thread that computes
+    beside the main one (on 2 cores, 2 threads each made vs_trl's async step 0.58 s against 0.52)."""
     from urllib.parse import urlsplit
 
     from models.loading import cpu_threads
 
     served_here = any(urlsplit(a.strip()).hostname in LOOPBACK for a in (cfg.teacher or "").split(",") if a.strip().startswith("http"))
     before = torch.get_num_threads()
-    torch.set_num_threads(cpu_threads(cfg.cpu_threads, share=int(os.environ.get("LOCAL_WORLD_SIZE", 1)) * (2 if served_here else 1)))
+    share = int(os.environ.get("LOCAL_WORLD_SIZE", 1)) * (2 if served_here else 1) * (2 if cfg.async_rollouts else 1)
+    torch.set_num_threads(cpu_threads(cfg.cpu_threads, share=share))
     return before
 
 

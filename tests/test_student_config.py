@@ -205,13 +205,15 @@ def test_cpu_threads_split_the_cores_with_local_ranks_and_a_teacher_served_here(
     start = torch.get_num_threads()
     try:
         got = {}
-        for name, teacher, ranks in [("remote", "http://t:8000", "1"), ("here", "http://t:8000,http://127.0.0.1:8001", "1"),
-                                     ("here-2-ranks", "http://localhost:8000", "2"), ("local", "local:/models/t", "1")]:
+        for name, teacher, ranks, ahead in [("remote", "http://t:8000", "1", 0), ("here", "http://t:8000,http://127.0.0.1:8001", "1", 0),
+                                            ("here-2-ranks", "http://localhost:8000", "2", 0), ("local", "local:/models/t", "1", 0),
+                                            ("local-async", "local:/models/t", "1", 1), ("here-async", "http://127.0.0.1:8000", "1", 1)]:
             monkeypatch.setenv("LOCAL_WORLD_SIZE", ranks)
             before = torch.get_num_threads()
-            assert set_cpu_threads(TrainConfig(**{**REQUIRED, "teacher": teacher})) == before
+            assert set_cpu_threads(TrainConfig(**{**REQUIRED, "teacher": teacher, "async_rollouts": ahead})) == before
             got[name] = torch.get_num_threads()
-        assert got == {"remote": 8, "here": 4, "here-2-ranks": 2, "local": 8}
+        # --async-rollouts 1: the rollout thread computes beside the main one, so each gets half
+        assert got == {"remote": 8, "here": 4, "here-2-ranks": 2, "local": 8, "local-async": 4, "here-async": 2}
         monkeypatch.setenv("OMP_NUM_THREADS", "1")
         set_cpu_threads(TrainConfig(**REQUIRED))
         assert torch.get_num_threads() == 1

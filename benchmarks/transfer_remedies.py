@@ -122,13 +122,14 @@ ROWS: dict[str, Row] = {
     "kd-tanswers3k-lr3e-3-375": Row("KD on the teacher's answers to 3,000 prompts (no labels), lr 3e-3, 375 updates (one pass)",
                                     "teacher_answers_3k", _flags("kd", 3e-3, 375), "sft-lr1e-3-375"),
     "kd-tanswers3k-lr3e-3-1125": Row("KD on the teacher's answers to 3,000 prompts (no labels), lr 3e-3, 1,125 updates (three passes)",
-                                     "teacher_answers_3k", _flags("kd", 3e-3, 1125), "sft-lr1e-3-1125", seeds=(0, 1, 2)),
+                                     "teacher_answers_3k", _flags("kd", 3e-3, 1125), "sft-lr3e-3-1125", seeds=(0, 1, 2)),
     "sopd-refkl-mixed1-3k-f0.25-lr3e-3-1125": Row(
         "SOPD as it ships, on the labels once + the teacher's answers to 3,000 prompts, 1,125 updates (three passes)",
-        "mixed1_3k", _flags("sopd", 3e-3, 1125, "--on-policy-fraction", "0.25"), "sft-lr1e-3-1125", seeds=(0, 1, 2)),
-    # SFT-only at the 1,125 updates of the two rows above, for a comparison at the same budget
+        "mixed1_3k", _flags("sopd", 3e-3, 1125, "--on-policy-fraction", "0.25"), "sft-lr3e-3-1125", seeds=(0, 1, 2)),
+    # SFT-only at the 1,125 updates of the two rows above, its lr searched; 3e-3 is its best there
+    # and the two rows' baseline
     "sft-lr1e-3-1125": Row("SFT-only, lr 1e-3, 1,125 updates", "labelled", _flags("sft", 1e-3, 1125), seeds=(0, 1, 2)),
-    "sft-lr3e-3-1125": Row("SFT-only, lr 3e-3, 1,125 updates", "labelled", _flags("sft", 3e-3, 1125)),
+    "sft-lr3e-3-1125": Row("SFT-only, lr 3e-3, 1,125 updates", "labelled", _flags("sft", 3e-3, 1125), seeds=(0, 1, 2)),
     "sft-lr3e-4-1125": Row("SFT-only, lr 3e-4, 1,125 updates", "labelled", _flags("sft", 3e-4, 1125)),
     # the shipped SOPD row with the rollouts one step ahead (--async-rollouts 1): its s/step and whether it costs accuracy
     "sopd-refkl-mixed1-f0.25-lr3e-3-375-async": Row(

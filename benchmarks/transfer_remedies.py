@@ -49,6 +49,7 @@ class Row:
     flags: tuple[str, ...]
     baseline: str | None = None  # slug of the SFT-only row with the same budget
     seeds: tuple[int, ...] = (0,)  # the seeds it was run with (--seeds overrides)
+    start: str | None = None  # slug of a row whose student (same seed) it continues; None: the warm start
 
     @property
     def needs_teacher(self) -> bool:
@@ -131,6 +132,11 @@ ROWS: dict[str, Row] = {
     "sft-lr1e-3-1125": Row("SFT-only, lr 1e-3, 1,125 updates", "labelled", _flags("sft", 1e-3, 1125), seeds=(0, 1, 2)),
     "sft-lr3e-3-1125": Row("SFT-only, lr 3e-3, 1,125 updates", "labelled", _flags("sft", 3e-3, 1125), seeds=(0, 1, 2)),
     "sft-lr3e-4-1125": Row("SFT-only, lr 3e-4, 1,125 updates", "labelled", _flags("sft", 3e-4, 1125)),
+    # does the teacher add anything once SFT-only has had 1,125 updates? 375 more from that student
+    "plateau-kd-tanswers3k-lr1e-3-375": Row("From SFT-only at 1,125 updates (lr 3e-3, same seed): KD on the teacher's answers to 3,000 prompts, lr 1e-3, 375 more",
+                                            "teacher_answers_3k", _flags("kd", 1e-3, 375), "plateau-sft-lr1e-3-375", start="sft-lr3e-3-1125", seeds=(0, 1, 2)),
+    "plateau-sft-lr1e-3-375": Row("From SFT-only at 1,125 updates (lr 3e-3, same seed): SFT-only, lr 1e-3, 375 more", "labelled",
+                                  _flags("sft", 1e-3, 375), start="sft-lr3e-3-1125", seeds=(0, 1, 2)),
     # the shipped SOPD row with the rollouts one step ahead (--async-rollouts 1): its s/step and whether it costs accuracy
     "sopd-refkl-mixed1-f0.25-lr3e-3-375-async": Row(
         "SOPD as it ships (the labels once + the teacher's answers), the rollouts one step ahead (`--async-rollouts 1`)",
@@ -211,6 +217,7 @@ def data_files(b: Bench) -> dict[str, Path]:
 
 def run_rows(b: Bench, slugs: list[str], seeds: list[int] | None) -> None:
     """Each row for `seeds` (default: the row's own), skipping what results.json holds."""
+    from sopd import stages
     out = b.results.setdefault("remedies", {})
     files = data_files(b)
     todo = [(s, seed) for s in slugs for seed in (seeds or ROWS[s].seeds) if f"{s}|{seed}" not in out]
@@ -231,7 +238,8 @@ def run_rows(b: Bench, slugs: list[str], seeds: list[int] | None) -> None:
             row = ROWS[slug]
             run = f"remedy-{slug}-seed{seed}"
             t0 = time.monotonic()
-            model = b.train(run, b.models["warm"], files[row.data], list(row.flags), seed=seed,
+            start = b.models["warm"] if row.start is None else stages.model_of(b.root / "runs" / f"remedy-{row.start}-seed{seed}")
+            model = b.train(run, start, files[row.data], list(row.flags), seed=seed,
                             teacher=url if row.needs_teacher else None)
             out[f"{slug}|{seed}"] = {**b.eval(run, model), "seconds": round(time.monotonic() - t0)}
             b.save()

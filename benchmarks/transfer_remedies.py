@@ -33,6 +33,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from diagnose_transfer import Bench, fmt, teacher_labels  # noqa: E402
+from sopd import stages  # noqa: E402
 from compare_methods import write_section  # noqa: E402
 from student_worker.data import rebase_images  # noqa: E402
 
@@ -177,7 +178,6 @@ def more_teacher_answers(b: Bench, url: str, files: dict[str, Path]) -> Path:
     """The teacher's answers to 2,000 more prompts (`sopd data synth` from another seed, then
     `sopd teacher label`), beside its answers to the demo's 1,000: 3,000 prompts, no labels. Is
     transfer bound by the number of prompts the teacher answers? Both commands are cached stages."""
-    from sopd import stages
 
     synth = b.work / "data" / f"extra-seed{EXTRA_SEED}"
     stages.run(synth, ["data", "synth", "--out", str(synth), "--n", "10", "--unlabelled", str(EXTRA_PROMPTS),
@@ -217,7 +217,6 @@ def data_files(b: Bench) -> dict[str, Path]:
 
 def run_rows(b: Bench, slugs: list[str], seeds: list[int] | None) -> None:
     """Each row for `seeds` (default: the row's own), skipping what results.json holds."""
-    from sopd import stages
     out = b.results.setdefault("remedies", {})
     files = data_files(b)
     todo = [(s, seed) for s in slugs for seed in (seeds or ROWS[s].seeds) if f"{s}|{seed}" not in out]
@@ -252,7 +251,6 @@ def run_rows(b: Bench, slugs: list[str], seeds: list[int] | None) -> None:
 def fresh_split(b: Bench, test: Path, slugs: list[str], seeds: list[int] | None) -> tuple[dict, dict]:
     """The same students scored on another test split (a `sopd data synth` from a seed the
     project never used): (results like `remedies`, the teacher's and warm start's)."""
-    from sopd import stages
 
     evaluator = stages.Evaluator(test, limit=b.evaluator.limit, max_new_tokens=b.cfg.max_new_tokens)
     keep = ("accuracy", "macro_f1", "per_cos", "rea_cos", "unparseable", "n")

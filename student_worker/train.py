@@ -47,6 +47,7 @@ from student_worker import checkpoint, run_folder, teacher, tracking
 from student_worker import distributed as dist_utils
 from student_worker.config import SELF_TEACHER, ConfigError, TrainConfig, from_args, launch_command
 from student_worker.collapse import CollapseGuard, RolloutStats, rollout_sums, sampled_nll
+from student_worker.exits import EXIT_CODES, EXIT_COLLAPSE, EXIT_OK, EXIT_SAVE, EXIT_SIGNAL, EXIT_TEACHER, EXIT_USAGE  # noqa: F401 (re-exported)
 from student_worker.data import DataError, ShardedBatches, load_records, require_references
 from student_worker.heldout import HeldOut
 from student_worker.loss import METHODS, Objective, sft_loss
@@ -68,25 +69,6 @@ from models.sampling import mix_seed
 from student_worker.speculative import speculative_generate
 from student_worker.student import build_optimizer, clip_grad_norm, eos_and_pad, load_student, lr_factor, no_sync, set_cpu_threads, unsharded, wrap_student
 from student_worker.teacher import AttachError, StepAborted, TeacherScorer
-
-EXIT_OK, EXIT_USAGE, EXIT_TEACHER, EXIT_COLLAPSE, EXIT_SAVE, EXIT_SIGNAL = 0, 2, 3, 4, 5, 143
-
-EXIT_CODES = f"""exit codes:
-  {EXIT_OK}    done: every step ran; the last checkpoint is in OUT
-  {EXIT_USAGE}    usage: a wrong flag, config, data file or checkpoint (none in OUT passes its manifest);
-       an OUT that already holds a run, without --resume or --overwrite; a teacher that cannot score this
-       student (tokenizer, vocabulary, limits); or a teacher that refused a request (a 4xx:
-       invalid_answer_token, too_long, unauthorized, a bad request) or sent replies that do not
-       match the answers. Mid-run, a checkpoint of the last completed step is written first and
-       the teacher's message is shown: fix the cause, then --resume OUT
-  {EXIT_TEACHER}    teacher unreachable: no replica answered within --teacher-deadline seconds; mid-run,
-       a checkpoint of the last completed step is written: --resume OUT once the teacher is back
-  {EXIT_COLLAPSE}    --collapse-guard stop: the rollouts degenerated for several steps in a row; a
-       checkpoint is written
-  {EXIT_SAVE}    a checkpoint could not be written (disk full, a lost mount): the run stops at once; the
-       previous checkpoint is intact and `latest` names it. Free the space, then --resume OUT
-  {EXIT_SIGNAL}  SIGTERM or a first Ctrl-C: the current step finished and a checkpoint is written"""
-"""The `--help` epilog of `sopd student train`: every exit code and what to do about it."""
 
 
 # ---------------------------------------------------------------------------------------------

@@ -305,6 +305,11 @@ def test_pipelined_micro_batches_equal_the_sequential_step(tiny_student, teacher
         assert a["loss"] == pytest.approx(b["loss"], rel=1e-6) and a["grad_norm"] == pytest.approx(b["grad_norm"], rel=1e-6)
 
 
+def _checksum(model) -> float:
+    with torch.no_grad():
+        return float(sum(p.double().sum() for p in model.parameters()))
+
+
 def _generations(monkeypatch) -> list[tuple[list[int], float]]:
     """Every `generate` call of the trainer: its prompts' indices and a checksum of the weights that sampled."""
     from student_worker import train as train_module
@@ -312,8 +317,7 @@ def _generations(monkeypatch) -> list[tuple[list[int], float]]:
     calls, real = [], train_module.generate
 
     def recorded(model, prompts, *a, **k):
-        with torch.no_grad():
-            calls.append(([p.index for p in prompts], float(sum(p.double().sum() for p in model.parameters()))))
+        calls.append(([p.index for p in prompts], _checksum(model)))
         return real(model, prompts, *a, **k)
 
     monkeypatch.setattr(train_module, "generate", recorded)
@@ -329,8 +333,7 @@ def test_async_rollouts_sample_with_the_weights_of_the_step_before(tiny_student,
     calls, starts, step = _generations(monkeypatch), [], Recipe._train_step
 
     def recorded(self):
-        with torch.no_grad():
-            starts.append(float(sum(p.double().sum() for p in self.hf.parameters())))
+        starts.append(_checksum(self.hf))
         return step(self)
 
     monkeypatch.setattr(Recipe, "_train_step", recorded)

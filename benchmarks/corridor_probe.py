@@ -98,15 +98,15 @@ def train(model: Path, out: Path, data: Path, steps: int, flags: list[str], seed
     return latest(out)
 
 
-def accuracy(model_dir: Path, data: Path) -> tuple[int, int, list[str]]:
-    """Greedy held-out answers; correct when the parsed action equals the reference's."""
+def accuracy(model_dir: Path, data: Path, limit: int | None = None) -> tuple[int, int, list[str]]:
+    """Greedy held-out answers (the first `limit`); correct when the parsed action equals the reference's."""
     import torch
 
     from models.loading import load_model, load_processor
 
     proc, model = load_processor(str(model_dir)), load_model(str(model_dir))
     correct, answers = 0, []
-    records = [json.loads(line) for line in (data / "test.jsonl").read_text().splitlines()]
+    records = [json.loads(line) for line in (data / "test.jsonl").read_text().splitlines()][:limit]
     for r in records:
         ref = ACTION_RE.search(r["messages"][1]["content"]).group(1)
         text = proc.apply_chat_template([r["messages"][0]], add_generation_prompt=True, tokenize=False)
@@ -139,10 +139,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--teacher-steps", type=int, default=400)
     ap.add_argument("--warm-steps", type=int, default=60)
     ap.add_argument("--steps", type=int, default=100)
+    ap.add_argument("--eval-records", type=int, default=60, help="held-out scenes scored per model (default all 60; a smaller "
+                    "number is a smoke run: the scores cached in --work keep the count they were made with)")
     ap.add_argument("--out", type=Path, help="also write the table to this markdown file")
     args = ap.parse_args(argv)
     torch_threads = os.environ.setdefault("OMP_NUM_THREADS", "2")
-    work, data = args.work, args.work / "data"
+    work = args.work.resolve()  # absolute: the `sopd` stages run in the repository root, not in this directory
+    data = work / "data"
     seeds = [int(s) for s in args.seeds.split(",")]
     rows = [r.split("=", 1) for r in (args.row or DEFAULT_ROWS)]
     write_data(data)
@@ -163,10 +166,10 @@ def main(argv: list[str] | None = None) -> int:
             sopd("models", "tiny", "--role", role, "--size", size, "--out", str(work / f"{role}-init"), log=work / f"{role}-init.log")
     t0 = time.time()
     teacher = train(work / "teacher-init", work / "teacher", data, args.teacher_steps, ["--method", "sft", "--lr", "3e-3"])
-    t_res = remember("teacher", lambda: accuracy(teacher, data))
+    t_res = remember("teacher", lambda: accuracy(teacher, data, args.eval_records))
     print(f"teacher (s, {args.teacher_steps} SFT steps): {t_res['correct']}/{t_res['n']}", flush=True)
     warm = train(work / "student-init", work / "warm", data, args.warm_steps, ["--method", "sft", "--lr", "3e-3"])
-    w_res = remember("warm", lambda: accuracy(warm, data))
+    w_res = remember("warm", lambda: accuracy(warm, data, args.eval_records))
     print(f"warm start (xs, {args.warm_steps} SFT steps): {w_res['correct']}/{w_res['n']}", flush=True)
 
     from teacher_server.serve import teacher_process
@@ -180,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
                 extra = shlex.split(flags)
                 if "sft" not in extra:
                     extra += ["--teacher", url, "--samples-per-prompt", "2"]
-                res = remember(key, lambda: accuracy(train(warm, out, data, args.steps, extra, seed), data))
+                res = remember(key, lambda: accuracy(train(warm, out, data, args.steps, extra, seed), data, args.eval_records))
                 metrics = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
                 train_rows = [m for m in metrics if m.get("kind") == "train"]
                 res["selected_frac"] = float(np.mean([m["selected_frac"] for m in train_rows]))
@@ -196,14 +199,15 @@ def main(argv: list[str] | None = None) -> int:
     for name, flags in rows:
         rs = [results[f"{name} | seed {s}"] for s in seeds]
         mean = np.mean([r["correct"] for r in rs])
-        lines.append(f"| {name} | `{flags}` | {mean:.1f}/60 | {', '.join(str(r['correct']) for r in rs)} | "
+        lines.append(f"| {name} | `{flags}` | {mean:.1f}/{rs[0]['n']} | {', '.join(str(r['correct']) for r in rs)} | "
                      f"{sum(r['collapsed'] for r in rs)}/{len(rs)} | {np.mean([r['selected_frac'] for r in rs]):.2f} |")
     table = "\n".join(lines)
     print(table)
     if args.out:
         args.out.write_text(table + "\n")
+    scored = {n: [results[f"{n} | seed {s}"] for s in seeds] for n, _ in rows}
     print(f"SUMMARY corridor probe, {len(seeds)} seeds, {torch_threads} threads, {time.time() - t0:.0f}s: "
-          + "; ".join(f"{n}={np.mean([results[f'{n} | seed {s}']['correct'] for s in seeds]):.1f}/60" for n, _ in rows))
+          + "; ".join(f"{n}={np.mean([r['correct'] for r in rs]):.1f}/{rs[0]['n']}" for n, rs in scored.items()))
     return 0
 
 

@@ -80,7 +80,7 @@ def main(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="sopd-label-bench-") as tmp, BackgroundServer(ServeConfig(engine, port=0, **serve_kw)) as server:
         synthesize(Path(tmp) / "data", n=1, unlabelled=args.n, size=112)
         data = Path(tmp) / "data" / "unlabelled.jsonl"
-        label(server.url, data, Path(tmp) / "warm.jsonl", workers=max(args.workers), max_new_tokens=8)  # images cached, threads warm
+        label(server.url, data, Path(tmp) / "warm.jsonl", workers=max(args.workers), max_new_tokens=min(8, args.max_new_tokens))  # images cached, threads warm
         rows, outputs = [], []
         for workers in args.workers:
             out = Path(tmp) / f"labelled-{workers}.jsonl"

@@ -407,9 +407,11 @@ class Recipe:
                                         nll=g.nll_sum / g.n_tokens if g.n_tokens else None,
                                         parsed=g.parse_sum if self.cfg.answer_format != "none" else None)
         reasons, collapsed = self.guard.check(health)
-        if reasons and self.guard.unhealthy_run == 1:
-            self.log.write(f"warning: step {self.step + 1}: the rollouts look degenerate ({'; '.join(reasons)}); "
-                           "a collapse may be starting")
+        fresh = self.guard.to_report(reasons, self.step + 1)
+        if fresh:
+            self.log.write(f"warning: step {self.step + 1}: the rollouts look degenerate ({'; '.join(fresh)}); "
+                           f"a collapse may be starting (not repeated for {self.guard.quiet_steps} steps; every step's "
+                           "verdict is in metrics.jsonl, `collapse`)")
         return reasons, collapsed
 
     # ---- the pieces of a step ----------------------------------------------------------------
@@ -419,7 +421,7 @@ class Recipe:
         # Rendered each time, not cached: pixel values of a large dataset would not fit in memory,
         # and decoding a few images per step costs little next to sampling.
         prompts = [render_prompt(self.records[i], self.processor) for i in indices]
-        own = [p for p in prompts if self._samples_own(epoch, p.index)] if self.cfg.on_policy else []
+        own = [p for p in prompts if self._samples_own(epoch, p.index, indices[0])] if self.cfg.on_policy else []
         if own:
             seeds = [rollout_seed(self.cfg.seed, epoch, p.index) for p in own]
             with unsharded(self.hf) if self.fsdp else contextlib.nullcontext():
@@ -459,14 +461,17 @@ class Recipe:
         totals.rollout_ms += (time.perf_counter() - t0) * 1e3
         return mb
 
-    def _samples_own(self, epoch: int, index: int) -> bool:
-        """Whether record `index` gets the student's own samples this epoch (else its reference):
-        always when it has none, else with probability on_policy_fraction, drawn from the seed so
-        that a resumed run draws alike."""
+    def _samples_own(self, epoch: int, index: int, first: int) -> bool:
+        """Whether record `index` (of the micro-batch whose first record is `first`) gets the
+        student's own samples this epoch (else its reference): always when it has none, else with
+        probability on_policy_fraction, drawn per record or per micro-batch (`on_policy_draw`; a
+        record is in one micro-batch an epoch, so `first` names it) from the seed, so that a
+        resumed run draws alike."""
         fraction = self.cfg.on_policy_fraction
         if self.records[index].reference is None or fraction >= 1:
             return True
-        return np.random.default_rng(mix_seed(self.cfg.seed, epoch, index, 0x6B64)).random() < fraction
+        key = first if self.cfg.on_policy_draw == "batch" else index
+        return np.random.default_rng(mix_seed(self.cfg.seed, epoch, key, 0x6B64)).random() < fraction
 
     def autocast(self):
         """The context of every student forward: bf16 autocast on GPU (`autocast_bf16`), else none."""

@@ -590,12 +590,14 @@ def test_methods_run_and_resume(tiny_student, teacher, data_dir, tmp_path, overr
 
 def test_on_policy_fraction_mixes_reference_and_own_answers(tiny_student, teacher, data_dir, tmp_path):
     """GKD's lmbda per record: at 0 an on-policy method trains on the references (fkl equals kd
-    step for step); at 0.5 some of each, drawn alike in a rerun; a teacher's answer as the
+    step for step); at 0.5 some of each, drawn alike in a rerun (per micro-batch with
+    --on-policy-draw batch: all of a batch or none); a teacher's answer as the
     reference (a `teacher` field, as `sopd teacher label` writes) gets no SFT term."""
     runs = {}
     for name, overrides in {"kd": dict(method="kd"), "fkl0": dict(method="fkl", on_policy_fraction=0.0),
-                            "half": dict(method="fkl", on_policy_fraction=0.5, max_steps=4),
-                            "half-again": dict(method="fkl", on_policy_fraction=0.5, max_steps=4)}.items():
+                            "half": dict(method="fkl", on_policy_fraction=0.5, on_policy_draw="record", max_steps=4),
+                            "half-again": dict(method="fkl", on_policy_fraction=0.5, on_policy_draw="record", max_steps=4),
+                            "half-by-batch": dict(method="fkl", on_policy_fraction=0.5, on_policy_draw="batch", max_steps=6)}.items():
         overrides.setdefault("max_steps", 2)
         assert train(make_config(tiny_student, teacher.url, data_dir, tmp_path / name, **overrides)) == 0
         runs[name] = train_records(tmp_path / name)
@@ -603,6 +605,10 @@ def test_on_policy_fraction_mixes_reference_and_own_answers(tiny_student, teache
     assert all(r["sampled_frac"] == 0 for r in runs["fkl0"])
     mixed = [r["sampled_frac"] for r in runs["half"]]
     assert 0 < sum(mixed) < len(mixed) and mixed == [r["sampled_frac"] for r in runs["half-again"]]
+    assert any(0 < f < 1 for f in mixed)  # drawn per record: a step of two records can sample one of them
+    # drawn per micro-batch (one a step here): a step samples its whole batch or none of it
+    by_batch = [r["sampled_frac"] for r in runs["half-by-batch"]]
+    assert set(by_batch) == {0.0, 1.0}, by_batch
 
     labelled = [json.loads(x) for x in (data_dir / "train.jsonl").read_text().splitlines()]
     (data_dir / "by_teacher.jsonl").write_text("".join(json.dumps({**r, "teacher": {"model": "t"}}) + "\n" for r in labelled))

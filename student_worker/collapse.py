@@ -13,13 +13,15 @@ step already has, rollout statistics, against the run's own first steps:
 - parse rate: the share of answers the task parser reads (when a parser is configured).
 
 A step is *unhealthy* when any signal leaves its band around the baseline (the mean of the first
-`baseline_steps` steps); the guard warns on the first unhealthy step and reports "collapse" once
+`baseline_steps` steps); the guard warns on the first unhealthy step (each kind of reason at most
+once in `quiet_steps` steps) and reports "collapse" once
 `patience` steps in a row are unhealthy, so a trainer can stop with a checkpoint before it is
 complete.
 """
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -99,8 +101,10 @@ class CollapseGuard:
     max_truncation_rise: float = 0.4
     min_nll_ratio: float = 0.2  # NLL below 0.2x baseline: the student became (near) deterministic
     max_parse_drop: float = 0.3
+    quiet_steps: int = 100  # a kind of warning already given is not repeated within this many steps
     history: list[RolloutStats] = field(default_factory=list)
     unhealthy_run: int = 0
+    warned: dict[str, int] = field(default_factory=dict)  # kind of reason -> step it was last reported
 
     def _baseline(self) -> RolloutStats | None:
         if len(self.history) < self.baseline_steps:
@@ -132,9 +136,23 @@ class CollapseGuard:
         self.unhealthy_run = self.unhealthy_run + 1 if reasons else 0
         return reasons, self.unhealthy_run >= self.patience
 
+    def to_report(self, reasons: list[str], step: int) -> list[str]:
+        """The reasons worth a warning at `step`: those of a kind not reported in the last
+        `quiet_steps` steps. A distilled student's own samples can sit just outside a band for
+        hundreds of steps (its NLL falls as it takes on a confident teacher's answers), and a
+        warning every few steps buries the one that matters."""
+        fresh = []
+        for reason in reasons:
+            kind = re.split(r"\d", reason, maxsplit=1)[0].strip()
+            if step - self.warned.get(kind, -self.quiet_steps) >= self.quiet_steps:
+                self.warned[kind] = step
+                fresh.append(reason)
+        return fresh
+
     def state_dict(self) -> dict:
-        return {"history": [vars(s) for s in self.history], "unhealthy_run": self.unhealthy_run}
+        return {"history": [vars(s) for s in self.history], "unhealthy_run": self.unhealthy_run, "warned": self.warned}
 
     def load_state_dict(self, state: dict) -> None:
         self.history = [RolloutStats(**s) for s in state["history"]]
         self.unhealthy_run = int(state["unhealthy_run"])
+        self.warned = dict(state.get("warned", {}))  # absent in checkpoints written before it

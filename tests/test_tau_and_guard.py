@@ -110,3 +110,17 @@ def test_guard_fires_on_a_degenerate_rollout():
     restored = CollapseGuard(patience=3)
     restored.load_state_dict(guard.state_dict())
     assert restored.check(degenerate)[1]
+
+
+def test_guard_reports_each_kind_of_reason_once_in_its_quiet_steps():
+    """A distilled student's NLL can sit below its band for hundreds of steps: one warning for it,
+    not one every few steps; a kind not yet reported still is, and a resumed guard remembers."""
+    guard = CollapseGuard(quiet_steps=100)
+    nll = ["student NLL 0.082 (baseline 0.452): sampling became deterministic"]
+    assert guard.to_report(nll, 10) == nll
+    assert guard.to_report(["student NLL 0.079 (baseline 0.452): sampling became deterministic"], 12) == []
+    both = ["student NLL 0.07 (baseline 0.452): x", "parse rate 0.50 (baseline 0.97)"]
+    assert guard.to_report(both, 50) == both[1:]
+    restored = CollapseGuard(quiet_steps=100)
+    restored.load_state_dict(guard.state_dict())
+    assert restored.to_report(nll, 109) == [] and restored.to_report(nll, 110) == nll

@@ -43,7 +43,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from sopd import stages  # noqa: E402
-from sopd.demo import DemoConfig, prepare_models, train_stage  # noqa: E402
+from sopd.demo import QUICK, DemoConfig, prepare_models, train_stage  # noqa: E402
 from compare_methods import write_section  # noqa: E402
 
 BEGIN, END = "<!-- diagnose_transfer:begin -->", "<!-- diagnose_transfer:end -->"
@@ -75,10 +75,11 @@ def _merge(into: dict, other: dict) -> None:
 class Bench:
     """The demo's files and models, an evaluator on the test split, a results file."""
 
-    def __init__(self, work: Path, eval_records: int, steps: int, lr: float):
+    def __init__(self, work: Path, eval_records: int, steps: int, lr: float, *, quick: bool = False):
         self.work = work.resolve()
-        self.cfg = dataclasses.replace(DemoConfig(), steps=steps, lr=lr)
-        self.files, self.models = prepare_models(DemoConfig(), self.work, quiet=True)
+        demo = QUICK if quick else DemoConfig()  # QUICK: `sopd demo --quick`'s sizes, a smoke run
+        self.cfg = dataclasses.replace(demo, steps=steps, lr=lr)
+        self.files, self.models = prepare_models(demo, self.work, quiet=True)
         self.root = self.work / "diagnose"
         self.root.mkdir(exist_ok=True)
         self.evaluator = stages.Evaluator(self.files["test"], limit=eval_records, max_new_tokens=self.cfg.max_new_tokens)
@@ -374,10 +375,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--privileged-records", type=int, default=100,
                     help="test scenes of the privileged-prompt section (default 100, Table 1's)")
     ap.add_argument("--write", type=Path, default=None, help="markdown file to write the tables into (between markers)")
+    ap.add_argument("--quick", action="store_true", help="on `sopd demo --quick`'s data and models (a smoke run, not a result)")
     args = ap.parse_args(argv)
     os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
     t0 = time.monotonic()
-    b = Bench(args.work, args.eval_records, args.steps, DIAGNOSIS_LR)
+    b = Bench(args.work, args.eval_records, args.steps, DIAGNOSIS_LR, quick=args.quick)
     reference = {n: b.eval(n, b.models[n]) for n in ("teacher", "warm")}
     todo = args.sections.split(",")
     seeds = [int(s) for s in args.seeds.split(",")]

@@ -16,6 +16,7 @@ of the same budget in standard errors of the difference (SE = sqrt(sd_a^2/n_a + 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -85,9 +86,9 @@ ROWS: dict[str, Row] = {
                                   _flags("kd", 3e-3, 625), "sft-lr1e-3-375"),
     "sopd-mixed-f0.25-lr1e-3-375": Row("SOPD, a quarter on-policy, on the labels x5 + the teacher's answers, lr 1e-3, 375 updates "
                                        "(run before references were kept whole: the mask applied to them too)",
-                                       "mixed", _flags("sopd", 1e-3, 375, "--on-policy-fraction", "0.25", "--reference-divergence", "jsd"), "sft-lr1e-3-375"),
+                                       "mixed", _flags("sopd", 1e-3, 375, "--on-policy-fraction", "0.25", "--on-policy-draw", "record", "--reference-divergence", "jsd"), "sft-lr1e-3-375"),
     "sopd-mixed-f0.25-lr3e-3-375": Row("SOPD, a quarter on-policy, on the labels x5 + the teacher's answers, lr 3e-3, 375 updates",
-                                       "mixed", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--reference-divergence", "jsd"), "sft-lr1e-3-375",
+                                       "mixed", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--on-policy-draw", "record", "--reference-divergence", "jsd"), "sft-lr1e-3-375",
                                        seeds=(0, 1)),
     # taking the last row apart: no on-policy share; no labels; the on-policy share without labels
     "sopd-mixed-f0-lr3e-3-375": Row("SOPD's loss on the references only (no samples), labels x5 + the teacher's answers, lr 3e-3",
@@ -95,18 +96,18 @@ ROWS: dict[str, Row] = {
     "kd-mixed-lr3e-3-375": Row("KD on the labels x5 + the teacher's answers, lr 3e-3", "mixed",
                                _flags("kd", 3e-3, 375), "sft-lr1e-3-375"),
     "sopd-tanswers-f0.25-lr3e-3-375": Row("SOPD, a quarter on-policy, on the teacher's answers only (no labels, no SFT term), lr 3e-3",
-                                          "teacher_answers", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--sft-weight", "0", "--reference-divergence", "jsd"),
+                                          "teacher_answers", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--on-policy-draw", "record", "--sft-weight", "0", "--reference-divergence", "jsd"),
                                           "sft-lr1e-3-375"),
     "sopd-tanswers-f0-lr3e-3-375": Row("SOPD's loss (JSD) on the teacher's answers only, no samples, lr 3e-3",
                                        "teacher_answers", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0", "--sft-weight", "0", "--reference-divergence", "jsd"),
                                        "sft-lr1e-3-375"),
     "sopd-tanswers-f0.25-prefix0.4-lr3e-3-375": Row(
         "SOPD, a quarter on-policy, the samples supervised on their first 40% only, on the teacher's answers, lr 3e-3",
-        "teacher_answers", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--sft-weight", "0", "--distill-prefix", "0.4", "--reference-divergence", "jsd"),
+        "teacher_answers", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--on-policy-draw", "record", "--sft-weight", "0", "--distill-prefix", "0.4", "--reference-divergence", "jsd"),
         "sft-lr1e-3-375"),
     # the divergence, the largest step above: forward KL with the on-policy quarter; JSD at lambda 1
     "fkl-tanswers-f0.25-lr3e-3-375": Row("forward KL, a quarter on-policy, on the teacher's answers (no labels), lr 3e-3",
-                                         "teacher_answers", _flags("fkl", 3e-3, 375, "--on-policy-fraction", "0.25"),
+                                         "teacher_answers", _flags("fkl", 3e-3, 375, "--on-policy-fraction", "0.25", "--on-policy-draw", "record"),
                                          "sft-lr1e-3-375", seeds=(0, 1)),
     "sopd-tanswers-f0-t1-lr3e-3-375": Row("SOPD's loss (JSD) at lambda 1 on the teacher's answers only, no samples, lr 3e-3",
                                           "teacher_answers", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0", "--sft-weight", "0",
@@ -116,10 +117,10 @@ ROWS: dict[str, Row] = {
     # mask on the student's own samples (a quarter of the records each epoch)
     "sopd-refkl-tanswers-f0.25-lr3e-3-375": Row(
         "SOPD (forward KL on references, JSD + mask on samples), a quarter on-policy, the teacher's answers (no labels, no SFT term)",
-        "teacher_answers", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--sft-weight", "0"), "sft-lr1e-3-375"),
+        "teacher_answers", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--on-policy-draw", "record", "--sft-weight", "0"), "sft-lr1e-3-375"),
     "sopd-refkl-mixed-f0.25-lr3e-3-375": Row(
         "SOPD (forward KL on references, JSD + mask on samples), a quarter on-policy, labels x5 + the teacher's answers",
-        "mixed", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25"), "sft-lr1e-3-375"),
+        "mixed", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--on-policy-draw", "record"), "sft-lr1e-3-375"),
     # more prompts for the teacher to answer: 3,000 instead of 1,000, one pass at the same budget
     "kd-tanswers3k-lr3e-3-375": Row("KD on the teacher's answers to 3,000 prompts (no labels), lr 3e-3, 375 updates (one pass)",
                                     "teacher_answers_3k", _flags("kd", 3e-3, 375), "sft-lr1e-3-375"),
@@ -127,7 +128,7 @@ ROWS: dict[str, Row] = {
                                      "teacher_answers_3k", _flags("kd", 3e-3, 1125), "sft-lr3e-3-1125", seeds=(0, 1, 2)),
     "sopd-refkl-mixed1-3k-f0.25-lr3e-3-1125": Row(
         "SOPD as it ships, on the labels once + the teacher's answers to 3,000 prompts, 1,125 updates (three passes)",
-        "mixed1_3k", _flags("sopd", 3e-3, 1125, "--on-policy-fraction", "0.25"), "sft-lr3e-3-1125", seeds=(0, 1, 2)),
+        "mixed1_3k", _flags("sopd", 3e-3, 1125, "--on-policy-fraction", "0.25", "--on-policy-draw", "record"), "sft-lr3e-3-1125", seeds=(0, 1, 2)),
     # SFT-only at the 1,125 updates of the two rows above, its lr searched; 3e-3 is its best there
     # and the two rows' baseline
     "sft-lr1e-3-1125": Row("SFT-only, lr 1e-3, 1,125 updates", "labelled", _flags("sft", 1e-3, 1125), seeds=(0, 1, 2)),
@@ -141,14 +142,24 @@ ROWS: dict[str, Row] = {
     # the shipped SOPD row with the rollouts one step ahead (--async-rollouts 1): its s/step and whether it costs accuracy
     "sopd-refkl-mixed1-f0.25-lr3e-3-375-async": Row(
         "SOPD as it ships (the labels once + the teacher's answers), the rollouts one step ahead (`--async-rollouts 1`)",
-        "mixed1", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--async-rollouts", "1"), "sft-lr1e-3-375"),
+        "mixed1", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--on-policy-draw", "record", "--async-rollouts", "1"), "sft-lr1e-3-375"),
     "kd-tconfident-lr3e-3-375": Row("KD on the teacher's confident half of its answers (no labels), lr 3e-3, 375 updates",
                                     "teacher_confident", _flags("kd", 3e-3, 375), "sft-lr1e-3-375"),
     "kd-tanswers-t1-lr3e-3-375": Row("KD at lambda 1 on the teacher's answers (no labels), lr 3e-3, 375 updates",
                                      "teacher_answers", _flags("kd", 3e-3, 375, "--temperature", "1"), "sft-lr1e-3-375"),
     "sopd-refkl-mixed1-f0.25-lr3e-3-375": Row(
         "SOPD (forward KL on references, JSD + mask on samples), a quarter on-policy, the labels once + the teacher's answers",
-        "mixed1", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25"), "sft-lr1e-3-375", seeds=(0, 1, 2, 3, 4)),
+        "mixed1", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--on-policy-draw", "record"), "sft-lr1e-3-375", seeds=(0, 1, 2, 3, 4)),
+    # the on-policy share drawn per micro-batch (TRL's GKD draws lmbda per step): a quarter of the
+    # steps sample their whole batch at once, the others none; the same share, fewer generate calls
+    "sopd-batchdraw-mixed1-f0.25-lr3e-3-375": Row(
+        "SOPD, a quarter of the steps on-policy (`--on-policy-draw batch`), the labels once + the teacher's answers",
+        "mixed1", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--on-policy-draw", "batch"), "sft-lr1e-3-375",
+        seeds=(0, 1, 2)),
+    "sopd-batchdraw-mixed1-3k-f0.25-lr3e-3-1125": Row(
+        "SOPD, a quarter of the steps on-policy (`--on-policy-draw batch`), the labels once + the teacher's answers to 3,000 prompts, 1,125 updates",
+        "mixed1_3k", _flags("sopd", 3e-3, 1125, "--on-policy-fraction", "0.25", "--on-policy-draw", "batch"), "sft-lr3e-3-1125",
+        seeds=(0, 1, 2)),
 }
 
 
@@ -311,11 +322,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fresh-test", type=Path, default=None,
                     help="also score the rows' students on this test file (a split from an unused seed)")
     ap.add_argument("--write", type=Path, default=None, help="markdown file to write the table into (between markers)")
+    ap.add_argument("--quick", action="store_true",
+                    help="on `sopd demo --quick`'s data and models, each row cut to --max-steps (a smoke run, not a result)")
+    ap.add_argument("--max-steps", type=int, default=None, help="with --quick: the updates of every row (default the row's own)")
     args = ap.parse_args(argv)
     os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
     from sopd.demo import DemoConfig
 
-    b = Bench(args.work, args.eval_records, DemoConfig().steps, DemoConfig().lr)  # every row names its own
+    if args.max_steps is not None and not args.quick:
+        ap.error("--max-steps is for --quick smoke runs: a row's budget is part of what it measures")
+    b = Bench(args.work, args.eval_records, DemoConfig().steps, DemoConfig().lr, quick=args.quick)  # every row names its own
+    if args.max_steps is not None:
+        for slug, row in ROWS.items():
+            flags = list(row.flags)
+            flags[flags.index("--max-steps") + 1] = str(args.max_steps)
+            ROWS[slug] = dataclasses.replace(row, flags=tuple(flags))
     reference = {n: b.eval(n, b.models[n]) for n in ("teacher", "warm")}
     slugs = [s for s in ROWS if args.rows and re.search(args.rows, s)]
     seeds = [int(s) for s in args.seeds.split(",")] if args.seeds else None

@@ -7,8 +7,8 @@ that changes under it fails the suite, not the next person who runs it.
   records, steps and tokens, the xs models, one thread), each in its own interpreter in a fresh
   folder under tmp_path (models, work folders, written files and TMPDIR all there; servers on
   127.0.0.1, port 0), marked slow (`make test-slow`); not a timing: it must exit 0 and print its
-  table's SUMMARY line. Only transfer_remedies.py and diagnose_transfer.py (the demo-sized
-  transfer studies, no smallest size) get `--help` alone.
+  table's SUMMARY line (or its table). The two transfer studies run on `sopd demo --quick`'s
+  data and models (`--quick`).
 """
 
 from __future__ import annotations
@@ -47,8 +47,8 @@ def test_every_benchmark_imports_and_parses_its_flags(script, monkeypatch, capsy
 # student_fps 27, hostile_input 18, zenoh_vs_http 42 (2 replica processes), compare_methods 65-81
 # (the demo's --quick stages), reliability 110-145 (5 replica starts, a training run, a SIGKILL and
 # restart; its must-hold lines decide its exit status), corridor_probe 115-126 (6 `sopd` processes:
-# 2 model builds, 3 trainings, a served teacher). transfer_remedies.py and diagnose_transfer.py get
-# `--help` only: each continues the demo's full-size run (runs/demo) and has no smaller size.
+# 2 model builds, 3 trainings, a served teacher), transfer_remedies ~150 and diagnose_transfer ~100
+# (load average 3.6; on `sopd demo --quick`'s data and models, `--quick`).
 SMOKE = [
     ("step_time.py", ["--size", "xs", "--rounds", "1", "--steps", "1", "--warmup", "0", "--batch-size", "2", "--samples", "1",
                       "--max-new-tokens", "4", "--records", "2", "--threads", "1", "--cache-dir", "tmp"], "SUMMARY step_time"),
@@ -68,6 +68,10 @@ SMOKE = [
                           "--requests", "2", "--clients", "1", "--replicas", "2", "--cache-dir", "models"], "SUMMARY zenoh/http typical"),
     ("reliability.py", ["--clients", "8", "--seconds", "2", "--warmup", "1", "--max-queue", "1", "--kills", "1", "--hostile", "13",
                         "--hostile-zenoh", "13", "--cache-dir", "models", "--write", "reliability.md"], "; must-hold "),
+    ("transfer_remedies.py", ["--quick", "--work", "work", "--rows", "^(sft-lr1e-3-375|sopd-batchdraw-mixed1-f0.25-lr3e-3-375)$",
+                              "--seeds", "0", "--max-steps", "1", "--eval-records", "2"], "| SOPD, a quarter of the steps on-policy"),
+    ("diagnose_transfer.py", ["--quick", "--work", "work", "--sections", "labels,privileged", "--labels", "4", "--label-steps", "1",
+                              "--privileged-records", "2", "--eval-records", "2"], "#### OPSD's teacher prompt"),
     ("corridor_probe.py", ["--work", "work", "--seeds", "0", "--row", "sopd=--method sopd --lr 1e-3", "--teacher-steps", "1",
                            "--warm-steps", "1", "--steps", "1", "--eval-records", "2"], "SUMMARY corridor probe, 1 seeds"),
     ("compare_methods.py", ["--quick", "--work", "work", "--rows", "^--method sopd$", "--seeds", "0", "--jobs", "1", "--eval-records", "2",

@@ -47,9 +47,9 @@ class DemoConfig:
 
     scenes: int = 2500  # labelled scenes synthesised: 80% training pool, 20% the test split
     validation: int = 100  # taken from the end of the training pool: the curves, never the test split
-    student_labelled: int = 200  # the student's labelled set: the first records of the pool
+    student_labelled: int = 50  # the student's labelled set: the first records of the pool (why 50: DECISIONS)
     unlabelled: int = 1000  # prompts without answers, for distillation
-    labelled_repeat: int = 5  # the labelled set's copies in the distillation data: about half its prompts
+    labelled_repeat: int = 5  # the labelled set's copies in data/distil (compare_methods' and the README's runs; SOPD's data has them once)
     image_size: int = 112
     balance: str = "uniform"  # six actions equally often: accuracy then means what it says
     teacher_size: str = "xs"
@@ -60,8 +60,9 @@ class DemoConfig:
     warm_lr: float = 3e-3
     steps: int = 375  # updates after the warm start, the same for SFT-only and SOPD: 3 passes over the prompts
     lr: float = 3e-3  # SOPD's; each student at the learning rate that did best for it at this budget
-    sft_lr: float = 1e-3  # (searched: docs/RESULTS.md, "The remedies at one budget")
-    on_policy_fraction: float = 0.25  # SOPD: the share of records trained on the student's own samples
+    sft_lr: float = 1e-3  # (searched: docs/RESULTS.md, "Distillation that lasts: the 50-label regime")
+    on_policy_fraction: float = 0.25  # SOPD: the share of steps trained on the student's own samples
+    on_policy_draw: str = "batch"  # drawn per micro-batch: a quarter of the steps sample, each its whole batch
     batch_size: int = 8
     samples_per_prompt: int = 2
     max_new_tokens: int = 160  # above the longest reference answer (117 tokens): no cut answers
@@ -298,10 +299,10 @@ def run_demo(cfg: DemoConfig, root: Path) -> dict:
             models["sopd"] = train_stage(
                 cfg, runs / "sopd", models["warm"], data,
                 ["--method", "sopd", "--lr", str(cfg.lr), "--max-steps", str(cfg.steps),
-                 "--on-policy-fraction", str(cfg.on_policy_fraction)],
+                 "--on-policy-fraction", str(cfg.on_policy_fraction), "--on-policy-draw", cfg.on_policy_draw],
                 f"4/5 SOPD student: {cfg.steps} steps from the warm start against the live teacher, on "
                 f"{n['student']} labelled + {n['unlabelled']} teacher-labelled prompts, "
-                f"{cfg.on_policy_fraction:.0%} of them on the student's own samples", teacher=url, curves=files["validation"])
+                f"{cfg.on_policy_fraction:.0%} of the steps on the student's own samples", teacher=url, curves=files["validation"])
         ends["sopd"] = lanes.submit(evaluate, "sopd")
         results = {"teacher": ends["teacher"].result(), **side.result(), "sopd": ends["sopd"].result()}
     return {"config": dataclasses.asdict(cfg), "results": results, "runs": {k: str(v) for k, v in models.items()},
@@ -388,7 +389,8 @@ def write_report(summary: dict, root: Path) -> Path:
         f"- student warm start: {cfg['warm_steps']} SFT steps at lr {cfg['warm_lr']} on {cfg['student_labelled']} labelled scenes;",
         f"- then {cfg['steps']} steps: SFT only on the same labelled scenes (lr {cfg['sft_lr']}), or SOPD (lr {cfg['lr']}) "
         f"against the served teacher on them and its answers to {cfg['unlabelled']} unlabelled prompts (`sopd teacher label`), "
-        f"{cfg['on_policy_fraction']:.0%} of the records each epoch on the student's own samples ({cfg['samples_per_prompt']} each).",
+        f"{cfg['on_policy_fraction']:.0%} of the {'steps' if cfg.get('on_policy_draw') == 'batch' else 'records each epoch'} "
+        f"on the student's own samples ({cfg['samples_per_prompt']} a prompt).",
         "- each stage's exact command is in its `stage.json` and at the top of its log (`runs/*.log`).", "",
         "## Figures", "",
         "![curves](figures/curves.png)", "",

@@ -382,7 +382,7 @@ def write_report(summary: dict, root: Path) -> Path:
         f"Wall time {summary['seconds']} s on this machine (cached stages are not redone).", "",
         table(results), "",
         *[f"- {v}" for v in verdict(results)],
-        f"- SOPD selected {summary['selected']:.1%} of answer tokens per step on average (tau auto)."
+        f"- SOPD selected {summary['selected']:.1%} of the answer tokens of its own samples per step on average (tau auto)."
         if summary["selected"] is not None else "- SOPD selected fraction: not logged.", "",
         "## What ran", "",
         f"- teacher: {cfg['teacher_steps']} SFT steps at lr {cfg['teacher_lr']} on the labelled pool;",

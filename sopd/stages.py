@@ -98,8 +98,11 @@ def train_rows(run_dir: Path, kind: str = "train") -> list[dict]:
 
 
 def mean_selected(run_dir: Path) -> float | None:
-    """The run's selected-token fraction, averaged over its logged steps (None when none logged it)."""
-    fracs = [r["selected_frac"] for r in train_rows(run_dir) if r.get("selected_frac") is not None]
+    """The run's selected-token fraction on the student's own samples, averaged over its logged
+    steps that sampled (None when none did). A step that trains on references keeps every position,
+    so with --on-policy-fraction < 1 it would only dilute what the mask selects."""
+    fracs = [r["selected_frac"] for r in train_rows(run_dir)
+             if r.get("selected_frac") is not None and r.get("sampled_frac", 1) != 0]
     return sum(fracs) / len(fracs) if fracs else None
 
 

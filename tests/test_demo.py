@@ -134,3 +134,16 @@ def test_distillation_on_unlabelled_prompts_only(tiny_student, teacher, scenes, 
     assert [r["step"] for r in rows] == [1, 2, 3]
     assert all(r["sft_loss"] is None and r["n_tokens"] > 0 and r["loss"] >= 0 for r in rows)
     assert any(r["n_selected"] > 0 for r in rows)
+
+
+def test_mean_selected_counts_only_the_steps_that_sampled(tmp_path):
+    """With --on-policy-fraction < 1 a step on references keeps every position (selected 1.0):
+    the demo's "SOPD selected X% of its own samples" averages the sampling steps only."""
+    rows = [{"kind": "train", "step": 1, "selected_frac": 1.0, "sampled_frac": 0.0},
+            {"kind": "train", "step": 2, "selected_frac": 0.2, "sampled_frac": 1.0},
+            {"kind": "train", "step": 3, "selected_frac": 0.3, "sampled_frac": 0.5},
+            {"kind": "eval", "step": 3, "task_accuracy": 0.5}]
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert stages.mean_selected(tmp_path) == pytest.approx(0.25)
+    (tmp_path / "metrics.jsonl").write_text(json.dumps(rows[0]) + "\n")
+    assert stages.mean_selected(tmp_path) is None

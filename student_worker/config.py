@@ -102,7 +102,7 @@ class TrainConfig:
     full_logprobs: bool = _f(False, "ask the teacher for full log-probs (exact divergence; small vocabularies only)")
 
     # ---- rollouts -------------------------------------------------------------------------------
-    on_policy_fraction: float = _f(1.0, "on-policy methods: the share of records with a reference answer (a label or a teacher's answer) that get the student's own samples; the others are trained on their reference, scored by the teacher (GKD's lmbda, drawn per record and epoch); unlabelled prompts are always sampled")
+    on_policy_fraction: float = _f(1.0, "on-policy methods: the share of records with a reference answer (a label or a teacher's answer) that get the student's own samples; the others are trained on their reference, scored by the teacher (GKD's lmbda, drawn as --on-policy-draw says); unlabelled prompts are always sampled")
     on_policy_draw: str = _f("batch", "how --on-policy-fraction is drawn: batch (each micro-batch, each epoch: its records with a reference all get the student's samples or none do, as TRL's GKD draws lmbda per step; the steps that sample generate their whole batch at once, the others nothing) | record (each record, each epoch: nearly every step generates a few answers)", choices=("batch", "record"))
     samples_per_prompt: int = _f(1, "n: answers sampled per prompt (sent in one teacher request)")
     sample_temperature: float = _f(1.0, "sampling temperature of the student's rollouts")

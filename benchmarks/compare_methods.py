@@ -1,9 +1,10 @@
 """The paper's comparison (its Tables 1-3) on the demo's task, from the same teacher and warm start.
 
-Every method the trainer has continues the demo's warm-started student for the same number of
-updates, over several seeds (the seed of the continuation: data order and rollouts), against the
-demo's SFT'd teacher served by one `sopd teacher serve` process. Each run is scored on the held-out
-test split with greedy answers. Rows:
+Every method the trainer has continues the demo's warm-started student with the demo's budget
+(`DemoConfig`: 375 updates, batch 8, lr 3e-3; SFT at its own searched lr, `sft_lr`), over several
+seeds (the seed of the continuation: data order and rollouts), against the demo's SFT'd teacher
+served by one `sopd teacher serve` process. Each run is scored on the held-out test split (the
+demo's 300 scenes) with greedy answers as soon as it has trained. Rows:
 
 - methods: SFT, off-policy KD (forward KL on the reference answers), OPD (reverse KL), on-policy
   forward KL, generalised JSD (beta 0.1 / 0.5 / 0.9), SKD (speculative KD), OPSD (on-policy
@@ -13,16 +14,19 @@ test split with greedy answers. Rows:
 - sweeps: tau 0.5 / 1.0 / 1.5 / 2.0 nats, lambda 1 / 2 / 4.
 
 A row's data and teacher follow from its method (`student_worker.loss.METHODS`), unless the row
-says otherwise: methods that need every record to have a reference answer (SFT, KD: off-policy;
-OPSD: the reference is its teacher's privileged context) train on the student's labelled set, the
-other on-policy methods on the labelled set (repeated) and the unlabelled prompts, as in the demo;
-a row marked `@unlabelled` sees the unlabelled prompts only. A method with a divergence gets the
-served teacher, unless the row names its own `--teacher` (OPSD's `--teacher self`: no service).
-Every row samples the same answers per prompt and has the same updates, lr and seeds. Every stage
-is cached (`sopd/stages.py`): rerunning the script redoes nothing that finished, so it resumes.
-The default work folder is the demo's, so it reuses the demo's data, teacher and warm start.
+says otherwise. SFT trains on the student's labelled set only (SFT-only: the same labels and
+updates as everyone). Every method with a teacher gets SOPD's data in the demo: the labelled set
+and the teacher's answers to the unlabelled prompts (`sopd teacher label`, the demo's stage 4);
+the on-policy methods also get SOPD's on-policy schedule (`--on-policy-fraction 0.25
+--on-policy-draw batch`: a quarter of the steps train on the student's own samples, the others
+on those references, TRL GKD's lmbda), so that across rows only the loss differs. A row marked
+`@unlabelled` sees the unlabelled prompts only, without the teacher's answers (every step
+samples). A method with a divergence gets the served teacher, unless the row names its own
+`--teacher` (OPSD's `--teacher self`: no service). Every stage is cached (`sopd/stages.py`):
+rerunning the script redoes nothing that finished, so it resumes. The default work folder is the
+demo's, so it reuses the demo's data, teacher, warm start and the teacher's answers.
 
-    .venv/bin/python benchmarks/compare_methods.py --seeds 0,1,2 --jobs 2 --write docs/RESULTS.md
+    .venv/bin/python benchmarks/compare_methods.py --seeds 0,1,2 --jobs 2 --rows TABLES_1_2 --write docs/RESULTS.md
     .venv/bin/python benchmarks/compare_methods.py --quick --work /tmp/cmp --rows opsd --seeds 0   # a row's command, at --quick's size
 
 Prints the tables and writes them (between markers) into --write, a plot next to it, and
@@ -49,7 +53,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from sopd import stages  # noqa: E402
-from sopd.demo import QUICK, DemoConfig, prepare_models, train_stage  # noqa: E402
+from sopd.demo import QUICK, DemoConfig, label_stage, prepare_models, train_stage  # noqa: E402
 from student_worker.loss import METHODS  # noqa: E402
 
 ROWS = [
@@ -89,6 +93,7 @@ TITLES = {"methods": "Table 1: methods", "ablations": "Table 2: ablations of SOP
           "tau": "Table 3a: entropy threshold tau (nats, tempered teacher)", "lambda": "Table 3b: temperature lambda",
           "remedies": "Table 4: distillation without labels (the 1,000 unlabelled prompts, no SFT term)"}
 UNLABELLED = "@unlabelled"  # a row marker: the run sees the unlabelled prompts only
+TABLES_1_2 = r"^--method (?!sopd --(tau|temperature))"  # --rows for Tables 1-2 (not the sweeps, not @unlabelled)
 BEGIN, END = "<!-- compare_methods:begin -->", "<!-- compare_methods:end -->"
 
 
@@ -97,13 +102,11 @@ def slug(flags: str) -> str:
 
 
 def row_data(flags: str, files: dict) -> Path:
-    """The row's training data: the `@unlabelled` prompts; else the labelled set for a method that
-    needs a reference in every record (off-policy, or privileged like OPSD); else the demo's
-    distillation data (labelled and unlabelled prompts)."""
+    """The row's training data: the `@unlabelled` prompts; the labelled set for SFT; else SOPD's
+    data in the demo (the labelled set and the teacher's answers to the unlabelled prompts)."""
     if flags.startswith(UNLABELLED):
         return files["distil"] / "unlabelled.jsonl"
-    method = METHODS[flag_value(flags, "--method")]
-    return files["student"] if not method.on_policy or method.privileged else files["distil"]
+    return files["student"] if not METHODS[flag_value(flags, "--method")].needs_teacher else files["sopd"]
 
 
 def flag_value(flags: str, name: str) -> str | None:
@@ -116,20 +119,32 @@ def row_command(cfg: DemoConfig, files: dict, flags: str, url: str) -> tuple[Pat
     served teacher when the method has a divergence and the row names no `--teacher` of its own
     (`--teacher self`), which then samples as many answers per prompt as the served rows do."""
     own = shlex.split(flags.removeprefix(UNLABELLED))
-    args = own + ["--lr", str(cfg.lr), "--max-steps", str(cfg.steps)]
-    needs = METHODS[flag_value(flags, "--method")].needs_teacher
+    method = METHODS[flag_value(flags, "--method")]
+    needs = method.needs_teacher
+    args = own + ["--lr", str(cfg.lr if needs else cfg.sft_lr), "--max-steps", str(cfg.steps)]
+    if method.on_policy and "--on-policy-fraction" not in own:
+        args += ["--on-policy-fraction", str(cfg.on_policy_fraction), "--on-policy-draw", cfg.on_policy_draw]
     if needs and "--teacher" in own:
         args += ["--samples-per-prompt", str(cfg.samples_per_prompt)]  # train_stage adds it with a served teacher
     return row_data(flags, files), args, url if needs and "--teacher" not in own else None
 
 
-def run_row(cfg: DemoConfig, work: Path, files: dict, warm: Path, flags: str, seed: int, url: str) -> Path:
-    folder = work / "compare" / "runs" / f"{slug(flags)}-seed{seed}"
+def train_row(cfg: DemoConfig, work: Path, files: dict, warm: Path, flags: str, seed: int, url: str) -> Path:
+    """One row's `sopd student train` stage for one seed: the trained model."""
     data, args, teacher = row_command(cfg, files, flags, url)
+    folder = work / "compare" / "runs" / f"{slug(flags)}-seed{seed}"
+    return train_stage(dataclasses.replace(cfg, seed=seed), folder, warm, data, args, "", teacher=teacher, quiet=True)
+
+
+def run_row(cfg: DemoConfig, work: Path, files: dict, warm: Path, flags: str, seed: int, url: str,
+            evaluator: stages.Evaluator) -> dict:
+    """Train one row for one seed and score it: its results.json entry."""
     t0 = time.monotonic()
-    model = train_stage(dataclasses.replace(cfg, seed=seed), folder, warm, data, args, "", teacher=teacher, quiet=True)
-    print(f"  done {flags} seed {seed} ({time.monotonic() - t0:.0f} s)", flush=True)
-    return model
+    model = train_row(cfg, work, files, warm, flags, seed, url)
+    folder = work / "compare" / "runs" / f"{slug(flags)}-seed{seed}"
+    r = evaluator(work / "compare" / "eval" / folder.name, model)
+    print(f"  done {flags} seed {seed}: Acc {r['accuracy']:.3f} ({time.monotonic() - t0:.0f} s)", flush=True)
+    return {**{k: r[k] for k in ("accuracy", "macro_f1", "per_cos", "rea_cos", "unparseable", "n")}, **run_facts(folder)}
 
 
 def run_facts(folder: Path) -> dict:
@@ -233,18 +248,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--work", type=Path, default=ROOT / "runs" / "demo", help="the demo's run folder (reused)")
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--rows", default=".*", help="regex on the row flags: run only those")
-    ap.add_argument("--steps", type=int, default=None, help="updates per run (default 100, at lr 3e-4)")
-    ap.add_argument("--eval-records", type=int, default=None, help="test records scored (default 200, the tables' as measured)")
+    ap.add_argument("--steps", type=int, default=None, help="updates per run (default the demo's, 375)")
+    ap.add_argument("--eval-records", type=int, default=None, help="test records scored (default the demo's, 300)")
     ap.add_argument("--jobs", type=int, default=2, help="training runs at once (one thread each)")
     ap.add_argument("--write", type=Path, default=None, help="markdown file to write the tables into (between markers)")
     ap.add_argument("--quick", action="store_true", help="the demo's --quick sizes (teacher, data, 2 updates): checks rows' commands run")
     args = ap.parse_args(argv)
     os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
     demo = QUICK if args.quick else DemoConfig()
-    # The tables' budget as measured (the demo's before the remedies: 100 updates at lr 3e-4 on the
-    # labels + unlabelled prompts); the rerun on the new defaults and teacher-labelled data is open.
-    cfg = dataclasses.replace(demo, steps=args.steps or (demo.steps if args.quick else 100), lr=3e-4,
-                              eval_records=args.eval_records or (demo.eval_records if args.quick else 200))
+    cfg = dataclasses.replace(demo, steps=args.steps or demo.steps, eval_records=args.eval_records or demo.eval_records)
     seeds = [int(s) for s in args.seeds.split(",")]
     t0 = time.monotonic()
     print(f"teacher and warm start in {args.work} (cached when the demo ran)", flush=True)
@@ -258,19 +270,17 @@ def main(argv: list[str] | None = None) -> int:
 
     from teacher_server.serve import teacher_process
 
-    with teacher_process(models["teacher"], log=work / "compare" / "teacher-serve.log", timeout=300) as url:
-        with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-            jobs = {(f, s): pool.submit(run_row, cfg, work, files, models["warm"], f, s, url) for f in todo for s in seeds}
-            trained = {key: job.result() for key, job in jobs.items()}
-
     results_path = work / "compare" / "results.json"
     results = json.loads(results_path.read_text()) if results_path.exists() else {}
-    for (flags, seed), model in trained.items():
-        folder = work / "compare" / "runs" / f"{slug(flags)}-seed{seed}"
-        r = evaluator(work / "compare" / "eval" / folder.name, model)
-        results[f"{flags}|{seed}"] = {**{k: r[k] for k in ("accuracy", "macro_f1", "per_cos", "rea_cos", "unparseable", "n")},
-                                      **run_facts(folder)}
-    results_path.write_text(json.dumps(results, indent=1) + "\n")
+    with teacher_process(models["teacher"], log=work / "compare" / "teacher-serve.log", timeout=300) as url:
+        # SOPD's data in the demo (cached when the demo ran): the teacher's answers beside the labels
+        files["sopd"] = label_stage(demo, work / "data" / "sopd", files, url)
+        with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+            jobs = {(f, s): pool.submit(run_row, cfg, work, files, models["warm"], f, s, url, evaluator)
+                    for f in todo for s in seeds}
+            for (flags, seed), job in jobs.items():  # in submission order; each saved as it lands
+                results[f"{flags}|{seed}"] = job.result()
+                results_path.write_text(json.dumps(results, indent=1) + "\n")
     text = tables(results, reference)
     print(text)
     if args.write:
@@ -279,8 +289,9 @@ def main(argv: list[str] | None = None) -> int:
         header = (f"Produced by `benchmarks/compare_methods.py` (last call: `{shlex.join(sys.argv[1:])}`) on "
                   f"{platform.machine()} ({os.cpu_count()} cores, CPU only), {time.strftime('%Y-%m-%d')}: "
                   f"seeds per row in the table, "
-                  f"{cfg.steps} updates per run from the demo's warm start, {reference['teacher']['n']} held-out test "
-                  f"scenes, greedy answers. Mean ± sample sd over seeds.\n\n![comparison](figures/{png.name})\n")
+                  f"{cfg.steps} updates per run from the demo's warm start (lr {cfg.lr}; SFT {cfg.sft_lr}), "
+                  f"{reference['teacher']['n']} held-out test scenes, greedy answers. Mean ± sample sd over seeds.\n\n"
+                  f"![comparison](figures/{png.name})\n")
         write_section(args.write, header + "\n" + text)
         print(f"-> {args.write} and {png}")
     print(f"SUMMARY {len(todo)} rows x {len(seeds)} seeds in {time.monotonic() - t0:.0f} s")

@@ -132,11 +132,14 @@ class Evaluator:
             from student_worker.task_eval import evaluate, write_outputs
 
             t0 = time.monotonic()
+            # One load at a time: transformers builds a model under process-wide patches of torch
+            # (meta-device init), so two threads loading at once can leave one with meta tensors.
             with self._loading:
                 if self._records is None:
                     self._records = load_records(self.data, limit=self.limit)
                     self._encoder = SentenceEncoder()
-            result = evaluate(load_model(str(model)), load_processor(str(model)), self._records,
+                hf, processor = load_model(str(model)), load_processor(str(model))
+            result = evaluate(hf, processor, self._records,
                               max_new_tokens=self.max_new_tokens, batch_size=self.batch_size, encoder=self._encoder,
                               progress=False)
             shutil.rmtree(folder, ignore_errors=True)

@@ -9,7 +9,9 @@ step already has, rollout statistics, against the run's own first steps:
 - repetition: the share of an answer's token 3-grams that repeat an earlier 3-gram of it;
 - truncation: the share of answers that hit max_new_tokens without EOS;
 - student NLL: the mean -log q(y) of the sampled tokens, an estimate of the student's entropy
-  (a collapse drives it towards 0, a blow-up above the baseline);
+  (a collapse drives it towards 0). Alone it is no symptom: a student distilled from a confident
+  teacher becomes confident too, which is what distillation is for (the demo's SOPD ran 300 healthy
+  steps below the band). It counts only beside another symptom;
 - parse rate: the share of answers the task parser reads (when a parser is configured).
 
 A step is *unhealthy* when any signal leaves its band around the baseline (the mean of the first
@@ -129,10 +131,10 @@ class CollapseGuard:
             reasons.append(f"repeated 3-grams {stats.repetition:.2f} (baseline {base.repetition:.2f})")
         if stats.truncated > base.truncated + self.max_truncation_rise:
             reasons.append(f"answers cut at max_new_tokens {stats.truncated:.2f} (baseline {base.truncated:.2f})")
-        if stats.nll is not None and base.nll is not None and base.nll > 0 and stats.nll < self.min_nll_ratio * base.nll:
-            reasons.append(f"student NLL {stats.nll:.3f} (baseline {base.nll:.3f}): sampling became deterministic")
         if stats.parse_rate is not None and base.parse_rate is not None and stats.parse_rate < base.parse_rate - self.max_parse_drop:
             reasons.append(f"parse rate {stats.parse_rate:.2f} (baseline {base.parse_rate:.2f})")
+        if reasons and stats.nll is not None and base.nll is not None and base.nll > 0 and stats.nll < self.min_nll_ratio * base.nll:
+            reasons.append(f"student NLL {stats.nll:.3f} (baseline {base.nll:.3f}): sampling became deterministic")
         self.unhealthy_run = self.unhealthy_run + 1 if reasons else 0
         return reasons, self.unhealthy_run >= self.patience
 

@@ -94,6 +94,21 @@ def test_guard_stays_quiet_on_healthy_rollouts():
         assert reasons == [] and not collapsed
 
 
+def test_a_confident_student_alone_is_healthy_a_confident_loop_is_not():
+    """The NLL falls as a student takes on a confident teacher's answers: that alone is what
+    distillation is for; beside a symptom (here the answers start to repeat) it is reported too."""
+    rng = np.random.default_rng(0)
+    guard = CollapseGuard(patience=3)
+    for _ in range(6):
+        guard.check(_healthy(rng))
+    confident = _healthy(rng)
+    confident.nll = 0.01
+    assert guard.check(confident) == ([], False)
+    confident.repetition = 0.9
+    reasons, _ = guard.check(confident)
+    assert [r.split()[0] for r in reasons] == ["repeated", "student"]
+
+
 def test_guard_fires_on_a_degenerate_rollout():
     rng = np.random.default_rng(0)
     guard = CollapseGuard(patience=3)

@@ -259,14 +259,17 @@ def run_rows(b: Bench, slugs: list[str], seeds: list[int] | None) -> None:
             teacher.__exit__(None, None, None)
 
 
-def fresh_split(b: Bench, test: Path, slugs: list[str], seeds: list[int] | None) -> tuple[dict, dict]:
-    """The same students scored on another test split (a `sopd data synth` from a seed the
-    project never used): (results like `remedies`, the teacher's and warm start's)."""
+def fresh_split(b: Bench, test: Path, slugs: list[str], seeds: list[int] | None, *,
+                name: str | None = None) -> tuple[dict, dict]:
+    """The same students scored on another split: a test split from a `sopd data synth` of a seed
+    the project never used, or (`name` "validation") the demo's validation split, where learning
+    rates are chosen. (results like `remedies`, the teacher's and warm start's)."""
 
+    name = name or test.parent.name
     evaluator = stages.Evaluator(test, limit=b.evaluator.limit, max_new_tokens=b.cfg.max_new_tokens)
     keep = ("accuracy", "macro_f1", "per_cos", "rea_cos", "unparseable", "n")
-    root = b.root / "eval-fresh" / test.parent.name
-    out = b.results.setdefault("remedies_fresh", {}).setdefault(test.parent.name, {})
+    root = b.root / "eval-fresh" / name
+    out = b.results.setdefault("remedies_fresh", {}).setdefault(name, {})
     reference = {}
     for name in ("teacher", "warm"):
         r = evaluator(root / name, b.models[name])
@@ -321,6 +324,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--eval-records", type=int, default=300, help="test scenes scored (default 300)")
     ap.add_argument("--fresh-test", type=Path, default=None,
                     help="also score the rows' students on this test file (a split from an unused seed)")
+    ap.add_argument("--validation", action="store_true",
+                    help="also score the rows' students on the demo's validation split (where learning rates are chosen)")
     ap.add_argument("--write", type=Path, default=None, help="markdown file to write the table into (between markers)")
     ap.add_argument("--quick", action="store_true",
                     help="on `sopd demo --quick`'s data and models, each row cut to --max-steps (a smoke run, not a result)")
@@ -351,6 +356,12 @@ def main(argv: list[str] | None = None) -> int:
         fresh, fresh_ref = fresh_split(b, args.fresh_test.resolve(), slugs or [s for s in ROWS if s in scored], seeds)
         text += (f"\n\nThe same students on a fresh test split (`{args.fresh_test.parent.name}`, "
                  f"{fresh_ref['teacher']['n']} scenes):\n\n" + table(fresh, fresh_ref))
+    if args.validation:
+        scored = {key.rsplit("|", 1)[0] for key in b.results.get("remedies_fresh", {}).get("validation", {})}
+        val, val_ref = fresh_split(b, b.files["validation"], slugs or [s for s in ROWS if s in scored], seeds,
+                                   name="validation")
+        text += (f"\n\nThe same students on the demo's validation split ({val_ref['teacher']['n']} scenes, the end of "
+                 f"the training pool; where a row's learning rate is chosen):\n\n" + table(val, val_ref))
     print(text)
     if args.write:
         write_section(args.write, text, BEGIN, END)

@@ -46,7 +46,7 @@ METHODS: dict[str, Method] = {
     # On a reference answer (a label or the teacher's own answer: the teacher is in distribution
     # there) forward KL, word-level KD's divergence: JSD is bounded, so it all but ignores the
     # positions where the student is confidently wrong, and on the teacher's answers it transferred
-    # less (docs/RESULTS.md, the remedies). The student's own samples keep the paper's JSD and mask.
+    # less (docs/RESULTS-200-labels.md, the remedies). The student's own samples keep the paper's JSD and mask.
     "sopd": Method("jsd", "entropy", on_policy=True, unselected_weight=0.1, sft_weight=1.0,
                    reference_divergence="forward_kl"),
     "opd": Method("reverse_kl", "all", on_policy=True),  # standard on-policy distillation

@@ -129,18 +129,21 @@ def row_command(cfg: DemoConfig, files: dict, flags: str, url: str) -> tuple[Pat
     return row_data(flags, files), args, url if needs and "--teacher" not in own else None
 
 
-def train_row(cfg: DemoConfig, work: Path, files: dict, warm: Path, flags: str, seed: int, url: str) -> Path:
-    """One row's `sopd student train` stage for one seed: the trained model."""
+def train_row(cfg: DemoConfig, work: Path, files: dict, warm: Path, flags: str, seed: int, url: str,
+              teacher_model: Path | None = None) -> Path:
+    """One row's `sopd student train` stage for one seed (`teacher_model`: the model behind `url`):
+    the trained model."""
     data, args, teacher = row_command(cfg, files, flags, url)
     folder = work / "compare" / "runs" / f"{slug(flags)}-seed{seed}"
-    return train_stage(dataclasses.replace(cfg, seed=seed), folder, warm, data, args, "", teacher=teacher, quiet=True)
+    return train_stage(dataclasses.replace(cfg, seed=seed), folder, warm, data, args, "", teacher=teacher,
+                       teacher_model=teacher_model if teacher else None, quiet=True)
 
 
-def run_row(cfg: DemoConfig, work: Path, files: dict, warm: Path, flags: str, seed: int, url: str,
+def run_row(cfg: DemoConfig, work: Path, files: dict, models: dict, flags: str, seed: int, url: str,
             evaluator: stages.Evaluator) -> dict:
     """Train one row for one seed and score it: its results.json entry."""
     t0 = time.monotonic()
-    model = train_row(cfg, work, files, warm, flags, seed, url)
+    model = train_row(cfg, work, files, models["warm"], flags, seed, url, models["teacher"])
     folder = work / "compare" / "runs" / f"{slug(flags)}-seed{seed}"
     r = evaluator(work / "compare" / "eval" / folder.name, model)
     print(f"  done {flags} seed {seed}: Acc {r['accuracy']:.3f} ({time.monotonic() - t0:.0f} s)", flush=True)
@@ -274,9 +277,9 @@ def main(argv: list[str] | None = None) -> int:
     results = json.loads(results_path.read_text()) if results_path.exists() else {}
     with teacher_process(models["teacher"], log=work / "compare" / "teacher-serve.log", timeout=300) as url:
         # SOPD's data in the demo (cached when the demo ran): the teacher's answers beside the labels
-        files["sopd"] = label_stage(demo, work / "data" / "sopd", files, url)
+        files["sopd"] = label_stage(demo, work / "data" / "sopd", files, url, models["teacher"])
         with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-            jobs = {(f, s): pool.submit(run_row, cfg, work, files, models["warm"], f, s, url, evaluator)
+            jobs = {(f, s): pool.submit(run_row, cfg, work, files, models, f, s, url, evaluator)
                     for f in todo for s in seeds}
             for (flags, seed), job in jobs.items():  # in submission order; each saved as it lands
                 results[f"{flags}|{seed}"] = job.result()

@@ -103,9 +103,12 @@ class Bench:
             tmp.write_text(json.dumps(self.results, indent=1) + "\n")
             tmp.replace(self.path)
 
-    def train(self, name: str, start: Path, data: Path, flags: list[str], *, seed: int = 0, teacher: str | None = None) -> Path:
+    def train(self, name: str, start: Path, data: Path, flags: list[str], *, seed: int = 0, teacher: str | None = None,
+              teacher_model: Path | None = None) -> Path:
+        """`teacher_model`: the model served at `teacher`, so that the stage's cache knows its weights."""
         cfg = dataclasses.replace(self.cfg, seed=seed)
-        return train_stage(cfg, self.root / "runs" / name, start, data, flags, name, teacher=teacher, quiet=True)
+        return train_stage(cfg, self.root / "runs" / name, start, data, flags, name, teacher=teacher,
+                           teacher_model=teacher_model, quiet=True)
 
 
 # ---- identity ---------------------------------------------------------------------------------
@@ -152,7 +155,7 @@ def identity(b: Bench, steps: int = 20) -> None:
             for method in ("kd", "jsd"):
                 flags = ["--method", method, "--lr", str(b.cfg.lr), "--max-steps", str(steps), "--sft-weight", "0"]
                 data = labelled if method == "kd" else b.files["distil"]  # kd needs references
-                trained = b.train(f"identity-{who}-{method}", model, data, flags, teacher=url)
+                trained = b.train(f"identity-{who}-{method}", model, data, flags, teacher=url, teacher_model=model)
                 rows = stages.train_rows(b.root / "runs" / f"identity-{who}-{method}")
                 out[f"{who}|{method}"] = {"before": before, "after": b.eval(f"identity-{who}-{method}", trained),
                                           "loss_first": rows[0]["loss"], "loss_max": max(r["loss"] for r in rows),

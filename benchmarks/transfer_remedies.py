@@ -195,7 +195,8 @@ def more_teacher_answers(b: Bench, url: str, files: dict[str, Path]) -> Path:
                        "--seed", str(EXTRA_SEED), "--balance", "uniform", "--size", "112"], quiet=True)
     label = ["teacher", "label", "--data", str(synth / "unlabelled.jsonl"), "--out", str(synth / "labelled" / "teacher.jsonl"),
              "--max-new-tokens", str(b.cfg.max_new_tokens), "--workers", "16"]
-    stages.run(synth / "labelled", [*label[:2], "--teacher", url, *label[2:]], key=label, quiet=True)
+    stages.run(synth / "labelled", [*label[:2], "--teacher", url, *label[2:]], key=label, quiet=True,
+               inputs={"SERVED-TEACHER": b.models["teacher"]})
     folder = b.work / "data" / "teacher_answers_3k"
     if not (folder / "extra.jsonl").exists():
         folder.mkdir(parents=True, exist_ok=True)
@@ -250,7 +251,8 @@ def run_rows(b: Bench, slugs: list[str], seeds: list[int] | None) -> None:
             t0 = time.monotonic()
             start = b.models["warm"] if row.start is None else stages.model_of(b.root / "runs" / f"remedy-{row.start}-seed{seed}")
             model = b.train(run, start, files[row.data], list(row.flags), seed=seed,
-                            teacher=url if row.needs_teacher else None)
+                            teacher=url if row.needs_teacher else None,
+                            teacher_model=b.models["teacher"] if row.needs_teacher else None)
             out[f"{slug}|{seed}"] = {**b.eval(run, model), "seconds": round(time.monotonic() - t0)}
             b.save()
             print(f"{slug} seed {seed}: Acc {out[f'{slug}|{seed}']['accuracy']:.3f}", flush=True)

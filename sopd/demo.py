@@ -134,10 +134,11 @@ def _say(msg: str) -> None:
 
 
 def train_stage(cfg: DemoConfig, folder: Path, model: Path, data: Path, flags: list[str], title: str, *,
-                teacher: str | None = None, curves: Path | None = None, eval_every: int | None = None,
-                quiet: bool = False, stream: bool = True) -> Path:
+                teacher: str | None = None, teacher_model: Path | None = None, curves: Path | None = None,
+                eval_every: int | None = None, quiet: bool = False, stream: bool = True) -> Path:
     """One `sopd student train` stage with the demo's common flags; returns the trained model.
-    `teacher` is the served teacher's URL (kept out of the cache key: it changes per run);
+    `teacher` is the served teacher's URL (kept out of the cache key: it changes per run), and
+    `teacher_model` the model it serves (in the key by its weights: a retrained teacher redoes the stage);
     `curves` is the validation file the task figures are logged on, every `eval_every` steps
     (default the config's). `stream=False` prints the command but sends the output to its log only
     (a stage running beside another that streams)."""
@@ -151,11 +152,13 @@ def train_stage(cfg: DemoConfig, folder: Path, model: Path, data: Path, flags: l
     if teacher is not None:
         args += ["--teacher", teacher, "--samples-per-prompt", str(cfg.samples_per_prompt)]
         key += ["--teacher", "SERVED-TEACHER", "--samples-per-prompt", str(cfg.samples_per_prompt)]
+    served = {"SERVED-TEACHER": teacher_model} if teacher_model is not None else None
     if not quiet:
         log = folder.parent / f"{folder.name}.log"
-        state = "cached, not redone" if stages.cached(folder, key) else "running" if stream else f"running beside, log {log}"
+        fresh = stages.cached(folder, key, stages.model_inputs(key, served)) is None
+        state = "running" if fresh and stream else f"running beside, log {log}" if fresh else "cached, not redone"
         _say(f"{title} ({state}):\n       {shlex.join(['sopd', *args])}")
-    done = stages.run(folder, args, key=key, quiet=quiet or not stream)
+    done = stages.run(folder, args, key=key, quiet=quiet or not stream, inputs=served)
     if not quiet and not stream and not done["cached"]:
         _say(f"{title.split(':')[0]}: done in {done['seconds']:.0f} s")
     return stages.model_of(folder)
@@ -207,7 +210,7 @@ def prepare_models(cfg: DemoConfig, root: Path, *, quiet: bool = False) -> tuple
         return files, {"teacher": teacher, "warm": warm.result()}
 
 
-def label_stage(cfg: DemoConfig, folder: Path, files: dict[str, Path], url: str) -> Path:
+def label_stage(cfg: DemoConfig, folder: Path, files: dict[str, Path], url: str, teacher_model: Path) -> Path:
     """SOPD's data: the teacher's greedy answers to the unlabelled prompts (`sopd teacher label`,
     marked as the teacher's, so they get no SFT term) beside the student's labelled scenes, once.
     Every prompt then has a reference; `--on-policy-fraction` decides, per record and epoch,
@@ -221,7 +224,8 @@ def label_stage(cfg: DemoConfig, folder: Path, files: dict[str, Path], url: str)
             "--max-new-tokens", str(cfg.max_new_tokens)]
     _say(f"4/5 the teacher answers the {sum(1 for _ in open(files['distil'] / 'unlabelled.jsonl'))} unlabelled prompts:\n"
          f"       {shlex.join(['sopd', *args[:2], '--teacher', url, *args[2:]])}")
-    stages.run(folder, [*args[:2], "--teacher", url, *args[2:]], key=args, quiet=True)
+    stages.run(folder, [*args[:2], "--teacher", url, *args[2:]], key=args, quiet=True,
+               inputs={"SERVED-TEACHER": teacher_model})
     labelled = files["student"].read_text().splitlines()
     (folder / "student.jsonl").write_text("".join(_rebase(line, files["student"].parent, folder) + "\n" for line in labelled))
     return folder
@@ -293,7 +297,7 @@ def run_demo(cfg: DemoConfig, root: Path) -> dict:
         with teacher_process(models["teacher"], log=root / "teacher-serve.log", timeout=300) as url:
             _say(f"teacher ready at {url}")
             _query(url, files)
-            data = label_stage(cfg, root / "data" / "sopd", files, url)
+            data = label_stage(cfg, root / "data" / "sopd", files, url, models["teacher"])
             while not warm_ready.wait(5):
                 if side.done():  # the student's lane failed before its warm start: raise its error
                     side.result()
@@ -303,7 +307,8 @@ def run_demo(cfg: DemoConfig, root: Path) -> dict:
                  "--on-policy-fraction", str(cfg.on_policy_fraction), "--on-policy-draw", cfg.on_policy_draw],
                 f"4/5 SOPD student: {cfg.steps} steps from the warm start against the live teacher, on "
                 f"{n['student']} labelled + {n['unlabelled']} teacher-labelled prompts, "
-                f"{cfg.on_policy_fraction:.0%} of the steps on the student's own samples", teacher=url, curves=files["validation"])
+                f"{cfg.on_policy_fraction:.0%} of the steps on the student's own samples", teacher=url,
+                teacher_model=models["teacher"], curves=files["validation"])
         ends["sopd"] = lanes.submit(evaluate, "sopd")
         results = {"teacher": ends["teacher"].result(), **side.result(), "sopd": ends["sopd"].result()}
     return {"config": dataclasses.asdict(cfg), "results": results, "runs": {k: str(v) for k, v in models.items()},

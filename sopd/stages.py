@@ -1,9 +1,14 @@
 """The distillation pipeline as cached stages, each one real `sopd` command line in a child process.
 
 A stage is a folder and a command. When the folder's `stage.json` records the same command as
-finished, the stage is not run again: that is how `sopd demo` reuses its data and teacher between
-runs, and how `benchmarks/compare_methods.py` resumes. A stage whose command changed (or that never
-finished) is wiped and run anew, so a cached result always belongs to the command shown.
+finished, on the same input models, the stage is not run again: that is how `sopd demo` reuses its
+data and teacher between runs, and how `benchmarks/compare_methods.py` resumes. A stage whose
+command changed (or that never finished) is wiped and run anew, so a cached result always belongs
+to the command shown. Input models are named by path in a command, and a path can be retrained in
+place (the SFT-only stage with another lr writes the same `step_000375/model`), so each model
+folder a command names, and each served model a caller names (`inputs`), enters the cache by its
+weights' fingerprint (`fingerprint`). A record written before fingerprints were kept has none and
+is taken as it is.
 
 Children run with OMP_NUM_THREADS=1 unless the caller set it: the tiny models gain nothing from a
 second thread, and two single-threaded children on two cores run about twice as fast as two
@@ -25,27 +30,60 @@ from pathlib import Path
 STAGE_FILE = "stage.json"
 
 
+def fingerprint(model: Path) -> str:
+    """What a model folder's weights are, in 16 hex digits: the hash of its checkpoint's manifest
+    (which holds every file's sha256) when it has one, else of its weights and config files."""
+    import hashlib
+
+    model = Path(model)
+    manifest = model.parent / "manifest.json"
+    h = hashlib.sha256()
+    if manifest.is_file():
+        h.update(manifest.read_bytes())
+    else:
+        for f in sorted([*model.glob("*.safetensors"), *model.glob("config.json")]):
+            h.update(f.name.encode())
+            with open(f, "rb") as fh:
+                for chunk in iter(lambda: fh.read(1 << 20), b""):
+                    h.update(chunk)
+    return h.hexdigest()[:16]
+
+
+def model_inputs(args: list[str], extra: dict[str, Path] | None = None) -> dict[str, str]:
+    """{path or name: fingerprint} of the model folders ARGS name (a folder with a config.json and
+    weights) and of the EXTRA models (e.g. the one behind a served teacher's URL)."""
+    found = {a: Path(a) for a in args if (Path(a) / "config.json").is_file() and any(Path(a).glob("*.safetensors"))}
+    return {name: fingerprint(path) for name, path in {**found, **(extra or {})}.items()}
+
+
 class StageError(RuntimeError):
     """A stage's command exited non-zero; the message holds the command and its log's tail."""
 
 
-def cached(folder: Path, args: list[str]) -> dict | None:
-    """The finished record of this stage, or None when it must run."""
+def cached(folder: Path, args: list[str], inputs: dict[str, str] | None = None) -> dict | None:
+    """The finished record of this stage, or None when it must run. `inputs`: the fingerprints of
+    its input models (default: those ARGS name, `model_inputs`)."""
     path = Path(folder) / STAGE_FILE
     if not path.is_file():
         return None
     record = json.loads(path.read_text())
-    return record if record.get("command") == args and record.get("returncode") == 0 else None
+    if record.get("command") != args or record.get("returncode") != 0:
+        return None
+    inputs = model_inputs(args) if inputs is None else inputs
+    return record if "inputs" not in record or record["inputs"] == inputs else None
 
 
 def run(folder: Path, args: list[str], *, key: list[str] | None = None, log: Path | None = None,
-        quiet: bool = False) -> dict:
+        quiet: bool = False, inputs: dict[str, Path] | None = None) -> dict:
     """`sopd ARGS` once for `folder`: skipped when cached, else the folder is emptied and the command
     run. `key` stands for the command in the cache where ARGS hold something that changes between
-    runs (a server's port). Output goes to the terminal (quiet=False) and to `log` (default FOLDER.log)."""
+    runs (a server's port); `inputs` names models the command reaches by other means (the model
+    behind a served teacher's URL). Output goes to the terminal (quiet=False) and to `log` (default
+    FOLDER.log)."""
     folder = Path(folder)
     key = key or args
-    done = cached(folder, key)
+    fingerprints = model_inputs(key, inputs)
+    done = cached(folder, key, fingerprints)
     if done is not None:
         return {**done, "cached": True}
     shutil.rmtree(folder, ignore_errors=True)
@@ -73,12 +111,13 @@ def run(folder: Path, args: list[str], *, key: list[str] | None = None, log: Pat
     if code != 0:
         tail = log.read_text(encoding="utf-8")[-3000:]
         raise StageError(f"`sopd {shlex.join(args)}` exited with {code} (log {log}):\n{tail}")
-    return {**mark_done(folder, key, time.monotonic() - t0), "cached": False}
+    return {**mark_done(folder, key, time.monotonic() - t0, fingerprints), "cached": False}
 
 
-def mark_done(folder: Path, key: list[str], seconds: float) -> dict:
-    """Record `key` as finished in FOLDER (for stages that run in this process)."""
-    record = {"command": key, "returncode": 0, "seconds": round(seconds, 1)}
+def mark_done(folder: Path, key: list[str], seconds: float, inputs: dict[str, str] | None = None) -> dict:
+    """Record `key` as finished in FOLDER, on `inputs` (default those KEY names: `model_inputs`)."""
+    inputs = model_inputs(key) if inputs is None else inputs
+    record = {"command": key, "returncode": 0, "seconds": round(seconds, 1), "inputs": inputs}
     (Path(folder) / STAGE_FILE).write_text(json.dumps(record, indent=1) + "\n")
     return record
 

@@ -86,6 +86,39 @@ def test_a_stage_runs_once_per_command_and_reruns_when_it_changes(tmp_path):
     assert stages.cached(tmp_path / "bad", ["data", "synth"]) is None
 
 
+def test_a_stage_reruns_when_a_model_it_reads_is_retrained_in_place(tmp_path):
+    """A model named by path can change under the same path (a stage rerun with another lr writes
+    the same step folder): the cache holds its weights' fingerprint, named in the command or passed
+    as the model behind a served URL, and a record from before fingerprints is taken as it is."""
+    model = tmp_path / "run" / "step_000010" / "model"
+    model.mkdir(parents=True)
+    (model / "config.json").write_text("{}")
+    (model / "model.safetensors").write_bytes(b"weights one")
+    key = ["eval", "--model", str(model), "--data", "test.jsonl"]
+    (tmp_path / "eval").mkdir()
+    stages.mark_done(tmp_path / "eval", key, 1.0)
+    assert stages.cached(tmp_path / "eval", key) is not None
+    (model / "model.safetensors").write_bytes(b"weights two")
+    assert stages.cached(tmp_path / "eval", key) is None
+    (model.parent / "manifest.json").write_text('{"files": {"model/model.safetensors": {"sha256": "ab"}}}')
+    stages.mark_done(tmp_path / "eval", key, 1.0)
+    (model / "model.safetensors").write_bytes(b"weights three")  # a checkpoint's manifest speaks for it
+    assert stages.cached(tmp_path / "eval", key) is not None
+    (model.parent / "manifest.json").write_text('{"files": {"model/model.safetensors": {"sha256": "cd"}}}')
+    assert stages.cached(tmp_path / "eval", key) is None
+    legacy = {"command": key, "returncode": 0, "seconds": 1.0}
+    (tmp_path / "eval" / stages.STAGE_FILE).write_text(json.dumps(legacy))
+    assert stages.cached(tmp_path / "eval", key) is not None
+
+    folder = tmp_path / "synth"  # a model behind a URL: the served teacher of a labels stage
+    args = ["data", "synth", "--out", str(folder), "--n", "2", "--size", "32"]
+    first = stages.run(folder, args, quiet=True, inputs={"SERVED-TEACHER": model})
+    again = stages.run(folder, args, quiet=True, inputs={"SERVED-TEACHER": model})
+    (model.parent / "manifest.json").write_text('{"files": {"model/model.safetensors": {"sha256": "ef"}}}')
+    retrained = stages.run(folder, args, quiet=True, inputs={"SERVED-TEACHER": model})
+    assert (first["cached"], again["cached"], retrained["cached"]) == (False, True, False)
+
+
 def test_the_verdict_compares_models_scene_by_scene():
     """The demo's verdict is the paired test: two models that differ on few scenes are resolved
     by a difference that two independent accuracies would call noise."""

@@ -76,54 +76,55 @@ ROWS: dict[str, Row] = {
                                  _flags("sft", 1e-3, 125), "sft-lr1e-3"),
     # three passes over the teacher's answers (375 updates), SFT-only at the same budget
     "sft-lr1e-3-375": Row("SFT-only, lr 1e-3, 375 updates", "labelled", _flags("sft", 1e-3, 375), seeds=(0, 1, 2, 3, 4)),
-    "sft-lr3e-3-375": Row("SFT-only, lr 3e-3, 375 updates", "labelled", _flags("sft", 3e-3, 375)),
+    # the baseline of the 375-update rows: its lr chosen on the validation split (`--validation`)
+    "sft-lr3e-3-375": Row("SFT-only, lr 3e-3, 375 updates", "labelled", _flags("sft", 3e-3, 375), seeds=(0, 1, 2)),
     "sft-lr3e-4-375": Row("SFT-only, lr 3e-4, 375 updates", "labelled", _flags("sft", 3e-4, 375)),
     "sft-lr1e-3-375-constant": Row("SFT-only, lr 1e-3 constant (no decay), 375 updates", "labelled",
                                    _flags("sft", 1e-3, 375, "--schedule", "constant")),
     "kd-tanswers-lr3e-3-375": Row("KD on the teacher's answers (no labels), lr 3e-3, 375 updates", "teacher_answers",
-                                  _flags("kd", 3e-3, 375), "sft-lr1e-3-375", seeds=(0, 1, 2)),
+                                  _flags("kd", 3e-3, 375), "sft-lr3e-3-375", seeds=(0, 1, 2)),
     "kd-tanswers-lr3e-3-625": Row("KD on the teacher's answers (no labels), lr 3e-3, 625 updates (five passes)", "teacher_answers",
-                                  _flags("kd", 3e-3, 625), "sft-lr1e-3-375"),
+                                  _flags("kd", 3e-3, 625), "sft-lr3e-3-375"),
     "sopd-mixed-f0.25-lr1e-3-375": Row("SOPD, a quarter on-policy, on the labels x5 + the teacher's answers, lr 1e-3, 375 updates "
                                        "(run before references were kept whole: the mask applied to them too)",
-                                       "mixed", _flags("sopd", 1e-3, 375, "--on-policy-fraction", "0.25", "--on-policy-draw", "record", "--reference-divergence", "jsd"), "sft-lr1e-3-375"),
+                                       "mixed", _flags("sopd", 1e-3, 375, "--on-policy-fraction", "0.25", "--on-policy-draw", "record", "--reference-divergence", "jsd"), "sft-lr3e-3-375"),
     "sopd-mixed-f0.25-lr3e-3-375": Row("SOPD, a quarter on-policy, on the labels x5 + the teacher's answers, lr 3e-3, 375 updates",
-                                       "mixed", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--on-policy-draw", "record", "--reference-divergence", "jsd"), "sft-lr1e-3-375",
+                                       "mixed", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--on-policy-draw", "record", "--reference-divergence", "jsd"), "sft-lr3e-3-375",
                                        seeds=(0, 1)),
     # taking the last row apart: no on-policy share; no labels; the on-policy share without labels
     "sopd-mixed-f0-lr3e-3-375": Row("SOPD's loss on the references only (no samples), labels x5 + the teacher's answers, lr 3e-3",
-                                    "mixed", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0", "--reference-divergence", "jsd"), "sft-lr1e-3-375"),
+                                    "mixed", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0", "--reference-divergence", "jsd"), "sft-lr3e-3-375"),
     "kd-mixed-lr3e-3-375": Row("KD on the labels x5 + the teacher's answers, lr 3e-3", "mixed",
-                               _flags("kd", 3e-3, 375), "sft-lr1e-3-375"),
+                               _flags("kd", 3e-3, 375), "sft-lr3e-3-375"),
     "sopd-tanswers-f0.25-lr3e-3-375": Row("SOPD, a quarter on-policy, on the teacher's answers only (no labels, no SFT term), lr 3e-3",
                                           "teacher_answers", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--on-policy-draw", "record", "--sft-weight", "0", "--reference-divergence", "jsd"),
-                                          "sft-lr1e-3-375"),
+                                          "sft-lr3e-3-375"),
     "sopd-tanswers-f0-lr3e-3-375": Row("SOPD's loss (JSD) on the teacher's answers only, no samples, lr 3e-3",
                                        "teacher_answers", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0", "--sft-weight", "0", "--reference-divergence", "jsd"),
-                                       "sft-lr1e-3-375"),
+                                       "sft-lr3e-3-375"),
     "sopd-tanswers-f0.25-prefix0.4-lr3e-3-375": Row(
         "SOPD, a quarter on-policy, the samples supervised on their first 40% only, on the teacher's answers, lr 3e-3",
         "teacher_answers", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--on-policy-draw", "record", "--sft-weight", "0", "--distill-prefix", "0.4", "--reference-divergence", "jsd"),
-        "sft-lr1e-3-375"),
+        "sft-lr3e-3-375"),
     # the divergence, the largest step above: forward KL with the on-policy quarter; JSD at lambda 1
     "fkl-tanswers-f0.25-lr3e-3-375": Row("forward KL, a quarter on-policy, on the teacher's answers (no labels), lr 3e-3",
                                          "teacher_answers", _flags("fkl", 3e-3, 375, "--on-policy-fraction", "0.25", "--on-policy-draw", "record"),
-                                         "sft-lr1e-3-375", seeds=(0, 1)),
+                                         "sft-lr3e-3-375", seeds=(0, 1)),
     "sopd-tanswers-f0-t1-lr3e-3-375": Row("SOPD's loss (JSD) at lambda 1 on the teacher's answers only, no samples, lr 3e-3",
                                           "teacher_answers", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0", "--sft-weight", "0",
-                                                                    "--temperature", "1", "--reference-divergence", "jsd"), "sft-lr1e-3-375"),
+                                                                    "--temperature", "1", "--reference-divergence", "jsd"), "sft-lr3e-3-375"),
     # Rows above marked --reference-divergence jsd ran before sopd's references got forward KL.
     # SOPD as it ships: forward KL on the references (the teacher's answers), the paper's JSD and
     # mask on the student's own samples (a quarter of the records each epoch)
     "sopd-refkl-tanswers-f0.25-lr3e-3-375": Row(
         "SOPD (forward KL on references, JSD + mask on samples), a quarter on-policy, the teacher's answers (no labels, no SFT term)",
-        "teacher_answers", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--on-policy-draw", "record", "--sft-weight", "0"), "sft-lr1e-3-375"),
+        "teacher_answers", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--on-policy-draw", "record", "--sft-weight", "0"), "sft-lr3e-3-375"),
     "sopd-refkl-mixed-f0.25-lr3e-3-375": Row(
         "SOPD (forward KL on references, JSD + mask on samples), a quarter on-policy, labels x5 + the teacher's answers",
-        "mixed", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--on-policy-draw", "record"), "sft-lr1e-3-375"),
+        "mixed", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--on-policy-draw", "record"), "sft-lr3e-3-375"),
     # more prompts for the teacher to answer: 3,000 instead of 1,000, one pass at the same budget
     "kd-tanswers3k-lr3e-3-375": Row("KD on the teacher's answers to 3,000 prompts (no labels), lr 3e-3, 375 updates (one pass)",
-                                    "teacher_answers_3k", _flags("kd", 3e-3, 375), "sft-lr1e-3-375"),
+                                    "teacher_answers_3k", _flags("kd", 3e-3, 375), "sft-lr3e-3-375"),
     "kd-tanswers3k-lr3e-3-1125": Row("KD on the teacher's answers to 3,000 prompts (no labels), lr 3e-3, 1,125 updates (three passes)",
                                      "teacher_answers_3k", _flags("kd", 3e-3, 1125), "sft-lr3e-3-1125", seeds=(0, 1, 2)),
     "sopd-refkl-mixed1-3k-f0.25-lr3e-3-1125": Row(
@@ -142,19 +143,19 @@ ROWS: dict[str, Row] = {
     # the shipped SOPD row with the rollouts one step ahead (--async-rollouts 1): its s/step and whether it costs accuracy
     "sopd-refkl-mixed1-f0.25-lr3e-3-375-async": Row(
         "SOPD as it ships (the labels once + the teacher's answers), the rollouts one step ahead (`--async-rollouts 1`)",
-        "mixed1", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--on-policy-draw", "record", "--async-rollouts", "1"), "sft-lr1e-3-375"),
+        "mixed1", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--on-policy-draw", "record", "--async-rollouts", "1"), "sft-lr3e-3-375"),
     "kd-tconfident-lr3e-3-375": Row("KD on the teacher's confident half of its answers (no labels), lr 3e-3, 375 updates",
-                                    "teacher_confident", _flags("kd", 3e-3, 375), "sft-lr1e-3-375"),
+                                    "teacher_confident", _flags("kd", 3e-3, 375), "sft-lr3e-3-375"),
     "kd-tanswers-t1-lr3e-3-375": Row("KD at lambda 1 on the teacher's answers (no labels), lr 3e-3, 375 updates",
-                                     "teacher_answers", _flags("kd", 3e-3, 375, "--temperature", "1"), "sft-lr1e-3-375"),
+                                     "teacher_answers", _flags("kd", 3e-3, 375, "--temperature", "1"), "sft-lr3e-3-375"),
     "sopd-refkl-mixed1-f0.25-lr3e-3-375": Row(
         "SOPD (forward KL on references, JSD + mask on samples), a quarter on-policy, the labels once + the teacher's answers",
-        "mixed1", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--on-policy-draw", "record"), "sft-lr1e-3-375", seeds=(0, 1, 2, 3, 4)),
+        "mixed1", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--on-policy-draw", "record"), "sft-lr3e-3-375", seeds=(0, 1, 2, 3, 4)),
     # the on-policy share drawn per micro-batch (TRL's GKD draws lmbda per step): a quarter of the
     # steps sample their whole batch at once, the others none; the same share, fewer generate calls
     "sopd-batchdraw-mixed1-f0.25-lr3e-3-375": Row(
         "SOPD, a quarter of the steps on-policy (`--on-policy-draw batch`), the labels once + the teacher's answers",
-        "mixed1", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--on-policy-draw", "batch"), "sft-lr1e-3-375",
+        "mixed1", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--on-policy-draw", "batch"), "sft-lr3e-3-375",
         seeds=(0, 1, 2)),
     "sopd-batchdraw-mixed1-3k-f0.25-lr3e-3-1125": Row(
         "SOPD, a quarter of the steps on-policy (`--on-policy-draw batch`), the labels once + the teacher's answers to 3,000 prompts, 1,125 updates",
@@ -353,14 +354,14 @@ def main(argv: list[str] | None = None) -> int:
             f"{reference['teacher']['n']} test scenes, greedy answers; mean ± sample sd over seeds.\n\n"
             + table(b.results.get("remedies", {}), reference))
     if args.fresh_test:
-        # Without --rows, only the rows already scored there: scoring every row is hours.
+        # The rows already scored there and those of --rows (scoring every row is hours).
         scored = {key.rsplit("|", 1)[0] for key in b.results.get("remedies_fresh", {}).get(args.fresh_test.parent.name, {})}
-        fresh, fresh_ref = fresh_split(b, args.fresh_test.resolve(), slugs or [s for s in ROWS if s in scored], seeds)
+        fresh, fresh_ref = fresh_split(b, args.fresh_test.resolve(), [s for s in ROWS if s in scored or s in slugs], seeds)
         text += (f"\n\nThe same students on a fresh test split (`{args.fresh_test.parent.name}`, "
                  f"{fresh_ref['teacher']['n']} scenes):\n\n" + table(fresh, fresh_ref))
     if args.validation:
         scored = {key.rsplit("|", 1)[0] for key in b.results.get("remedies_fresh", {}).get("validation", {})}
-        val, val_ref = fresh_split(b, b.files["validation"], slugs or [s for s in ROWS if s in scored], seeds,
+        val, val_ref = fresh_split(b, b.files["validation"], [s for s in ROWS if s in scored or s in slugs], seeds,
                                    name="validation")
         text += (f"\n\nThe same students on the demo's validation split ({val_ref['teacher']['n']} scenes, the end of "
                  f"the training pool; where a row's learning rate is chosen):\n\n" + table(val, val_ref))

@@ -61,7 +61,7 @@ class DemoConfig:
     steps: int = 375  # updates after the warm start, the same for SFT-only and SOPD: 3 passes over the prompts
     lr: float = 3e-3  # SOPD's; each student at the learning rate that did best for it at this budget
     sft_lr: float = 3e-3  # SFT-only's, searched over 3e-4 / 1e-3 / 3e-3 and chosen on the validation split
-    # (docs/RESULTS.md, "Distillation that lasts": 0.500 against 1e-3's 0.470, every seed ahead)
+    # (docs/RESULTS.md, "Distillation that lasts": 0.500 ± 0.010 against 1e-3's 0.475 ± 0.013)
     on_policy_fraction: float = 0.25  # SOPD: the share of steps trained on the student's own samples
     on_policy_draw: str = "batch"  # drawn per micro-batch: a quarter of the steps sample, each its whole batch
     batch_size: int = 8

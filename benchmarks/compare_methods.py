@@ -28,6 +28,7 @@ demo's, so it reuses the demo's data, teacher, warm start and the teacher's answ
 
     .venv/bin/python benchmarks/compare_methods.py --seeds 0,1,2 --jobs 2 --rows TABLES_1_2 --write docs/RESULTS.md
     .venv/bin/python benchmarks/compare_methods.py --quick --work /tmp/cmp --rows opsd --seeds 0   # a row's command, at --quick's size
+    .venv/bin/python benchmarks/compare_methods.py --tables-only --write docs/RESULTS.md     # the tables of the runs so far
 
 Prints the tables and writes them (between markers) into --write, a plot next to it, and
 WORK/compare/results.json.
@@ -36,6 +37,7 @@ WORK/compare/results.json.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import os
@@ -255,6 +257,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--eval-records", type=int, default=None, help="test records scored (default the demo's, 300)")
     ap.add_argument("--jobs", type=int, default=2, help="training runs at once (one thread each)")
     ap.add_argument("--write", type=Path, default=None, help="markdown file to write the tables into (between markers)")
+    ap.add_argument("--tables-only", action="store_true",
+                    help="train nothing: print (and --write) the tables of the runs in WORK/compare/results.json")
     ap.add_argument("--quick", action="store_true", help="the demo's --quick sizes (teacher, data, 2 updates): checks rows' commands run")
     args = ap.parse_args(argv)
     os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
@@ -269,15 +273,16 @@ def main(argv: list[str] | None = None) -> int:
     work = args.work
     reference = {n: evaluator(work / "compare" / "eval" / n, models[n]) for n in ("teacher", "warm")}
     pattern = re.compile(args.rows)
-    todo = list(dict.fromkeys(f for _, _, f in ROWS if pattern.search(f)))
+    todo = [] if args.tables_only else list(dict.fromkeys(f for _, _, f in ROWS if pattern.search(f)))
 
     from teacher_server.serve import teacher_process
 
     results_path = work / "compare" / "results.json"
     results = json.loads(results_path.read_text()) if results_path.exists() else {}
-    with teacher_process(models["teacher"], log=work / "compare" / "teacher-serve.log", timeout=300) as url:
-        # SOPD's data in the demo (cached when the demo ran): the teacher's answers beside the labels
-        files["sopd"] = label_stage(demo, work / "data" / "sopd", files, url, models["teacher"])
+    with (teacher_process(models["teacher"], log=work / "compare" / "teacher-serve.log", timeout=300)
+          if todo else contextlib.nullcontext()) as url:
+        if todo:  # SOPD's data in the demo (cached when the demo ran): the teacher's answers beside the labels
+            files["sopd"] = label_stage(demo, work / "data" / "sopd", files, url, models["teacher"])
         with ThreadPoolExecutor(max_workers=args.jobs) as pool:
             jobs = {(f, s): pool.submit(run_row, cfg, work, files, models, f, s, url, evaluator)
                     for f in todo for s in seeds}

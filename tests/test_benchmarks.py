@@ -80,6 +80,7 @@ SMOKE = [
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(600)  # the subprocess's own bound: a smoke run of ~2 min took over 300 s on loaded cores
 @pytest.mark.parametrize("script,args,expect", SMOKE, ids=[s for s, _, _ in SMOKE])
 def test_benchmark_smoke_run_at_its_smallest_size(script, args, expect, tmp_path):
     if script == "vs_trl.py":

@@ -26,7 +26,8 @@ samples). A method with a divergence gets the served teacher, unless the row nam
 rerunning the script redoes nothing that finished, so it resumes. The default work folder is the
 demo's, so it reuses the demo's data, teacher, warm start and the teacher's answers.
 
-    .venv/bin/python benchmarks/compare_methods.py --seeds 0,1,2 --jobs 2 --rows TABLES_1_2 --write docs/RESULTS.md
+    .venv/bin/python benchmarks/compare_methods.py --seeds 0,1,2 --jobs 2 --rows '^--method (?!sopd --(tau|temperature))' \
+        --write docs/RESULTS.md     # Tables 1-2 (not the sweeps, not the @unlabelled rows)
     .venv/bin/python benchmarks/compare_methods.py --quick --work /tmp/cmp --rows opsd --seeds 0   # a row's command, at --quick's size
     .venv/bin/python benchmarks/compare_methods.py --tables-only --write docs/RESULTS.md     # the tables of the runs so far
 
@@ -95,7 +96,6 @@ TITLES = {"methods": "Table 1: methods", "ablations": "Table 2: ablations of SOP
           "tau": "Table 3a: entropy threshold tau (nats, tempered teacher)", "lambda": "Table 3b: temperature lambda",
           "remedies": "Table 4: distillation without labels (the 1,000 unlabelled prompts, no SFT term)"}
 UNLABELLED = "@unlabelled"  # a row marker: the run sees the unlabelled prompts only
-TABLES_1_2 = r"^--method (?!sopd --(tau|temperature))"  # --rows for Tables 1-2 (not the sweeps, not @unlabelled)
 BEGIN, END = "<!-- compare_methods:begin -->", "<!-- compare_methods:end -->"
 
 

@@ -157,6 +157,12 @@ ROWS: dict[str, Row] = {
         "SOPD, a quarter of the steps on-policy (`--on-policy-draw batch`), the labels once + the teacher's answers",
         "mixed1", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--on-policy-draw", "batch"), "sft-lr3e-3-375",
         seeds=(0, 1, 2)),
+    # compare_methods' Table 2 put SOPD without its anchors ahead of SOPD (2.4 SE): the same row here,
+    # for the fresh split's verdict
+    "sopd-noanchor-batchdraw-mixed1-f0.25-lr3e-3-375": Row(
+        "SOPD without its anchors (w 0, no SFT term), a quarter of the steps on-policy, the labels once + the teacher's answers",
+        "mixed1", _flags("sopd", 3e-3, 375, "--on-policy-fraction", "0.25", "--on-policy-draw", "batch",
+                         "--unselected-weight", "0", "--sft-weight", "0"), "sft-lr3e-3-375", seeds=(0, 1, 2)),
     "sopd-batchdraw-mixed1-3k-f0.25-lr3e-3-1125": Row(
         "SOPD, a quarter of the steps on-policy (`--on-policy-draw batch`), the labels once + the teacher's answers to 3,000 prompts, 1,125 updates",
         "mixed1_3k", _flags("sopd", 3e-3, 1125, "--on-policy-fraction", "0.25", "--on-policy-draw", "batch"), "sft-lr3e-3-1125",

@@ -155,7 +155,7 @@ def train_stage(cfg: DemoConfig, folder: Path, model: Path, data: Path, flags: l
     served = {"SERVED-TEACHER": teacher_model} if teacher_model is not None else None
     if not quiet:
         log = folder.parent / f"{folder.name}.log"
-        fresh = stages.cached(folder, key, stages.model_inputs(key, served)) is None
+        fresh = stages.cached(folder, key, served) is None
         state = "running" if fresh and stream else f"running beside, log {log}" if fresh else "cached, not redone"
         _say(f"{title} ({state}):\n       {shlex.join(['sopd', *args])}")
     done = stages.run(folder, args, key=key, quiet=quiet or not stream, inputs=served)

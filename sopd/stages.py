@@ -60,17 +60,16 @@ class StageError(RuntimeError):
     """A stage's command exited non-zero; the message holds the command and its log's tail."""
 
 
-def cached(folder: Path, args: list[str], inputs: dict[str, str] | None = None) -> dict | None:
-    """The finished record of this stage, or None when it must run. `inputs`: the fingerprints of
-    its input models (default: those ARGS name, `model_inputs`)."""
+def cached(folder: Path, args: list[str], inputs: dict[str, Path] | None = None) -> dict | None:
+    """The finished record of this stage, or None when it must run. `inputs`: models the command
+    reaches by other means than a path in ARGS (`run`)."""
     path = Path(folder) / STAGE_FILE
     if not path.is_file():
         return None
     record = json.loads(path.read_text())
     if record.get("command") != args or record.get("returncode") != 0:
         return None
-    inputs = model_inputs(args) if inputs is None else inputs
-    return record if "inputs" not in record or record["inputs"] == inputs else None
+    return record if "inputs" not in record or record["inputs"] == model_inputs(args, inputs) else None
 
 
 def run(folder: Path, args: list[str], *, key: list[str] | None = None, log: Path | None = None,
@@ -82,8 +81,7 @@ def run(folder: Path, args: list[str], *, key: list[str] | None = None, log: Pat
     FOLDER.log)."""
     folder = Path(folder)
     key = key or args
-    fingerprints = model_inputs(key, inputs)
-    done = cached(folder, key, fingerprints)
+    done = cached(folder, key, inputs)
     if done is not None:
         return {**done, "cached": True}
     shutil.rmtree(folder, ignore_errors=True)
@@ -111,13 +109,12 @@ def run(folder: Path, args: list[str], *, key: list[str] | None = None, log: Pat
     if code != 0:
         tail = log.read_text(encoding="utf-8")[-3000:]
         raise StageError(f"`sopd {shlex.join(args)}` exited with {code} (log {log}):\n{tail}")
-    return {**mark_done(folder, key, time.monotonic() - t0, fingerprints), "cached": False}
+    return {**mark_done(folder, key, time.monotonic() - t0, inputs), "cached": False}
 
 
-def mark_done(folder: Path, key: list[str], seconds: float, inputs: dict[str, str] | None = None) -> dict:
-    """Record `key` as finished in FOLDER, on `inputs` (default those KEY names: `model_inputs`)."""
-    inputs = model_inputs(key) if inputs is None else inputs
-    record = {"command": key, "returncode": 0, "seconds": round(seconds, 1), "inputs": inputs}
+def mark_done(folder: Path, key: list[str], seconds: float, inputs: dict[str, Path] | None = None) -> dict:
+    """Record `key` as finished in FOLDER, with the fingerprints of its input models (`model_inputs`)."""
+    record = {"command": key, "returncode": 0, "seconds": round(seconds, 1), "inputs": model_inputs(key, inputs)}
     (Path(folder) / STAGE_FILE).write_text(json.dumps(record, indent=1) + "\n")
     return record
 

@@ -280,10 +280,12 @@ def fresh_split(b: Bench, test: Path, slugs: list[str], seeds: list[int] | None,
     root = b.root / "eval-fresh" / name
     out = b.results.setdefault("remedies_fresh", {}).setdefault(name, {})
     reference = {}
-    for name in ("teacher", "warm"):
-        r = evaluator(root / name, b.models[name])
-        reference[name] = {k: r[k] for k in keep}
-    for slug in slugs:
+    for who in ("teacher", "warm"):
+        r = evaluator(root / who, b.models[who])
+        reference[who] = {k: r[k] for k in keep}
+    # the rows of --rows and those already scored here (scoring every row is hours)
+    scored = {key.rsplit("|", 1)[0] for key in out}
+    for slug in [s for s in ROWS if s in scored or s in slugs]:
         for seed in seeds or ROWS[slug].seeds:
             run = b.root / "runs" / f"remedy-{slug}-seed{seed}"
             if f"{slug}|{seed}" not in out and (run / "stage.json").exists():
@@ -359,18 +361,16 @@ def main(argv: list[str] | None = None) -> int:
             f"only), {time.strftime('%Y-%m-%d')}, from the demo's teacher and warm start; "
             f"{reference['teacher']['n']} test scenes, greedy answers; mean ± sample sd over seeds.\n\n"
             + table(b.results.get("remedies", {}), reference))
+    splits = []  # (file, name, how the table names it)
     if args.fresh_test:
-        # The rows already scored there and those of --rows (scoring every row is hours).
-        scored = {key.rsplit("|", 1)[0] for key in b.results.get("remedies_fresh", {}).get(args.fresh_test.parent.name, {})}
-        fresh, fresh_ref = fresh_split(b, args.fresh_test.resolve(), [s for s in ROWS if s in scored or s in slugs], seeds)
-        text += (f"\n\nThe same students on a fresh test split (`{args.fresh_test.parent.name}`, "
-                 f"{fresh_ref['teacher']['n']} scenes):\n\n" + table(fresh, fresh_ref))
+        name = args.fresh_test.parent.name
+        splits.append((args.fresh_test.resolve(), name, f"a fresh test split (`{name}`, {{n}} scenes)"))
     if args.validation:
-        scored = {key.rsplit("|", 1)[0] for key in b.results.get("remedies_fresh", {}).get("validation", {})}
-        val, val_ref = fresh_split(b, b.files["validation"], [s for s in ROWS if s in scored or s in slugs], seeds,
-                                   name="validation")
-        text += (f"\n\nThe same students on the demo's validation split ({val_ref['teacher']['n']} scenes, the end of "
-                 f"the training pool; where a row's learning rate is chosen):\n\n" + table(val, val_ref))
+        splits.append((b.files["validation"], "validation", "the demo's validation split ({n} scenes, the end of the "
+                       "training pool; where a row's learning rate is chosen)"))
+    for path, name, title in splits:
+        res, ref = fresh_split(b, path, slugs, seeds, name=name)
+        text += f"\n\nThe same students on {title.format(n=ref['teacher']['n'])}:\n\n" + table(res, ref)
     print(text)
     if args.write:
         write_section(args.write, text, BEGIN, END)

@@ -29,7 +29,10 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q -m "not slow"
 
+# The slow runs include benchmarks/vs_trl.py's smoke run, which needs TRL (the bench extra; never
+# a runtime dependency): installed here so that CI runs it rather than skipping it.
 test-slow: $(STAMP)
+	$(PY) -c "import trl" 2>/dev/null || $(PY) -m pip install -q -e '.[bench]'
 	$(PY) -m pytest -q -m slow
 
 bench: $(STAMP)

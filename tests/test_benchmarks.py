@@ -13,8 +13,10 @@ that changes under it fails the suite, not the next person who runs it.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import runpy
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -79,6 +81,28 @@ SMOKE = [
 ]
 
 
+def _run_in_own_group(cmd: list[str], *, cwd: Path, env: dict, timeout: float) -> subprocess.CompletedProcess:
+    """`subprocess.run` in a session of its own, whose every process is killed once the script has
+    exited or timed out: a script that starts `sopd teacher serve` or trainers leaves no orphan
+    behind (subprocess.run would kill the script only). Output goes to files, not pipes, so a
+    child still holding them open does not keep the test waiting."""
+    with open(cwd / "stdout.txt", "w+") as out, open(cwd / "stderr.txt", "w+") as err:
+        proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=out, stderr=err, text=True, start_new_session=True)
+        try:
+            proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            pass
+        finally:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)  # the script, if it ran past, and what it left running
+            proc.wait()
+        out.seek(0), err.seek(0)
+        stdout, stderr = out.read(), err.read()
+    if proc.returncode == -signal.SIGKILL:
+        pytest.fail(f"{Path(cmd[1]).name} ran past {timeout:.0f} s; its output's tail:\n{(stdout + stderr)[-3000:]}")
+    return subprocess.CompletedProcess(cmd, proc.returncode, stdout, stderr)
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(600)  # the subprocess's own bound: a smoke run of ~2 min took over 300 s on loaded cores
 @pytest.mark.parametrize("script,args,expect", SMOKE, ids=[s for s, _, _ in SMOKE])
@@ -87,8 +111,8 @@ def test_benchmark_smoke_run_at_its_smallest_size(script, args, expect, tmp_path
         pytest.importorskip("trl", reason="vs_trl.py needs the bench extra (pip install -e '.[bench]')")
     (tmp_path / "tmp").mkdir()  # tempfile's folders (`--cache-dir tmp`, work folders) under tmp_path too
     env = {**os.environ, "OMP_NUM_THREADS": "1", "TOKENIZERS_PARALLELISM": "false", "HF_HUB_OFFLINE": "1", "TMPDIR": str(tmp_path / "tmp")}
-    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / script), *args], cwd=tmp_path, env=env,
-                          capture_output=True, text=True, timeout=600)
+    proc = _run_in_own_group([sys.executable, str(ROOT / "benchmarks" / script), *args], cwd=tmp_path, env=env,
+                             timeout=570)
     # reliability.py exits 1 when one of its must-hold lines fails; at smoke size on loaded cores
     # its timing lines (refusals, memory) can, and that is its verdict, not rot: the smoke run
     # asks that it ran to its summary

@@ -215,11 +215,20 @@ class ShardedBatches:
         pos = self.position
         if pos.batch >= self.batches_per_epoch:
             pos.epoch, pos.batch = pos.epoch + 1, 0
-        start = pos.batch * self.global_batch + self.rank * self.batch_size
-        indices = self.permutation(pos.epoch)[start : start + self.batch_size].tolist()
-        epoch = pos.epoch
+        epoch, indices = pos.epoch, self._indices(pos.epoch, pos.batch)
         pos.batch += 1
         return epoch, indices
+
+    def peek(self) -> list[int]:
+        """This rank's record indices of the batch `next` returns next, without advancing (what
+        the trainer renders ahead)."""
+        pos = self.position
+        wraps = pos.batch >= self.batches_per_epoch
+        return self._indices(pos.epoch + 1 if wraps else pos.epoch, 0 if wraps else pos.batch)
+
+    def _indices(self, epoch: int, batch: int) -> list[int]:
+        start = batch * self.global_batch + self.rank * self.batch_size
+        return self.permutation(epoch)[start : start + self.batch_size].tolist()
 
     def state_dict(self) -> dict:
         return self.position.to_dict()

@@ -65,6 +65,16 @@ def load_image(data: bytes) -> Image.Image:
         return img.convert("RGB")
 
 
+def _decoded(record: Record, j: int, data: bytes) -> Image.Image:
+    """Image j of the record, or a DataError naming the record and the file (PIL's own message
+    names neither)."""
+    try:
+        return load_image(data)
+    except (OSError, ValueError) as e:  # PIL's UnidentifiedImageError is an OSError
+        where = record.images[j] if j < len(record.images) else f"image {j} of the request"
+        raise DataError(f"{record.source}: {where} is not an image PIL can read ({type(e).__name__})") from e
+
+
 def render_prompt(record: Record, processor, image_bytes: Sequence[bytes] | None = None) -> StudentPrompt:
     """Apply the student's chat template (with the generation prompt) and its image processor.
     image_bytes: the images of the record's image parts, when they are not files (the student's
@@ -79,7 +89,7 @@ def render_prompt(record: Record, processor, image_bytes: Sequence[bytes] | None
     if not vision:
         ids = processor(text, add_special_tokens=False, return_tensors="pt")["input_ids"][0]
         return StudentPrompt(record.index, ids, None, None, None)
-    enc = processor(text=[text], images=[load_image(d) for d in data] or None, return_tensors="pt")
+    enc = processor(text=[text], images=[_decoded(record, j, d) for j, d in enumerate(data)] or None, return_tensors="pt")
     return StudentPrompt(
         index=record.index,
         input_ids=enc["input_ids"][0],
@@ -88,6 +98,38 @@ def render_prompt(record: Record, processor, image_bytes: Sequence[bytes] | None
         image_grid_thw=enc.get("image_grid_thw"),
         image_bytes=data,
     )
+
+
+class PromptPrefetch:
+    """Prompts of a stream of batches (the trainer's, the evaluation's chunks), each batch's
+    rendered on a thread of its own while the batch before it generates (and trains), as a
+    DataLoader worker collates ahead. Rendering (chat template, image
+    decoding and the image processor: ~9 ms a prompt for the tiny students, ~15% of a rollout of 32
+    tokens) then leaves the step's critical path wherever a core has slack. It reads no weights and
+    no RNG, so a prefetched prompt is the one `render_prompt` gives in line; at most one batch is
+    held ahead (pixel values of a large dataset would not fit in memory, so nothing is cached),
+    and a batch that was not prefetched (the first, one after a rewind) renders in line."""
+
+    def __init__(self, records: Sequence[Record], processor):
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.records, self.processor = records, processor
+        self.pool = ThreadPoolExecutor(1, thread_name_prefix="sopd-render")
+        self.pending: dict = {}  # record index -> Future[StudentPrompt]
+
+    def take(self, indices: Sequence[int], then: Sequence[int] = ()) -> list[StudentPrompt]:
+        """The prompts of `indices` (an error of one is raised here, as in line); then starts
+        rendering `then`, the next batch's."""
+        futures = [self.pending.pop(i, None) for i in indices]
+        prompts = [f.result() if f is not None else render_prompt(self.records[i], self.processor)
+                   for i, f in zip(indices, futures)]
+        for f in self.pending.values():  # rendered for a batch that did not come (a rewind)
+            f.cancel()
+        self.pending = {i: self.pool.submit(render_prompt, self.records[i], self.processor) for i in dict.fromkeys(then)}
+        return prompts
+
+    def close(self) -> None:
+        self.pool.shutdown(wait=True, cancel_futures=True)
 
 
 def reference_answer(record: Record, tokenizer, eos_id: int) -> list[int]:

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from student_worker.data import Record, load_records
-from student_worker.rollout import SamplingConfig, StudentPrompt, generate, render_prompt, tokenizer_of
+from student_worker.rollout import PromptPrefetch, SamplingConfig, StudentPrompt, generate, tokenizer_of
 from student_worker.student import eos_and_pad
 from task import metrics
 from task.answer import ACTIONS, parse_answer
@@ -167,15 +167,18 @@ def greedy_texts(model, processor, records: list[Record], *, max_new_tokens: int
         from tqdm import tqdm
 
         bar = tqdm(total=len(records), desc="eval", unit="answer", dynamic_ncols=True, file=sys.stderr)
+    prefetch = PromptPrefetch(records, processor)  # the next chunk renders while this one generates
     try:
         for start in range(0, len(records), batch_size):
-            chunk = records[start : start + batch_size]
-            prompts = [render_prompt(r, processor) for r in chunk]
+            chunk = list(range(start, min(start + batch_size, len(records))))
+            upcoming = range(start + batch_size, min(start + 2 * batch_size, len(records)))
+            prompts = prefetch.take(chunk, then=upcoming)
             for ids in greedy_answers(model, prompts, max_new_tokens, eos_ids, pad_id, suppress):
                 texts.append(tokenizer.decode(ids, skip_special_tokens=True))
             if bar is not None:
                 bar.update(len(chunk))
     finally:
+        prefetch.close()
         if bar is not None:
             bar.close()
         model.train(was_training)

@@ -55,13 +55,13 @@ from student_worker.metrics import MetricsLogger, NullLogger, StepTotals, plot_c
 from student_worker.pipeline import RolloutAhead
 from student_worker.rollout import (
     MicroBatch,
+    PromptPrefetch,
     SamplingConfig,
     answer_logits,
     build_answer_batch,
     generate,
     is_vision_processor,
     reference_answer,
-    render_prompt,
     rollout_seed,
     tokenizer_of,
 )
@@ -87,6 +87,7 @@ class Recipe:
         self.dist = dist_utils.info()
         self.stop_requested = False
         self.scorer: TeacherScorer | None = None  # None: a method without a teacher (sft)
+        self.prompts: PromptPrefetch | None = None  # set with the processor (setup 3)
         self.ahead = RolloutAhead(pipeline=False)  # --pipeline, --async-rollouts: set with the student (setup 5)
         self.log = NullLogger()
         self._old_handlers: dict = {}
@@ -156,6 +157,7 @@ class Recipe:
         from models.loading import load_processor, model_info
 
         self.processor = load_processor(self.cfg.model)
+        self.prompts = PromptPrefetch(self.records, self.processor)
         self.tokenizer = tokenizer_of(self.processor)
         if self.needs_images and not is_vision_processor(self.processor):
             raise DataError(f"the data has images but the student {self.cfg.model} is text-only")
@@ -318,7 +320,7 @@ class Recipe:
             #    rollout thread with --pipeline / --async-rollouts 1 (pipeline.py); writes only
             #    the rollout's fields of its step's `totals`.
             epoch, indices = self.batches.next()
-            mb = self._rollout(epoch, indices, totals)
+            mb = self._rollout(epoch, indices, totals, upcoming=self.batches.peek())
             if self.scorer is not None:
                 self.scorer.submit(mb, self.records)
             return epoch, mb
@@ -416,11 +418,9 @@ class Recipe:
 
     # ---- the pieces of a step ----------------------------------------------------------------
 
-    def _rollout(self, epoch: int, indices: list[int], totals: StepTotals) -> MicroBatch:
+    def _rollout(self, epoch: int, indices: list[int], totals: StepTotals, upcoming: list[int] = ()) -> MicroBatch:
         t0 = time.perf_counter()
-        # Rendered each time, not cached: pixel values of a large dataset would not fit in memory,
-        # and decoding a few images per step costs little next to sampling.
-        prompts = [render_prompt(self.records[i], self.processor) for i in indices]
+        prompts = self.prompts.take(indices, then=upcoming)  # `upcoming` renders while this batch generates
         own = [p for p in prompts if self._samples_own(epoch, p.index, indices[0])] if self.cfg.on_policy else []
         if own:
             seeds = [rollout_seed(self.cfg.seed, epoch, p.index) for p in own]
@@ -502,6 +502,8 @@ class Recipe:
         for sig, old in self._old_handlers.items():
             signal.signal(sig, old)
         self.ahead.close()
+        if self.prompts is not None:
+            self.prompts.close()
         if self.scorer is not None:
             self.scorer.close()
         self.log.close()

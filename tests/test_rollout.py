@@ -5,7 +5,9 @@ answer may hold are never sampled, even by a student whose weights want nothing 
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import re
 import shutil
 
 import pytest
@@ -14,8 +16,9 @@ from student_fixtures import data_dir, make_config, teacher, train_records  # no
 
 from models.loading import load_model, load_processor
 from models.special_tokens import forbidden_answer_ids
-from student_worker.data import load_records
+from student_worker.data import DataError, load_records
 from student_worker.rollout import (
+    PromptPrefetch,
     RowSampler,
     SamplingConfig,
     answer_logits,
@@ -62,6 +65,52 @@ def test_batched_generation_equals_the_one_prompt_path(role, tiny_student, tiny_
     assert greedy == [generate(model, [p], sampling, None)[0] for p in prompts]
     with pytest.raises(ValueError, match="2 seeds for 3 prompts"):
         generate(model, prompts, sampling, seeds[:2])
+
+
+def test_prefetched_prompts_are_the_prompts_rendered_in_line(tiny_student, data_dir, tmp_path, monkeypatch):
+    """`PromptPrefetch` renders the next batch on its own thread: every prompt it hands out equals
+    `render_prompt`'s in line (ids, image tensors, bytes), whether prefetched or not (the first
+    batch, a batch after a rewind); a record that fails to render fails at `take`, with the
+    in-line error."""
+    import threading
+
+    from student_worker import rollout
+
+    processor = load_processor(tiny_student)
+    records = load_records(data_dir / "train.jsonl")
+    threads, real = [], rollout.render_prompt
+
+    def recorded(record, proc, *a):
+        threads.append(threading.current_thread().name.split("_")[0])
+        return real(record, proc, *a)
+
+    monkeypatch.setattr(rollout, "render_prompt", recorded)
+    prefetch = PromptPrefetch(records, processor)
+    try:
+        for batch, then in (([0, 1], [2, 3]), ([2, 3], [4, 0]), ([1, 5], [])):  # the third: [1, 5] was not prefetched
+            threads.clear()
+            got = prefetch.take(batch, then=then)
+            for prompt, i in zip(got, batch, strict=True):
+                want = real(records[i], processor)
+                assert prompt.index == want.index == records[i].index and prompt.image_bytes == want.image_bytes
+                for name in ("input_ids", "mm_token_type_ids", "pixel_values", "image_grid_thw"):
+                    assert torch.equal(getattr(prompt, name), getattr(want, name)), name
+            prefetch.pool.submit(lambda: None).result()  # the renders of `then` have been run
+            inline = [t for t in threads if t != "sopd-render"]
+            assert len(inline) == (2 if batch != [2, 3] else 0) and threads.count("sopd-render") == len(then)
+        (tmp_path / "junk.png").write_bytes(b"not an image")
+        bad = [records[0], dataclasses.replace(records[1], images=(tmp_path / "junk.png",))]
+        with pytest.raises(DataError, match=f"{re.escape(bad[1].source)}: .*junk.png is not an image") as in_line:
+            real(bad[1], processor)
+        failing = PromptPrefetch(bad, processor)
+        try:
+            failing.take([0], then=[1])
+            with pytest.raises(DataError, match=re.escape(str(in_line.value))):
+                failing.take([1])
+        finally:
+            failing.close()
+    finally:
+        prefetch.close()
 
 
 def test_generation_runs_without_dropout(tiny_student, data_dir):

@@ -97,6 +97,19 @@ def test_ranks_split_the_global_batch_of_one_process():
         assert not set(parts[0][1]) & set(parts[1][1])
 
 
+@pytest.mark.parametrize("world,rank", [(1, 0), (2, 1)])
+def test_peek_is_what_next_returns_next_and_does_not_advance(world, rank):
+    """The trainer renders `peek`'s batch ahead: it must be the batch `next` then gives, across an
+    epoch's end, and leave the stream where it was."""
+    s = ShardedBatches(n_records=10, batch_size=2, world_size=world, rank=rank, seed=5)
+    twin = ShardedBatches(n_records=10, batch_size=2, world_size=world, rank=rank, seed=5)
+    for _ in range(3 * s.batches_per_epoch + 1):
+        ahead = s.peek()
+        assert s.peek() == ahead and s.position == twin.position  # nothing moved
+        epoch, indices = s.next()
+        assert indices == ahead and (epoch, indices) == twin.next()
+
+
 def test_position_resumes_the_same_stream():
     s = ShardedBatches(n_records=9, batch_size=2, seed=1)
     for _ in range(5):

@@ -305,6 +305,29 @@ def test_pipelined_micro_batches_equal_the_sequential_step(tiny_student, teacher
         assert a["loss"] == pytest.approx(b["loss"], rel=1e-6) and a["grad_norm"] == pytest.approx(b["grad_norm"], rel=1e-6)
 
 
+def test_each_batch_after_the_first_is_rendered_ahead_on_its_own_thread(tiny_student, teacher, data_dir, tmp_path, monkeypatch):
+    """The trainer renders batch i+1 (`ShardedBatches.peek`) on the render thread while batch i
+    generates: with the rollouts in line, only the first batch's prompts render on the main
+    thread, and every prompt of every step is rendered exactly once."""
+    from student_worker import rollout
+
+    where, real = [], rollout.render_prompt
+
+    def recorded(record, *a, **k):
+        where.append((threading.current_thread().name.split("_")[0], record.index))
+        return real(record, *a, **k)
+
+    monkeypatch.setattr(rollout, "render_prompt", recorded)
+    cfg = make_config(tiny_student, teacher.url, data_dir, tmp_path / "run", max_steps=3, pipeline=False)
+    assert train(cfg) == 0
+    batches = ShardedBatches(len(load_records(data_dir / "train.jsonl")), cfg.batch_size, seed=cfg.seed)
+    steps = [batches.next()[1] for _ in range(3)]
+    rollouts = [(t, i) for t, i in where if t in ("MainThread", "sopd-render")]
+    assert [i for t, i in rollouts if t == "MainThread"] == steps[0]
+    # the 3 steps' prompts, and the 4th batch's prefetched as the last step began (never used)
+    assert [i for t, i in rollouts if t == "sopd-render"] == steps[1] + steps[2] + batches.peek()
+
+
 def _checksum(model) -> float:
     with torch.no_grad():
         return float(sum(p.double().sum() for p in model.parameters()))

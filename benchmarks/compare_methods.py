@@ -131,25 +131,33 @@ def row_command(cfg: DemoConfig, files: dict, flags: str, url: str) -> tuple[Pat
     return row_data(flags, files), args, url if needs and "--teacher" not in own else None
 
 
+def run_folder(work: Path, flags: str, seed: int) -> Path:
+    """Where one row's run for one seed trains (its evaluation goes to the same name under eval/)."""
+    return work / "compare" / "runs" / f"{slug(flags)}-seed{seed}"
+
+
 def train_row(cfg: DemoConfig, work: Path, files: dict, warm: Path, flags: str, seed: int, url: str,
               teacher_model: Path | None = None) -> Path:
     """One row's `sopd student train` stage for one seed (`teacher_model`: the model behind `url`):
     the trained model."""
     data, args, teacher = row_command(cfg, files, flags, url)
-    folder = work / "compare" / "runs" / f"{slug(flags)}-seed{seed}"
-    return train_stage(dataclasses.replace(cfg, seed=seed), folder, warm, data, args, "", teacher=teacher,
-                       teacher_model=teacher_model if teacher else None, quiet=True)
+    return train_stage(dataclasses.replace(cfg, seed=seed), run_folder(work, flags, seed), warm, data, args, "",
+                       teacher=teacher, teacher_model=teacher_model if teacher else None, quiet=True)
 
 
 def run_row(cfg: DemoConfig, work: Path, files: dict, models: dict, flags: str, seed: int, url: str,
-            evaluator: stages.Evaluator) -> dict:
-    """Train one row for one seed and score it: its results.json entry."""
+            evaluator: stages.Evaluator, fresh: stages.Evaluator | None = None) -> dict:
+    """Train one row for one seed and score it (and on the fresh split, `fresh`): its results.json entry."""
     t0 = time.monotonic()
     model = train_row(cfg, work, files, models["warm"], flags, seed, url, models["teacher"])
-    folder = work / "compare" / "runs" / f"{slug(flags)}-seed{seed}"
+    folder = run_folder(work, flags, seed)
     r = evaluator(work / "compare" / "eval" / folder.name, model)
-    print(f"  done {flags} seed {seed}: Acc {r['accuracy']:.3f} ({time.monotonic() - t0:.0f} s)", flush=True)
-    return {**{k: r[k] for k in ("accuracy", "macro_f1", "per_cos", "rea_cos", "unparseable", "n")}, **run_facts(folder)}
+    entry = {**{k: r[k] for k in ("accuracy", "macro_f1", "per_cos", "rea_cos", "unparseable", "n")}, **run_facts(folder)}
+    if fresh is not None:
+        entry["fresh_accuracy"] = fresh(work / "compare" / "eval-fresh" / folder.name, model)["accuracy"]
+    also = f", fresh split {entry['fresh_accuracy']:.3f}" if fresh is not None else ""
+    print(f"  done {flags} seed {seed}: Acc {r['accuracy']:.3f}{also} ({time.monotonic() - t0:.0f} s)", flush=True)
+    return entry
 
 
 def run_facts(folder: Path) -> dict:
@@ -175,25 +183,33 @@ def runs_of(results: dict, flags: str) -> list[dict]:
     return [v for k, v in sorted(results.items()) if k.rsplit("|", 1)[0] == flags]
 
 
-def tables(results: dict, reference: dict) -> str:
+def tables(results: dict, reference: dict, fresh: dict | None = None) -> str:
+    """The markdown tables; `fresh`: the teacher's and the warm start's results on the fresh split,
+    which adds the column of every row's accuracy there (its runs' `fresh_accuracy`)."""
     out = []
+    extra = " Acc, fresh split |" if fresh else ""
     for table, title in TITLES.items():
         out += [f"### {title}", "",
-                "| method | flags | seeds | Acc | macro-F1 | Per-cos | Rea-cos | unparseable | selected | wall s/run |",
-                "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+                "| method | flags | seeds | Acc |" + extra + " macro-F1 | Per-cos | Rea-cos | unparseable | selected | wall s/run |",
+                "|---|---|---:|---:|" + ("---:|" if fresh else "") + "---:|---:|---:|---:|---:|---:|"]
         for name in ("teacher", "warm"):
             r = reference[name]
-            out.append(f"| {name_of(name)} | | | {r['accuracy']:.3f} | {r['macro_f1']:.3f} | {r['per_cos']:.3f} | "
+            cell = f" {fresh[name]['accuracy']:.3f} |" if fresh else ""
+            out.append(f"| {name_of(name)} | | | {r['accuracy']:.3f} |{cell} {r['macro_f1']:.3f} | {r['per_cos']:.3f} | "
                        f"{r['rea_cos']:.3f} | {r['unparseable']}/{r['n']} | | |")
         for t, name, flags in ROWS:
             if t != table:
                 continue
             rs = runs_of(results, flags)
             if not rs:  # a row not run yet shows as one: the table lists every row of ROWS
-                out.append(f"| {name} | `{flags}` | 0 | not run yet | | | | | | |")
+                out.append(f"| {name} | `{flags}` | 0 | not run yet |" + (" |" if fresh else "") + " | | | | | |")
                 continue
             unparsed = fmt([r["unparseable"] / r["n"] for r in rs], 2)
-            out.append(f"| {name} | `{flags}` | {len(rs)} | {fmt([r['accuracy'] for r in rs])} | {fmt([r['macro_f1'] for r in rs])} | "
+            cell = ""
+            if fresh:
+                scored = [r["fresh_accuracy"] for r in rs if "fresh_accuracy" in r]
+                cell = f" {fmt(scored)}{'' if len(scored) == len(rs) else f' ({len(scored)} seeds)'} |"
+            out.append(f"| {name} | `{flags}` | {len(rs)} | {fmt([r['accuracy'] for r in rs])} |{cell} {fmt([r['macro_f1'] for r in rs])} | "
                        f"{fmt([r['per_cos'] for r in rs])} | {fmt([r['rea_cos'] for r in rs])} | {unparsed} | "
                        f"{fmt([r['selected'] for r in rs], 2)} | {np.mean([r['seconds'] for r in rs]):.0f} |")
         out.append("")
@@ -259,6 +275,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--write", type=Path, default=None, help="markdown file to write the tables into (between markers)")
     ap.add_argument("--tables-only", action="store_true",
                     help="train nothing: print (and --write) the tables of the runs in WORK/compare/results.json")
+    ap.add_argument("--fresh-test", type=Path, default=None, metavar="JSONL",
+                    help="also score every run on this test file (a `sopd data synth` split from an unused seed): "
+                         "a column of its own")
     ap.add_argument("--quick", action="store_true", help="the demo's --quick sizes (teacher, data, 2 updates): checks rows' commands run")
     args = ap.parse_args(argv)
     os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
@@ -272,6 +291,10 @@ def main(argv: list[str] | None = None) -> int:
     evaluator = stages.Evaluator(files["test"], limit=cfg.eval_records, max_new_tokens=cfg.max_new_tokens)
     work = args.work
     reference = {n: evaluator(work / "compare" / "eval" / n, models[n]) for n in ("teacher", "warm")}
+    fresh = fresh_reference = None
+    if args.fresh_test:
+        fresh = stages.Evaluator(args.fresh_test.resolve(), limit=cfg.eval_records, max_new_tokens=cfg.max_new_tokens)
+        fresh_reference = {n: fresh(work / "compare" / "eval-fresh" / n, models[n]) for n in ("teacher", "warm")}
     pattern = re.compile(args.rows)
     todo = [] if args.tables_only else list(dict.fromkeys(f for _, _, f in ROWS if pattern.search(f)))
 
@@ -284,12 +307,12 @@ def main(argv: list[str] | None = None) -> int:
         if todo:  # SOPD's data in the demo (cached when the demo ran): the teacher's answers beside the labels
             files["sopd"] = label_stage(demo, work / "data" / "sopd", files, url, models["teacher"])
         with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-            jobs = {(f, s): pool.submit(run_row, cfg, work, files, models, f, s, url, evaluator)
+            jobs = {(f, s): pool.submit(run_row, cfg, work, files, models, f, s, url, evaluator, fresh)
                     for f in todo for s in seeds}
             for (flags, seed), job in jobs.items():  # in submission order; each saved as it lands
                 results[f"{flags}|{seed}"] = job.result()
                 results_path.write_text(json.dumps(results, indent=1) + "\n")
-    text = tables(results, reference)
+    text = tables(results, reference, fresh_reference)
     print(text)
     if args.write:
         png = args.write.parent / "figures" / "compare_methods.png"
@@ -298,7 +321,10 @@ def main(argv: list[str] | None = None) -> int:
                   f"{platform.machine()} ({os.cpu_count()} cores, CPU only), {time.strftime('%Y-%m-%d')}: "
                   f"seeds per row in the table, "
                   f"{cfg.steps} updates per run from the demo's warm start (lr {cfg.lr}; SFT {cfg.sft_lr}), "
-                  f"{reference['teacher']['n']} held-out test scenes, greedy answers. Mean ± sample sd over seeds.\n\n"
+                  f"{reference['teacher']['n']} held-out test scenes, greedy answers"
+                  + (f"; the fresh split's column: the same runs on {fresh_reference['teacher']['n']} scenes of "
+                     f"`{args.fresh_test}`" if fresh_reference else "")
+                  + ". Mean ± sample sd over seeds.\n\n"
                   f"![comparison](figures/{png.name})\n")
         write_section(args.write, header + "\n" + text)
         print(f"-> {args.write} and {png}")

@@ -77,7 +77,7 @@ SMOKE = [
     ("corridor_probe.py", ["--work", "work", "--seeds", "0", "--row", "sopd=--method sopd --lr 1e-3", "--teacher-steps", "1",
                            "--warm-steps", "1", "--steps", "1", "--eval-records", "2"], "SUMMARY corridor probe, 1 seeds"),
     ("compare_methods.py", ["--quick", "--work", "work", "--rows", "^--method sopd$", "--seeds", "0", "--jobs", "1", "--eval-records", "2",
-                            "--steps", "1", "--write", "results.md"], "SUMMARY 1 rows x 1 seeds"),
+                            "--steps", "1", "--write", "results.md", "--fresh-test", "work/data/synth/test.jsonl"], "SUMMARY 1 rows x 1 seeds"),
 ]
 
 

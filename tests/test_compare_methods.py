@@ -73,3 +73,29 @@ def test_every_row_is_a_valid_run_with_the_same_budget_and_data_its_method_accep
             assert (c.on_policy_fraction, c.on_policy_draw) == (cfg.on_policy_fraction, cfg.on_policy_draw), flags
         wanted = "self" if "--teacher self" in flags else URL if method.needs_teacher else None
         assert c.teacher == wanted, (flags, c.teacher)
+
+
+def test_the_fresh_split_adds_a_column_with_each_rows_own_runs():
+    """--fresh-test: the tables get one more column, each row's mean ± sd of its runs' accuracy on
+    the fresh split (the reference rows' own), saying how many seeds it holds when not all were
+    scored there; without it the tables are as before."""
+    base = {"macro_f1": 0.4, "per_cos": 0.6, "rea_cos": 0.7, "unparseable": 0, "n": 300, "selected": None, "seconds": 10}
+    results = {"--method sft|0": {**base, "accuracy": 0.40, "fresh_accuracy": 0.50},
+               "--method sft|1": {**base, "accuracy": 0.42, "fresh_accuracy": 0.54},
+               "--method kd|0": {**base, "accuracy": 0.55}}
+    reference = {"teacher": {**base, "accuracy": 0.61}, "warm": {**base, "accuracy": 0.43}}
+    fresh = {"teacher": {**base, "accuracy": 0.65}, "warm": {**base, "accuracy": 0.44}}
+
+    def row(text: str, name: str) -> list[str]:
+        line = next(ln for ln in text.splitlines() if ln.startswith(f"| {name} |"))
+        return [c.strip() for c in line.strip("|").split("|")]
+
+    plain, with_fresh = compare_methods.tables(results, reference), compare_methods.tables(results, reference, fresh)
+    header = next(ln for ln in with_fresh.splitlines() if ln.startswith("| method"))
+    assert "Acc, fresh split" in header and "fresh" not in plain
+    sft, kd = row(with_fresh, "SFT"), row(with_fresh, "off-policy KD (forward KL, reference answers)")
+    assert sft[3] == "0.410 ± 0.014" and sft[4] == "0.520 ± 0.028"  # mean ± sample sd of (0.50, 0.54)
+    assert kd[3] == "0.550" and kd[4] == "- (0 seeds)"
+    assert row(with_fresh, "teacher (SFT on the labelled pool)")[3:5] == ["0.610", "0.650"]
+    assert len(row(plain, "SFT")) == len(sft) - 1
+    assert len(header.split("|")) == len(next(ln for ln in with_fresh.splitlines() if ln.startswith("|---")).split("|"))

@@ -38,7 +38,7 @@ def test_w_zero_is_the_papers_loss_exactly(chunk):
     z, t = _case()
     paper = distillation_loss(z, t, DivergenceConfig(tau=1.0, chunk_size=chunk))
     w0 = distillation_loss(z, t, DivergenceConfig(tau=1.0, chunk_size=chunk, unselected_weight=0.0))
-    assert torch.equal(_mean(paper), _mean(w0)) and torch.equal(paper.loss_sum, w0.loss_sum)
+    assert torch.equal(_mean(paper), _mean(w0)) and torch.equal(paper.loss_sum, w0.loss_sum.detach())
     assert w0.weighted_count == paper.n_selected
     # and the paper's loss is the mean JSD over the selected positions
     assert float(_mean(w0).detach()) == pytest.approx(float(_by_hand(z, t.logprobs, 1.0, 0.0).detach()), rel=1e-12)
@@ -49,7 +49,7 @@ def test_w_weights_the_rest_and_its_count(chunk):
     z, t = _case(seed=1)
     r = distillation_loss(z, t, DivergenceConfig(tau=1.0, unselected_weight=0.25, chunk_size=chunk))
     want = _by_hand(z, t.logprobs, 1.0, 0.25)
-    assert float(_mean(r)) == pytest.approx(float(want), rel=1e-12)
+    assert float(_mean(r).detach()) == pytest.approx(float(want.detach()), rel=1e-12)
     assert r.weighted_count == pytest.approx(r.n_selected + 0.25 * (r.n_tokens - r.n_selected))
     (g,) = torch.autograd.grad(_mean(r), z)
     (g_want,) = torch.autograd.grad(want, z)
@@ -115,10 +115,10 @@ def test_sft_anchor_counts_each_reference_token_with_weight_a():
     logits = torch.randn(4, 6, dtype=torch.float64, requires_grad=True)
     ids = torch.tensor([1, 2, 3, 4])
     scaled, ce_sum, count, n = obj.anchor(logits, ids)
-    want = torch.nn.functional.cross_entropy(logits, ids, reduction="sum")
-    assert float(scaled) == pytest.approx(0.5 * float(want)) and ce_sum == pytest.approx(float(want))
+    want = float(torch.nn.functional.cross_entropy(logits, ids, reduction="sum").detach())
+    assert float(scaled.detach()) == pytest.approx(0.5 * want) and ce_sum == pytest.approx(want)
     assert (count, n) == (2.0, 4)
-    assert math.isfinite(float(scaled))
+    assert math.isfinite(float(scaled.detach()))
 
 
 def test_distill_prefix_keeps_only_each_answers_first_share():
@@ -141,7 +141,7 @@ def test_distill_prefix_keeps_only_each_answers_first_share():
     early = distillation_loss(student, targets, cfg, eligible=answer_prefix([4, 3], 0.5))
     assert early.mask.tolist() == [True, True, False, False, True, True, False]
     per = whole.per_token
-    assert float(early.loss_sum) == pytest.approx(float(per[early.mask].sum() + 0.1 * per[~early.mask].sum()), rel=1e-6)
+    assert float(early.loss_sum.detach()) == pytest.approx(float(per[early.mask].sum() + 0.1 * per[~early.mask].sum()), rel=1e-6)
     assert early.weighted_count == pytest.approx(4 + 0.1 * 3)
 
 
@@ -163,7 +163,7 @@ def test_reference_answers_are_kept_whole_and_the_mask_is_for_samples():
     kept = distillation_loss(student, targets, cfg, whole=whole)
     assert kept.mask.tolist() == whole.tolist() and kept.n_selected == 3
     every = distillation_loss(student, targets, cfg, select="all")
-    assert float(kept.loss_sum) == pytest.approx(float(every.per_token[whole].sum()), rel=1e-6)
+    assert float(kept.loss_sum.detach()) == pytest.approx(float(every.per_token[whole].sum()), rel=1e-6)
 
 
 @pytest.mark.parametrize("chunk", [None, 2])
@@ -184,14 +184,14 @@ def test_reference_answers_take_the_reference_divergence_and_samples_keep_theirs
     sel = (h > tau) & ~whole
     rest = ~(h > tau) & ~whole
     want = js[sel].sum() + 0.1 * js[rest].sum() + kl[whole].sum()
-    assert float(got.loss_sum) == pytest.approx(float(want), rel=1e-9)
+    assert float(got.loss_sum.detach()) == pytest.approx(float(want.detach()), rel=1e-9)
     assert got.n_selected == int(sel.sum()) + 4 and got.weighted_count == pytest.approx(got.n_selected + 0.1 * int(rest.sum()))
     (g_got,) = torch.autograd.grad(got.loss_sum, z)
     (g_want,) = torch.autograd.grad(want, z)
     assert torch.allclose(g_got, g_want, atol=1e-10)
     # without references, nothing changes: the samples' JSD alone
     plain = distillation_loss(z, targets, cfg)
-    assert float(plain.loss_sum) == pytest.approx(float(distillation_loss(z, targets, cfg, reference_divergence=None).loss_sum))
+    assert float(plain.loss_sum.detach()) == pytest.approx(float(distillation_loss(z, targets, cfg, reference_divergence=None).loss_sum.detach()))
 
 
 def test_the_reference_divergence_is_the_methods_unless_named():

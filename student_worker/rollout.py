@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import io
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import torch
@@ -103,16 +104,14 @@ def render_prompt(record: Record, processor, image_bytes: Sequence[bytes] | None
 class PromptPrefetch:
     """Prompts of a stream of batches (the trainer's, the evaluation's chunks), each batch's
     rendered on a thread of its own while the batch before it generates (and trains), as a
-    DataLoader worker collates ahead. Rendering (chat template, image
-    decoding and the image processor: ~9 ms a prompt for the tiny students, ~15% of a rollout of 32
-    tokens) then leaves the step's critical path wherever a core has slack. It reads no weights and
-    no RNG, so a prefetched prompt is the one `render_prompt` gives in line; at most one batch is
-    held ahead (pixel values of a large dataset would not fit in memory, so nothing is cached),
-    and a batch that was not prefetched (the first, one after a rewind) renders in line."""
+    DataLoader worker collates ahead. Rendering (chat template, image decoding and the image
+    processor: ~9 ms a prompt for the tiny students, ~15% of a rollout of 32 tokens) then leaves
+    the step's critical path wherever a core has slack. It reads no weights and no RNG, so a
+    prefetched prompt is the one `render_prompt` gives in line; at most one batch is held ahead
+    (pixel values of a large dataset would not fit in memory, so nothing is cached), and a batch
+    that was not prefetched (the first, one after a rewind) renders in line."""
 
     def __init__(self, records: Sequence[Record], processor):
-        from concurrent.futures import ThreadPoolExecutor
-
         self.records, self.processor = records, processor
         self.pool = ThreadPoolExecutor(1, thread_name_prefix="sopd-render")
         self.pending: dict = {}  # record index -> Future[StudentPrompt]

@@ -38,7 +38,7 @@ def test_w_zero_is_the_papers_loss_exactly(chunk):
     z, t = _case()
     paper = distillation_loss(z, t, DivergenceConfig(tau=1.0, chunk_size=chunk))
     w0 = distillation_loss(z, t, DivergenceConfig(tau=1.0, chunk_size=chunk, unselected_weight=0.0))
-    assert torch.equal(_mean(paper), _mean(w0)) and torch.equal(paper.loss_sum, w0.loss_sum.detach())
+    assert torch.equal(_mean(paper), _mean(w0)) and torch.equal(paper.loss_sum, w0.loss_sum)
     assert w0.weighted_count == paper.n_selected
     # and the paper's loss is the mean JSD over the selected positions
     assert float(_mean(w0).detach()) == pytest.approx(float(_by_hand(z, t.logprobs, 1.0, 0.0).detach()), rel=1e-12)

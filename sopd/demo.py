@@ -64,6 +64,10 @@ class DemoConfig:
     # (docs/RESULTS.md, "Distillation that lasts": 0.500 ± 0.010 against 1e-3's 0.475 ± 0.013)
     on_policy_fraction: float = 0.25  # SOPD: the share of steps trained on the student's own samples
     on_policy_draw: str = "batch"  # drawn per micro-batch: a quarter of the steps sample, each its whole batch
+    # SOPD's anchors (w and the SFT term) off: the three steps in four on the references already hold
+    # the format, and without the anchors it did better in every comparison (docs/DECISIONS.md)
+    unselected_weight: float = 0.0
+    sft_weight: float = 0.0
     batch_size: int = 8
     samples_per_prompt: int = 2
     max_new_tokens: int = 160  # above the longest reference answer (117 tokens): no cut answers
@@ -304,10 +308,12 @@ def run_demo(cfg: DemoConfig, root: Path) -> dict:
             models["sopd"] = train_stage(
                 cfg, runs / "sopd", models["warm"], data,
                 ["--method", "sopd", "--lr", str(cfg.lr), "--max-steps", str(cfg.steps),
-                 "--on-policy-fraction", str(cfg.on_policy_fraction), "--on-policy-draw", cfg.on_policy_draw],
+                 "--on-policy-fraction", str(cfg.on_policy_fraction), "--on-policy-draw", cfg.on_policy_draw,
+                 "--unselected-weight", str(cfg.unselected_weight), "--sft-weight", str(cfg.sft_weight)],
                 f"4/5 SOPD student: {cfg.steps} steps from the warm start against the live teacher, on "
                 f"{n['student']} labelled + {n['unlabelled']} teacher-labelled prompts, "
-                f"{cfg.on_policy_fraction:.0%} of the steps on the student's own samples", teacher=url,
+                f"{cfg.on_policy_fraction:.0%} of the steps on the student's own samples, w {cfg.unselected_weight:g}, "
+                f"SFT-term weight {cfg.sft_weight:g}", teacher=url,
                 teacher_model=models["teacher"], curves=files["validation"])
         ends["sopd"] = lanes.submit(evaluate, "sopd")
         results = {"teacher": ends["teacher"].result(), **side.result(), "sopd": ends["sopd"].result()}
@@ -396,7 +402,8 @@ def write_report(summary: dict, root: Path) -> Path:
         f"- then {cfg['steps']} steps: SFT only on the same labelled scenes (lr {cfg['sft_lr']}), or SOPD (lr {cfg['lr']}) "
         f"against the served teacher on them and its answers to {cfg['unlabelled']} unlabelled prompts (`sopd teacher label`), "
         f"{cfg['on_policy_fraction']:.0%} of the {'steps' if cfg.get('on_policy_draw') == 'batch' else 'records each epoch'} "
-        f"on the student's own samples ({cfg['samples_per_prompt']} a prompt).",
+        f"on the student's own samples ({cfg['samples_per_prompt']} a prompt); SOPD's unselected weight w "
+        f"{cfg.get('unselected_weight', 'at its default')}, SFT-term weight {cfg.get('sft_weight', 'at its default')}.",
         "- each stage's exact command is in its `stage.json` and at the top of its log (`runs/*.log`).", "",
         "## Figures", "",
         "![curves](figures/curves.png)", "",

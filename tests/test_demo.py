@@ -54,6 +54,10 @@ def test_quick_demo_from_a_clean_folder(tmp_path, monkeypatch, capsys):
     sopd = [r for r in read_jsonl(run / "runs" / "sopd" / "metrics.jsonl") if r["kind"] == "train"]
     assert sopd[-1]["step"] == summary["config"]["steps"] and all(0 < r["selected_frac"] <= 1 for r in sopd)
     assert "teacher model (qwen3_vl" in (run / "runs" / "sopd.log").read_text()
+    # the demo's recipe: SOPD without its anchors (no SFT term, w 0), which its flags must say
+    command = json.loads((run / "runs" / "sopd" / "stage.json").read_text())["command"]
+    assert [flag(command, "--unselected-weight"), flag(command, "--sft-weight")] == ["0.0", "0.0"]
+    assert all(r["sft_loss"] is None for r in sopd)
     assert "highest tempered entropy" in out and f"report: {run / 'report.md'}" in out
     # what the README's journeys read after `make demo` is here (the full demo's checkpoint steps as --quick's)
     # (--quick has no warm-start stage: its initial student is the warm start, so no runs/warm)

@@ -131,7 +131,8 @@ def teacher_process(
     on_spawn: Callable[[subprocess.Popen], None] | None = None,
 ) -> Iterator[str]:
     """`sopd teacher serve --model MODEL --port 0 ARGS...` as a child process; yields its URL once
-    /readyz answers 200, and stops it with SIGTERM (it drains, then exits 0) when the block ends.
+    /readyz answers 200, and stops it with SIGTERM (it drains, then exits 0) when the block ends,
+    or within a second or two of this process dying without ending it (`_end_with_parent`).
     `on_spawn` gets the process as soon as it starts (to signal it, or read its exit code)."""
     if "--no-http" in args:  # it would write no port file: the wait below would last the whole timeout
         raise ValueError("teacher_process waits for the HTTP port; a --no-http replica is ready when its zenoh liveliness token appears")
@@ -140,7 +141,8 @@ def teacher_process(
         cmd = [sys.executable, "-m", "sopd.cli", "teacher", "serve", "--model", str(model), "--port", "0",
                "--port-file", str(port_file), "--log-level", "warning", *args]
         out = open(log, "w") if log else subprocess.DEVNULL
-        proc = subprocess.Popen(cmd, env={**os.environ, **(env or {})}, stdout=out, stderr=subprocess.STDOUT if log else None)
+        proc = subprocess.Popen(cmd, env={**os.environ, **(env or {}), PARENT_ENV: str(os.getpid())}, stdout=out,
+                                stderr=subprocess.STDOUT if log else None)
         if on_spawn is not None:
             on_spawn(proc)
         try:
@@ -230,8 +232,31 @@ def add_cli(subparsers) -> None:
     p.set_defaults(func=serve_main)
 
 
+PARENT_ENV = "SOPD_TEACHER_PARENT_PID"  # set by `teacher_process`: this replica ends with that process
+
+
+def _end_with_parent() -> None:
+    """A replica started by `teacher_process` gets SIGTERM (and drains) once the process that started
+    it has died, however it died: a SIGTERM or SIGKILL to a benchmark or the demo runs no `finally`,
+    and would otherwise leave the replica holding its port and a core. A thread watches for this
+    process being re-parented, once a second (Linux's PR_SET_PDEATHSIG would fire when the starting
+    *thread* ends, and pools start replicas from worker threads)."""
+    parent = os.environ.get(PARENT_ENV)
+    if not parent:
+        return
+
+    def watch() -> None:
+        while os.getppid() == int(parent):
+            time.sleep(1.0)
+        log.warning("the process that started this replica (%s) has ended: stopping", parent)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    threading.Thread(target=watch, name="sopd-parent-watch", daemon=True).start()
+
+
 def serve_main(args: argparse.Namespace) -> int:
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    _end_with_parent()
     if resolve_device(args.device) == "cpu":
         import torch
 

@@ -1,10 +1,19 @@
-"""`sopd teacher serve` start-up failures: the process exits non-zero with a message saying why; and
-`teacher_process` refuses at once what it could never see come up."""
+"""`sopd teacher serve` start-up failures: the process exits non-zero with a message saying why;
+`teacher_process` refuses at once what it could never see come up, and its replica does not
+outlive the process that started it."""
 
+import contextlib
+import os
+import signal
 import subprocess
 import sys
+import textwrap
+import time
+from pathlib import Path
 
 import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.slow
@@ -51,3 +60,40 @@ def test_teacher_process_refuses_a_no_http_replica_at_once():
         with teacher_process("no-such-model", args=["--zenoh-connect", "tcp/127.0.0.1:1", "--no-http"], timeout=600):
             pass
     assert time.monotonic() - t0 < 5
+
+
+def _running(pid: int) -> bool:
+    """Alive and not a zombie (an orphan's reaper may be slow to collect it)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    return state not in ("Z", "X")
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads process states from /proc")
+def test_a_replica_from_teacher_process_ends_when_its_parent_is_killed(tiny_teacher, tmp_path):
+    """SIGKILL to the process inside a `teacher_process` block runs no `finally`; the replica still
+    ends (it drains and exits) instead of holding its port and a core as an orphan."""
+    script = tmp_path / "parent.py"
+    script.write_text(textwrap.dedent(f"""
+        import time
+        from teacher_server.serve import teacher_process
+        with teacher_process({str(tiny_teacher)!r}, timeout=300, on_spawn=lambda p: print(p.pid, flush=True)):
+            print("ready", flush=True)
+            time.sleep(600)
+    """))
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True, env=env, start_new_session=True)
+    try:
+        replica = int(parent.stdout.readline())
+        assert parent.stdout.readline().strip() == "ready" and _running(replica)
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait(timeout=10)
+        deadline = time.monotonic() + 60
+        while _running(replica) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not _running(replica), "the replica outlived the process that started it"
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(parent.pid, signal.SIGKILL)  # the group: the parent and, if the test failed, its replica

@@ -167,7 +167,7 @@ ROWS: dict[str, Row] = {
         "SOPD, a quarter of the steps on-policy (`--on-policy-draw batch`), the labels once + the teacher's answers to 3,000 prompts, 1,125 updates",
         "mixed1_3k", _flags("sopd", 3e-3, 1125, "--on-policy-fraction", "0.25", "--on-policy-draw", "batch"), "sft-lr3e-3-1125",
         seeds=(0, 1, 2)),
-    # the recipe the four anchor comparisons point to (docs/DECISIONS.md), at the budget behind "93% of the teacher"
+    # the demo's recipe (no anchors, docs/DECISIONS.md) at the 1,125-update budget
     "sopd-noanchor-batchdraw-mixed1-3k-f0.25-lr3e-3-1125": Row(
         "SOPD without its anchors (w 0, no SFT term), a quarter of the steps on-policy, the labels once + the teacher's answers to 3,000 prompts, 1,125 updates",
         "mixed1_3k", _flags("sopd", 3e-3, 1125, "--on-policy-fraction", "0.25", "--on-policy-draw", "batch",

@@ -241,12 +241,13 @@ def _end_with_parent() -> None:
     and would otherwise leave the replica holding its port and a core. A thread watches for this
     process being re-parented, once a second (Linux's PR_SET_PDEATHSIG would fire when the starting
     *thread* ends, and pools start replicas from worker threads)."""
-    parent = os.environ.get(PARENT_ENV)
+    parent = os.environ.pop(PARENT_ENV, None)  # popped: not inherited by anything this replica starts
     if not parent:
         return
+    parent_pid = int(parent)
 
     def watch() -> None:
-        while os.getppid() == int(parent):
+        while os.getppid() == parent_pid:
             time.sleep(1.0)
         log.warning("the process that started this replica (%s) has ended: stopping", parent)
         os.kill(os.getpid(), signal.SIGTERM)

@@ -6,9 +6,10 @@ the same weights, token for token, and a seeded sample is the same draw on both 
 - `RowSampler`: forbidden ids suppressed, then greedy, or an exact seeded sample per row;
 - `row_generators`: the generators of a prompt's n samples, seeded by (seed, j);
 - `generation_config`: HF's `GenerationConfig` with every knob set to neutral, so nothing is taken
-  from the checkpoint's own generation config;
+  from the checkpoint's own generation config: HF `generate` with it decodes as `models.decode`
+  does (sopd decodes with the latter; tests/test_decode.py holds the two to the same tokens);
 - `eos_ids` and `cut_at_eos`: where an answer ends (the EOS kept as its last token);
-- `left_padded`: many prompts (images included) as one batch for one `generate` call.
+- `left_padded`: many prompts (images included) as one batch for one decode call.
 """
 
 from __future__ import annotations
@@ -106,7 +107,7 @@ class PromptInputs(Protocol):
 
 
 def left_padded(prompts: Sequence[PromptInputs], pad_id: int, device) -> dict[str, torch.Tensor]:
-    """The prompts left-padded into one batch, with all their images, for `model.generate`.
+    """The prompts left-padded into one batch, with all their images, for `decode` (or `model.generate`).
 
     Left padding puts every prompt's last token in the last column, where generation appends.
     The attention mask keeps the padding out of attention, and Qwen-VL's M-RoPE (`get_rope_index`)

@@ -11,8 +11,9 @@ Why this changes the step's time and nothing else:
   calls `produce` in order, so the data order and every sample are those of the sequential path;
 - the same numbers: generation runs under `torch.no_grad` and only reads the weights; the main
   thread's backward writes `.grad`, never a weight. (HF's Qwen-VL models cache `rope_deltas` on the
-  module; generation and a training forward each recompute it before reading it, so the two
-  threads do not read each other's: `tests/test_student_train.py` compares the two paths.)
+  module: generation (models/decode.py) passes its own positions and never writes them, and a
+  training forward recomputes them before reading: `tests/test_student_train.py` compares the
+  two paths.)
 
 When the rollouts may not run ahead (`blocker`), the step runs them in line, as before:
 

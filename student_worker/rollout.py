@@ -7,8 +7,9 @@ Contracts:
   messages the teacher gets (`teacher_messages`, converted by `models.chat.template_chat`, as the
   teacher does); the teacher expands images with its own processor, so only answer token ids are
   shared (docs/WIRE.md).
-- All prompts of a micro-batch and their n samples come from ONE `model.generate` call (`generate`),
-  left-padded, images included.
+- All prompts of a micro-batch and their n samples come from ONE decode call (`generate`, with
+  `models.decode.decode`: HF `generate`'s answers without its per-step overhead), left-padded,
+  images included.
 - An answer is the generated tokens up to and including the first EOS: the EOS stays as the last
   answer token, so the student is taught where to stop (and the teacher scores that decision). An
   answer that hits `max_new_tokens` has no EOS.
@@ -29,11 +30,11 @@ from dataclasses import dataclass, field
 
 import torch
 from PIL import Image
-from transformers import LogitsProcessorList
 
 from protocol.schema import ImagePart, Message, TextPart, sha256_hex
 from models.chat import template_chat
-from models.sampling import RowSampler, cut_at_eos, generation_config, left_padded, mix_seed, row_generators
+from models.decode import decode
+from models.sampling import RowSampler, cut_at_eos, left_padded, mix_seed, row_generators
 from student_worker.data import DataError, Record
 
 
@@ -168,7 +169,7 @@ class SamplingConfig:
 @torch.no_grad()
 def generate(model, prompts: Sequence[StudentPrompt], sampling: SamplingConfig, seeds: Sequence[int] | None, *,
              return_logits: bool = False, generators: list[torch.Generator] | None = None):
-    """Answers for every prompt in ONE `model.generate` call (left-padded, images included).
+    """Answers for every prompt in ONE `decode` call (left-padded, images included; models/decode.py).
 
     Returns per prompt a list of answers (token ids, each cut after its first EOS): `sampling.n`
     samples when `seeds` (one per prompt, e.g. `rollout_seed`) is given, else one greedy answer
@@ -189,30 +190,26 @@ def generate(model, prompts: Sequence[StudentPrompt], sampling: SamplingConfig, 
             raise ValueError(f"generate: {len(generators)} generators for {len(prompts)} prompts (and no seeds)")
     elif seeds is not None:
         generators = sample_generators(seeds, n, device)
-    config = generation_config(sampling.max_new_tokens, sampling.eos_ids, sampling.pad_id, output_logits=return_logits)
     # Eval mode (no dropout) only where it changes something: switching a HF model's mode walks
     # every module and cost ~10 ms each way on the tiny students, a few % of a step.
     switch = model.training and has_dropout(model)
     if switch:
         model.eval()
-    # Each prompt n times as its own row (greedy `generate` refuses num_return_sequences > 1); the
+    # Each prompt n times as its own row (every row has its own generator); the
     # vision tower then runs once per row, as in the student's own forward (build_answer_batch).
     inputs = left_padded([p for p in prompts for _ in range(n)], sampling.pad_id, device)
     try:
-        out = model.generate(
-            **inputs, generation_config=config,
-            logits_processor=LogitsProcessorList([RowSampler(sampling.suppress_ids, sampling.temperature,
-                                                             sampling.top_p, generators)]),
-            synced_gpus=sampling.synced_gpus,
-        )
+        new, step_logits = decode(model, inputs, RowSampler(sampling.suppress_ids, sampling.temperature, sampling.top_p, generators),
+                                  max_new_tokens=sampling.max_new_tokens, eos_ids=sampling.eos_ids, pad_id=sampling.pad_id,
+                                  output_logits=return_logits, synced_gpus=sampling.synced_gpus)
     finally:
         if switch:
             model.train()
-    rows = [cut_at_eos(row, sampling.eos_ids) for row in out.sequences[:, inputs["input_ids"].shape[1] :].tolist()]
+    rows = [cut_at_eos(row, sampling.eos_ids) for row in new.tolist()]
     answers = [rows[b * n : (b + 1) * n] for b in range(len(prompts))]
     if not return_logits:
         return answers
-    logits = torch.stack(out.logits, dim=1)  # [B * n, new tokens, V]
+    logits = torch.stack(step_logits, dim=1)  # [B * n, new tokens, V]
     return answers, [[logits[b * n + j, : len(a)] for j, a in enumerate(answers[b])] for b in range(len(prompts))]
 
 

@@ -11,7 +11,7 @@ Knows nothing of HTTP or zenoh. Two steps, so a batcher can sit between them:
    repeated for its n answers), hidden states kept only at answer positions, the output head
    applied in chunks of positions, and each chunk reduced to top-k, tail mass, exact entropy and
    the sampled token's log-prob, so memory stays bounded with a 151,936-token vocabulary.
-   `generate(batch)` (the same thread) answers prompts with HF `generate`, all that decode alike
+   `generate(batch)` (the same thread) answers prompts (`models.decode.decode`), all that decode alike
    in one left-padded call; `run(batch)`, the batcher's call, takes both kinds, so generation and
    scoring share the device one at a time.
 
@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from transformers import DynamicCache, LogitsProcessorList
+from transformers import DynamicCache
 
 from protocol.errors import ErrorCode, SopdError
 from protocol.fingerprint import fingerprint, tokenizer_vocab
@@ -49,7 +49,8 @@ from models import distributions
 from models.chat import template_chat
 from models.distributions import tempered_logprobs
 from models.loading import load_model, load_processor, resolve_device
-from models.sampling import RowSampler, cut_at_eos, eos_ids, generation_config, left_padded, row_generators
+from models.decode import decode
+from models.sampling import RowSampler, cut_at_eos, eos_ids, left_padded, row_generators
 from models.special_tokens import forbidden_answer_ids
 from teacher_server.images import ImageCache, ProcessedImage, decode_image
 
@@ -183,7 +184,7 @@ class TeacherEngine:
         # Clients admit a replica into a pool by (name, type, vocabulary, tokenizer): two checkpoints
         # of one teacher share the last three, so only the name keeps them apart.
         self.name = config.served_model_name or (Path(config.model).name if Path(config.model).exists() else config.model)
-        self.on_generate: Callable[[int], None] | None = None  # rows of each HF `generate` call: the service's metrics
+        self.on_generate: Callable[[int], None] | None = None  # rows of each decode call: the service's metrics
 
     # ---- info ------------------------------------------------------------------------------
 
@@ -374,7 +375,7 @@ class TeacherEngine:
         return [next(scored) if isinstance(p, Prepared) else next(generated) for p in batch]
 
     def generate(self, batch: list[PreparedGeneration]) -> list[GenerateReply]:
-        """Every request's answers, in one HF `generate` call per group that decodes alike: the
+        """Every request's answers, in one decode call per group that decodes alike: the
         same max_new_tokens (one generation config) and temperature (one `RowSampler`). Within a
         call each row's draws come from its own generator, so batch-mates change nothing."""
         groups: dict[tuple[int, float], list[int]] = {}
@@ -388,7 +389,7 @@ class TeacherEngine:
 
     @torch.inference_mode()
     def _generate_group(self, group: list[PreparedGeneration]) -> list[GenerateReply]:
-        """HF `generate` from the teacher's renderings, left-padded into one call as the student's
+        """Decoding (models/decode.py) from the teacher's renderings, left-padded into one call as the student's
         rollouts are (models/sampling.py), with their decoding rule: forbidden ids suppressed;
         greedy at temperature 0 (one row per request, copied n times: every greedy answer is the
         same), else a request's n rows, its row j sampled with its (seed, j) generator.
@@ -403,14 +404,13 @@ class TeacherEngine:
             self.model.model.rope_deltas = None  # model state left by an earlier call; never read a stale one
         generators = [g for p, r in zip(group, rows) for g in row_generators(p.request.seed, r, self.device)] if temperature > 0 else None
         sampler = RowSampler(list(self.forbidden_answer_ids), temperature or 1.0, 1.0, generators)
-        out = self.model.generate(**inputs, generation_config=generation_config(group[0].max_new_tokens, self.eos_ids, self.pad_id, output_logits=True),
-                                  logits_processor=LogitsProcessorList([sampler]))
+        new, step_logits = decode(self.model, inputs, sampler, max_new_tokens=group[0].max_new_tokens, eos_ids=self.eos_ids,
+                                  pad_id=self.pad_id, output_logits=True)
         if self.on_generate is not None:
             self.on_generate(sum(rows))
-        new = out.sequences[:, inputs["input_ids"].shape[1]:]
         # each generated token's log-prob under the raw logits, a step at a time: [rows, V] at once, never [rows, steps, V]
-        logp = torch.stack([tempered_logprobs(step, 1.0).gather(-1, new[:, t, None])[:, 0] for t, step in enumerate(out.logits)], 1)
-        del out
+        logp = torch.stack([tempered_logprobs(step, 1.0).gather(-1, new[:, t, None])[:, 0] for t, step in enumerate(step_logits)], 1)
+        del step_logits
         answers = []
         for r, row in enumerate(new.tolist()):
             tokens = cut_at_eos(row, self.eos_ids)

@@ -150,6 +150,17 @@ def teacher_batches(url: str) -> tuple[float, float]:
     return samples.get("sopd_batch_requests_count", 0.0), samples.get("sopd_batch_requests_sum", 0.0)
 
 
+def teacher_cpu_seconds(url: str) -> float:
+    """The CPU time the HTTP teacher's process has used so far (its /metrics'
+    `process_cpu_seconds_total`; NaN where the platform exports none)."""
+    import httpx
+
+    from protocol.load import parse_metrics
+
+    samples = {name: v for name, labels, v in parse_metrics(httpx.get(url + "/metrics").text) if not labels}
+    return samples.get("process_cpu_seconds_total", float("nan"))
+
+
 def requests_per_batch(before: tuple[float, float], after: tuple[float, float]) -> float:
     batches, requests = after[0] - before[0], after[1] - before[1]
     return requests / batches if batches else float("nan")

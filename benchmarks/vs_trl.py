@@ -52,7 +52,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from step_time import QUESTIONS, http_teacher, requests_per_batch, teacher_batches, write_data  # noqa: E402
+from step_time import QUESTIONS, http_teacher, requests_per_batch, teacher_batches, teacher_cpu_seconds, write_data  # noqa: E402
 
 from models import tiny  # noqa: E402
 from student_worker.config import TrainConfig  # noqa: E402
@@ -167,7 +167,7 @@ def run_sopd(args, teacher_address: str, student: Path, data: Path, out: Path, a
     rows = [r for r in read_jsonl(out / "metrics.jsonl") if r["kind"] == "train"]
     shutil.rmtree(out, ignore_errors=True)
     return [{"step_s": r["step_ms"] / 1e3, "tokens": r["n_tokens"], "loss": r["loss"], "rollout_s": r["rollout_ms"] / 1e3,
-             "wait_s": r["teacher_wait_ms"] / 1e3} for r in rows[args.warmup:]]
+             "wait_s": r["teacher_wait_ms"] / 1e3, "cpu_s": r["cpu_ms"] / 1e3} for r in rows[args.warmup:]]
 
 
 def trl_dataset(data: Path, n: int):
@@ -194,11 +194,14 @@ def run_trl(args, teacher: Path, student: Path, data: Path, out: Path) -> list[d
         def __init__(self):
             self.times: list[float] = []
 
+            self.cpu: list[float] = []
+
         def on_step_begin(self, *a, **k):
-            self.t0 = time.perf_counter()
+            self.t0, self.cpu0 = time.perf_counter(), time.process_time()
 
         def on_step_end(self, *a, **k):
             self.times.append(time.perf_counter() - self.t0)
+            self.cpu.append(time.process_time() - self.cpu0)
 
     config = DistillationConfig(
         output_dir=str(out), per_device_train_batch_size=args.batch_size, gradient_accumulation_steps=1,
@@ -219,8 +222,8 @@ def run_trl(args, teacher: Path, student: Path, data: Path, out: Path) -> list[d
     shutil.rmtree(out, ignore_errors=True)
     del trainer
     torch.set_num_threads(args.threads)  # the Trainer may have changed it
-    rows = [{"step_s": t, "tokens": h["completions/mean_length"] * args.batch_size, "loss": h["loss"]}
-            for t, h in zip(times.times, logs)]
+    rows = [{"step_s": t, "tokens": h["completions/mean_length"] * args.batch_size, "loss": h["loss"], "cpu_s": c}
+            for t, c, h in zip(times.times, times.cpu, logs)]
     return rows[args.warmup:]
 
 
@@ -261,11 +264,17 @@ def main(argv=None) -> int:
                 order = args.sides[r % len(args.sides):] + args.sides[: r % len(args.sides)]
                 for side in order:
                     out = tmp / f"round{r}-{side}"
+                    served = side.startswith("http")
+                    cpu0 = teacher_cpu_seconds(url) if served else 0.0
                     if side == "trl":
                         got = run_trl(args, teacher, student, data, out)
                     else:
-                        got = run_sopd(args, url if side.startswith("http") else f"local:{teacher}", student, data, out,
+                        got = run_sopd(args, url if served else f"local:{teacher}", student, data, out,
                                        async_rollouts=int(side.endswith("-async")))
+                    # the served teacher's CPU, per step of the job (warm-up included): the process is shared by every job
+                    teacher_cpu = (teacher_cpu_seconds(url) - cpu0) / (args.warmup + args.steps) if served else 0.0
+                    for x in got:
+                        x["cpu_s"] += teacher_cpu
                     rows[side] += got
                     first_loss.setdefault(side, got[0]["loss"] if got else float("nan"))
                     parts = "".join(f", {key.removesuffix('_s')} {statistics.median(x[key] for x in got):.3f} s"
@@ -282,6 +291,8 @@ def main(argv=None) -> int:
         return statistics.median(x[key] for x in rows[side])
 
     step = {s: med(s, "step_s") for s in args.sides}
+    cpu = {s: med(s, "cpu_s") for s in args.sides}
+    cores = os.cpu_count() or 1
     tok_s = {s: statistics.median(x["tokens"] / x["step_s"] for x in rows[s]) for s in args.sides}
     base = step.get("trl")
     threads = f"threads: TRL {args.threads}, sopd's trainer {args.sopd_threads or 'its default'}"
@@ -295,11 +306,14 @@ def main(argv=None) -> int:
           f"{len(next(iter(rows.values())))} steps per side ({args.rounds} rounds x {args.steps}, {args.warmup} warm-up steps dropped per job); "
           f"load average {load0[0]:.2f} at start, {os.getloadavg()[0]:.2f} at end; {wall:.0f} s.")
     print()
-    print("| | median s/step | generated tok/s | step time vs TRL | first-step loss |")
-    print("|---|---:|---:|---:|---:|")
+    print("| | median s/step | generated tok/s | step time vs TRL | CPU s/step | cores busy | first-step loss |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
     for s in args.sides:
         ratio = f"{step[s] / base:.2f}x" if base else "-"
-        print(f"| {LABELS[s]} | {step[s]:.3f} | {tok_s[s]:.0f} | {ratio} | {first_loss[s]:.3f} |")
+        print(f"| {LABELS[s]} | {step[s]:.3f} | {tok_s[s]:.0f} | {ratio} | {cpu[s]:.3f} | {cpu[s] / step[s]:.2f} of {cores} | {first_loss[s]:.3f} |")
+    print()
+    print("CPU s/step: the CPU time of every process of a side (the trainer's threads, and a served teacher's per step of "
+          "its job), median over steps; cores busy = CPU s/step over the step's time")
     print()
     if http:
         print(f"HTTP teacher: {per_batch:.2f} requests per device batch (its /metrics sopd_batch_requests; "
@@ -311,7 +325,7 @@ def main(argv=None) -> int:
                 print(f"target {side} <= {target}x TRL: {step[side] / base:.2f}x, {'met' if step[side] / base <= target else 'NOT met'}")
         print()
     key = {s: s.replace("-", "_") for s in args.sides}
-    summary = " ".join(f"{key[s]}_s_per_step={step[s]:.3f} {key[s]}_tok_s={tok_s[s]:.0f}" for s in args.sides)
+    summary = " ".join(f"{key[s]}_s_per_step={step[s]:.3f} {key[s]}_tok_s={tok_s[s]:.0f} {key[s]}_cpu_s={cpu[s]:.3f}" for s in args.sides)
     ratios = " ".join(f"{key[s]}_vs_trl={step[s] / base:.3f}" for s in args.sides if base and s != "trl")
     per = f" http_requests_per_batch={per_batch:.2f}" if http else ""
     print(f"SUMMARY vs_trl {summary} {ratios}{per}".rstrip())

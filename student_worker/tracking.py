@@ -44,6 +44,7 @@ TRACKER_NAMES: dict[str, str] = {
     "teacher_wait_ms": "train/teacher_wait_ms",
     "rollout_ms": "train/rollout_ms",
     "step_ms": "train/step_ms",
+    "cpu_ms": "train/cpu_ms",
     "tokens_per_s": "train/tokens_per_s",
     "lr": "train/lr",
     "grad_norm": "train/grad_norm",

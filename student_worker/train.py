@@ -312,7 +312,7 @@ class Recipe:
     def _train_step(self) -> dict:
         """One optimizer step over grad_accum micro-batches; returns the step's global metrics."""
         cfg, world = self.cfg, self.dist.world_size
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), time.process_time()
         self.objective.begin_step()
 
         def rollout(totals: StepTotals) -> tuple[int, MicroBatch]:
@@ -349,7 +349,8 @@ class Recipe:
         self.scheduler.step()
         self.optimizer.zero_grad(set_to_none=True)
 
-        stats = g.report(count=count, world_size=world, elapsed_s=time.perf_counter() - t0, has_teacher=self.scorer is not None)
+        stats = g.report(count=count, world_size=world, elapsed_s=time.perf_counter() - t0, has_teacher=self.scorer is not None,
+                         cpu_s=time.process_time() - cpu0)
         stats["tau"] = tau
         # 7. the collapse guard, on the global rollout statistics (every rank decides alike)
         reasons, collapsed = self._watch(g)

@@ -24,7 +24,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info, generate_latest
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info, ProcessCollector, generate_latest
 from pydantic import ValidationError
 
 from protocol import codec
@@ -110,6 +110,9 @@ class Metrics:
     def __init__(self) -> None:
         self.registry = CollectorRegistry()
         r = self.registry
+        # process_cpu_seconds_total, process_resident_memory_bytes, ... (Linux): what every
+        # Prometheus service exports, and how a benchmark sees the CPU a replica spent
+        ProcessCollector(registry=r)
         self.requests = Counter("sopd_requests", "Score requests by outcome", ["code"], registry=r)
         self.tokens = Counter("sopd_answer_tokens", "Answer tokens scored", registry=r)
         self.batch_size = Histogram("sopd_batch_requests", "Requests per device batch", buckets=(1, 2, 4, 8, 16, 32, 64), registry=r)

@@ -202,6 +202,8 @@ def test_metrics_count_requests_tokens_batches(server):
     assert after[count] - before.get(count, 0) == 2
     assert ("sopd_queue_depth", ()) in after and after[("sopd_request_seconds_count", ())] >= 2
     assert ("sopd_image_cache_bytes", ()) in after
+    cpu = ("process_cpu_seconds_total", ())  # the standard process metrics (Linux), which benchmarks read
+    assert after[cpu] >= before[cpu] > 0 and after[("process_resident_memory_bytes", ())] > 1e6
     assert "sopd_requests_total" in httpx.get(server.url + "/metrics").text
 
 

@@ -11,6 +11,7 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import signal
 import threading
 import time
@@ -260,6 +261,7 @@ def test_sopd_reduces_the_heldout_divergence(tiny_student, teacher, data_dir, tm
     for r in steps:
         assert 0 < r["selected_frac"] <= 1 and r["teacher_entropy"] > 0 and r["teacher_ms"] > 0 and r["tokens_per_s"] > 0
         assert math.isfinite(r["loss"]) and r["lr"] > 0
+        assert 0 < r["cpu_ms"] < r["step_ms"] * (os.cpu_count() or 1) + 50  # the process's CPU over the step, every thread's
     evals = eval_records(out)
     assert [r["step"] for r in evals] == [0, 10, 20, 30]
     first, last = evals[0]["eval_loss"], evals[-1]["eval_loss"]

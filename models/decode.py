@@ -12,7 +12,7 @@ Why not `generate` itself: outside the model's forward, its loop (input preparat
 updates, stopping criteria, output bookkeeping) took a third of each call on the benchmarks' tiny
 students (39 of 117 ms for 4 x 32 tokens on one CPU thread), and that loop is the rollout of every
 training step. This one takes 88 ms for the same call, with the same answers. The forward also
-runs in inference mode (no version counters or views tracked).
+runs in inference mode (no version counters or views tracked), except under FSDP.
 """
 
 from __future__ import annotations
@@ -62,6 +62,7 @@ def decode(model, inputs: dict[str, torch.Tensor], sampler, *, max_new_tokens: i
     Returns the new tokens [rows, steps] (`pad_id` after a row's EOS; steps stops early once every
     row has ended) and, with `output_logits`, each step's raw float32 logits [rows, V].
     `sampler(None, logits)` gives the scores whose argmax is the next token (`RowSampler`).
+    synced_gpus: the model is FSDP-sharded; every rank decodes until all have ended.
     """
     if max_new_tokens < 1:
         raise ValueError(f"decode: max_new_tokens must be >= 1, got {max_new_tokens}")
@@ -76,7 +77,9 @@ def decode(model, inputs: dict[str, torch.Tensor], sampler, *, max_new_tokens: i
     unfinished = torch.ones(rows, dtype=torch.bool, device=ids.device)
     tokens: list[torch.Tensor] = []
     logits_out: list[torch.Tensor] | None = [] if output_logits else None
-    with torch.inference_mode():
+    # Not under FSDP (synced_gpus): its forward all-gathers the weights into buffers it keeps for
+    # the training forward, and buffers made in inference mode can never be written again.
+    with torch.inference_mode(not synced_gpus):
         out = model(**inputs, position_ids=position_ids, cache=cache, use_cache=True, **keep)
         for step in range(max_new_tokens):
             logits = out.logits[:, -1].to(copy=True, dtype=torch.float32)

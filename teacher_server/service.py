@@ -125,7 +125,7 @@ class Metrics:
         self.generated_tokens = Counter("sopd_generated_tokens", "Tokens generated", registry=r)
         # sopd_model_info{model=...,tokenizer=...} 1 (vLLM's *_info style): which model a scraped replica serves
         self.model_info = Info("sopd_model", "The model this replica serves (its /v1/info identity)", registry=r)
-        self.generate_rows = Histogram("sopd_generate_batch_rows", "Rows per HF generate call (answers decoded together)", buckets=(1, 2, 4, 8, 16, 32, 64, 128), registry=r)
+        self.generate_rows = Histogram("sopd_generate_batch_rows", "Rows per decode call (answers decoded together)", buckets=(1, 2, 4, 8, 16, 32, 64, 128), registry=r)
         self.shed = Counter("sopd_shed_requests", "Requests turned away busy or dropped unscored, by reason "
                             "(queue_full, queue_tokens, deadline, client_gone)", ["reason"], registry=r)
 

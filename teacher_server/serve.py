@@ -217,6 +217,8 @@ def add_cli(subparsers) -> None:
     p.add_argument("--max-body-mb", type=float, default=256.0)
     p.add_argument("--chunk-positions", type=int, default=256, help="positions per [chunk, V] head+reduction")
     p.add_argument("--image-cache-mb", type=float, default=2048.0)
+    p.add_argument("--feature-cache-entries", type=int, default=256, metavar="IMAGES",
+                   help="vision-tower outputs kept on the device, by image hash (0: recompute every image; docs/DEPLOY.md sizes it)")
     p.add_argument("--share-prompt", default="auto", choices=["auto", "always", "never"],
                    help="compute a prompt once for its n answers (KV cache); auto = when it saves >20%% of tokens")
     add_token_file_flag(p, help=f"require the bearer token in FILE on HTTP (all but /healthz, /readyz); default ${TOKEN_FILE_ENV}, else the token in ${TOKEN_ENV}")
@@ -276,6 +278,7 @@ def serve_main(args: argparse.Namespace) -> int:
         max_batch_tokens=args.max_batch_tokens,
         chunk_positions=args.chunk_positions,
         image_cache_bytes=int(args.image_cache_mb * 2**20),
+        feature_cache_entries=args.feature_cache_entries,
         share_prompt=args.share_prompt,
         max_new_tokens=args.max_new_tokens,
         served_model_name=args.served_model_name,
@@ -287,6 +290,9 @@ def serve_main(args: argparse.Namespace) -> int:
         return 2
     if args.max_queue < 1 or (args.max_queue_tokens is not None and args.max_queue_tokens < 1):
         log.error("--max-queue and --max-queue-tokens must be at least 1")
+        return 2
+    if args.feature_cache_entries < 0:
+        log.error("--feature-cache-entries must be 0 or more, got %d", args.feature_cache_entries)
         return 2
     config = ServeConfig(engine, host=args.host, port=args.port, max_body_bytes=int(args.max_body_mb * 2**20), max_wait_ms=args.max_wait_ms,
                          max_group_wait_ms=args.max_group_wait_ms, max_queue=args.max_queue, max_queue_tokens=args.max_queue_tokens, token=token)

@@ -271,6 +271,26 @@ def test_images_over_the_cache_are_decoded_into_the_request(tiny_teacher, engine
             np.testing.assert_allclose(getattr(a, f), getattr(b, f), atol=1e-5, rtol=0, err_msg=f)
 
 
+def test_feature_cache_of_zero_recomputes_every_image_and_scores_alike(tiny_teacher, engine, monkeypatch):
+    """`--feature-cache-entries 0`: the vision tower runs for the image on every request (as a
+    co-located trainer's teacher does), and the scores are those of the caching engine."""
+    uncached = TeacherEngine(EngineConfig(model=str(tiny_teacher), chunk_positions=3, feature_cache_entries=0))
+    img = png_bytes(36, 44, seed=9)
+    msgs = [user("what now?", sha(img))]
+    kw = dict(temperature=2.0, top_k=5)
+    for e, runs_wanted in ((uncached, 2), (engine, 1)):
+        tower, runs = e.model.model.get_image_features, []
+        monkeypatch.setattr(e.model.model, "get_image_features", lambda *a, _t=tower, **k: runs.append(1) or _t(*a, **k))
+        ans = _answer(e, "straight ahead")
+        got = [e.score([e.prepare(request(msgs, [ans], [img] if i == 0 else (), **kw))])[0] for i in range(2)]
+        assert len(runs) == runs_wanted, e.config.feature_cache_entries
+        if e is engine:
+            for a, b in zip(got, want):
+                for f in ("topk_logprobs", "tail_logprob", "entropy", "sampled_logprob"):
+                    np.testing.assert_allclose(getattr(a, f), getattr(b, f), atol=1e-5, rtol=0, err_msg=f)
+        want = got
+
+
 # ---------------------------------------------------------------------------------------------
 # Generation: a batch decoded together equals each request decoded alone
 # ---------------------------------------------------------------------------------------------

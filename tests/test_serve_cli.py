@@ -49,6 +49,18 @@ def test_serve_on_a_port_in_use_says_so_in_one_line_and_exits_2(caplog, monkeypa
     assert "\n" not in line and f"port {port}" in line and "in use" in line and "--port" in line, line
 
 
+def test_serve_refuses_a_negative_feature_cache(caplog, monkeypatch):
+    import logging
+
+    from sopd import cli
+
+    monkeypatch.setattr(sys, "argv", list(sys.argv))
+    with caplog.at_level(logging.INFO):
+        rc = cli.main(["teacher", "serve", "--model", "no-such-model", "--port", "0", "--feature-cache-entries", "-1"])
+    assert rc == 2
+    assert any("--feature-cache-entries must be 0 or more, got -1" in r.getMessage() for r in caplog.records)
+
+
 def test_teacher_process_refuses_a_no_http_replica_at_once():
     """A --no-http replica writes no port file: waiting for one would last the whole timeout."""
     import time

@@ -58,6 +58,7 @@ import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -122,8 +123,9 @@ def write_data(folder: Path, n: int) -> Path:
 
 
 @contextlib.contextmanager
-def http_teacher(teacher: Path, how: str, threads: int, log: Path):
-    """The teacher over HTTP on a free loopback port; yields its URL."""
+def http_teacher(teacher: Path, how: str, threads: int, log: Path, serve_args: Sequence[str] = ()):
+    """The teacher over HTTP on a free loopback port; yields its URL. serve_args: more
+    `sopd teacher serve` flags, for the "process" teacher."""
     if how == "thread":
         from teacher_server.engine import EngineConfig
         from teacher_server.http import ServeConfig
@@ -135,7 +137,7 @@ def http_teacher(teacher: Path, how: str, threads: int, log: Path):
     from teacher_server.serve import teacher_process
 
     env = {"TOKENIZERS_PARALLELISM": "false", **({"OMP_NUM_THREADS": str(threads)} if threads else {})}
-    with teacher_process(teacher, env=env, log=log) as url:
+    with teacher_process(teacher, args=serve_args, env=env, log=log) as url:
         yield url
 
 

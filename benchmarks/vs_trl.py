@@ -83,6 +83,10 @@ def _parse(argv=None) -> argparse.Namespace:
                    help="torch intra-op threads of sopd's trainers (default 0: the trainer's own, --cpu-threads 0)")
     p.add_argument("--teacher-threads", type=int, default=0,
                    help="the HTTP teacher's torch threads (default 0: `sopd teacher serve`'s own, half the cores)")
+    p.add_argument("--teacher-feature-cache", type=int, default=0, metavar="IMAGES",
+                   help="the served teacher's --feature-cache-entries. 0 (the default) runs the vision tower on every "
+                        "request, as TRL's co-located teacher does every step: every job of a run shares the one served "
+                        "teacher, which would otherwise hold all the prompts' images from the second job on")
     p.add_argument("--teacher-size", default="s", choices=("s", "m"),
                    help="the teacher's preset: s (4.55M, TRL's peer setting) or m (the larger-teacher setting)")
     p.add_argument("--sides", nargs="+", default=list(SIDES), choices=SIDES)
@@ -257,7 +261,8 @@ def main(argv=None) -> int:
             teacher, student = build_models(tmp / "models", args.seed, args.teacher_size)
         data = write_data(tmp / "data", args.prompts)
         t_start = time.perf_counter()
-        with (http_teacher(teacher, "process", args.teacher_threads, tmp / "server.log") if http
+        with (http_teacher(teacher, "process", args.teacher_threads, tmp / "server.log",
+                           ["--feature-cache-entries", str(args.teacher_feature_cache)]) if http
               else contextlib.nullcontext(None)) as url:
             before = teacher_batches(url) if url else None
             for r in range(args.rounds):
@@ -297,7 +302,8 @@ def main(argv=None) -> int:
     base = step.get("trl")
     threads = f"threads: TRL {args.threads}, sopd's trainer {args.sopd_threads or 'its default'}"
     if http:
-        threads += f", the HTTP teacher {args.teacher_threads or 'its default'}"
+        threads += (f", the HTTP teacher {args.teacher_threads or 'its default'} (vision-tower cache "
+                    f"{args.teacher_feature_cache or 'off: every request runs it, as TRL does'})")
     print()
     print(f"sopd vs TRL {trl.__version__} `DistillationTrainer`: tiny Qwen3-VL teacher ({sizes['teacher'] / 1e6:.2f}M, patch 14) and "
           f"Qwen2.5-VL student ({sizes['student'] / 1e6:.2f}M), same tokenizer; {args.prompts} image prompts, batch {args.batch_size}, "
@@ -312,8 +318,12 @@ def main(argv=None) -> int:
         ratio = f"{step[s] / base:.2f}x" if base else "-"
         print(f"| {LABELS[s]} | {step[s]:.3f} | {tok_s[s]:.0f} | {ratio} | {cpu[s]:.3f} | {cpu[s] / step[s]:.2f} of {cores} | {first_loss[s]:.3f} |")
     print()
-    print("CPU s/step: the CPU time of every process of a side (the trainer's threads, and a served teacher's per step of "
-          "its job), median over steps; cores busy = CPU s/step over the step's time")
+    print("CPU s/step: the CPU time of every process of a side, median over steps: the trainer's threads, and a served "
+          "teacher's CPU over the job divided by its steps (attach and warm-up included, so a short job overstates it); "
+          "cores busy = CPU s/step over the step's time")
+    if base:  # no overlap can beat the machine: the step if every core computed all of it
+        print("the step with every core busy all the time (CPU s/step / cores): " + ", ".join(
+            f"{s} {cpu[s] / cores:.3f} s ({cpu[s] / cores / base:.2f}x TRL)" for s in args.sides if s != "trl"))
     print()
     if http:
         print(f"HTTP teacher: {per_batch:.2f} requests per device batch (its /metrics sopd_batch_requests; "

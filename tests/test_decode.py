@@ -1,6 +1,6 @@
 """models/decode.py against HF `generate` on the same inputs and sampler: the same new tokens and
 the same raw logits, bit for bit. Qwen2.5-VL and Qwen3-VL prompts with images (left-padded, of
-different lengths, one without an image) and a text-only LM; greedy and seeded samples; rows that
+different lengths, one without an image), a Qwen3-VL batch without any image, and a text-only LM; greedy and seeded samples; rows that
 end at different steps (then padding) beside rows that run to the limit."""
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ def _prompts(role: str, folder, data_dir):  # noqa: F811
         processor = load_processor(folder)
         return load_model(folder).eval(), [render_prompt(r, processor) for r in load_records(data_dir / "train.jsonl")[:3]], processor.tokenizer.pad_token_id
     engine = TeacherEngine(EngineConfig(model=str(folder)))
-    vision = role == "teacher"
+    vision = role == "teacher"  # "teacher-text": the same Qwen3-VL model, a batch without any image
     requests = [
         GenerateRequest(messages=[user("what is in the picture?", sha(IMG))], images=[ImageBlob.from_bytes(IMG)]) if vision
         else GenerateRequest(messages=[user("a much longer question than the others, isn't it?")]),
@@ -45,9 +45,9 @@ def _sampler(rows: int, temperature: float, suppress=()):
     return RowSampler(suppress, temperature or 1.0, 1.0, generators)
 
 
-@pytest.mark.parametrize("role", ["student", "teacher", "text"], ids=["qwen2.5-vl", "qwen3-vl", "text-lm"])
+@pytest.mark.parametrize("role", ["student", "teacher", "teacher-text", "text"], ids=["qwen2.5-vl", "qwen3-vl", "qwen3-vl-no-image", "text-lm"])
 def test_decode_equals_hf_generate(role, tiny_student, tiny_teacher, data_dir, tmp_path):  # noqa: F811
-    folder = {"student": tiny_student, "teacher": tiny_teacher}.get(role) or build_text_lm(tmp_path / "lm")
+    folder = {"student": tiny_student, "teacher": tiny_teacher, "teacher-text": tiny_teacher}.get(role) or build_text_lm(tmp_path / "lm")
     model, prompts, pad = _prompts(role, folder, data_dir)
     assert len({int(p.input_ids.shape[0]) for p in prompts}) == 3  # two of three rows left-padded
     rows = [p for p in prompts for _ in range(2)]

@@ -141,26 +141,26 @@ def http_teacher(teacher: Path, how: str, threads: int, log: Path, serve_args: S
         yield url
 
 
-def teacher_batches(url: str) -> tuple[float, float]:
-    """(device batches, requests in them) the HTTP teacher has run so far: its /metrics'
-    `sopd_batch_requests` histogram, what the batcher actually put together."""
+def _metrics(url: str) -> dict[str, float]:
+    """The HTTP teacher's unlabelled /metrics samples, by name."""
     import httpx
 
     from protocol.load import parse_metrics
 
-    samples = {name: v for name, labels, v in parse_metrics(httpx.get(url + "/metrics").text) if not labels}
+    return {name: v for name, labels, v in parse_metrics(httpx.get(url + "/metrics").text) if not labels}
+
+
+def teacher_batches(url: str) -> tuple[float, float]:
+    """(device batches, requests in them) the HTTP teacher has run so far: its /metrics'
+    `sopd_batch_requests` histogram, what the batcher actually put together."""
+    samples = _metrics(url)
     return samples.get("sopd_batch_requests_count", 0.0), samples.get("sopd_batch_requests_sum", 0.0)
 
 
 def teacher_cpu_seconds(url: str) -> float:
     """The CPU time the HTTP teacher's process has used so far (its /metrics'
     `process_cpu_seconds_total`; NaN where the platform exports none)."""
-    import httpx
-
-    from protocol.load import parse_metrics
-
-    samples = {name: v for name, labels, v in parse_metrics(httpx.get(url + "/metrics").text) if not labels}
-    return samples.get("process_cpu_seconds_total", float("nan"))
+    return _metrics(url).get("process_cpu_seconds_total", float("nan"))
 
 
 def requests_per_batch(before: tuple[float, float], after: tuple[float, float]) -> float:

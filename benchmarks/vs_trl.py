@@ -197,7 +197,6 @@ def run_trl(args, teacher: Path, student: Path, data: Path, out: Path) -> list[d
     class StepTimes(TrainerCallback):
         def __init__(self):
             self.times: list[float] = []
-
             self.cpu: list[float] = []
 
         def on_step_begin(self, *a, **k):

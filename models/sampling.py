@@ -5,9 +5,6 @@ the same weights, token for token, and a seeded sample is the same draw on both 
 
 - `RowSampler`: forbidden ids suppressed, then greedy, or an exact seeded sample per row;
 - `row_generators`: the generators of a prompt's n samples, seeded by (seed, j);
-- `generation_config`: HF's `GenerationConfig` with every knob set to neutral, so nothing is taken
-  from the checkpoint's own generation config: HF `generate` with it decodes as `models.decode`
-  does (sopd decodes with the latter; tests/test_decode.py holds the two to the same tokens);
 - `eos_ids` and `cut_at_eos`: where an answer ends (the EOS kept as its last token);
 - `left_padded`: many prompts (images included) as one batch for one decode call.
 """
@@ -19,7 +16,7 @@ from typing import Protocol
 
 import numpy as np
 import torch
-from transformers import GenerationConfig, LogitsProcessor, TopPLogitsWarper
+from transformers import LogitsProcessor, TopPLogitsWarper
 
 
 def mix_seed(*words: int) -> int:
@@ -62,18 +59,6 @@ class RowSampler(LogitsProcessor):
         noise = torch.stack([torch.empty(scores.shape[-1], device=scores.device).exponential_(generator=g)
                              for g in self.generators])
         return scores - noise.log()
-
-
-def generation_config(max_new_tokens: int, eos_ids: Sequence[int], pad_id: int, *, output_logits: bool = False) -> GenerationConfig:
-    """Greedy decoding (the sampling is `RowSampler`'s) with every other knob neutral."""
-    return GenerationConfig(
-        do_sample=False, num_beams=1, max_new_tokens=max_new_tokens,
-        eos_token_id=list(eos_ids), pad_token_id=pad_id,
-        # explicit neutral values: what is not set is taken from the model's generation_config, and
-        # real checkpoints set repetition_penalty (1.05), top_k, temperature there
-        repetition_penalty=1.0, no_repeat_ngram_size=0, temperature=1.0, top_k=50, top_p=1.0,
-        output_logits=output_logits, return_dict_in_generate=True,
-    )
 
 
 def eos_ids(model, tokenizer) -> tuple[int, ...]:

@@ -44,7 +44,7 @@ class StepTotals:
     def as_list(self) -> list[float]:
         return list(vars(self).values())
 
-    def report(self, *, count: float, world_size: int, elapsed_s: float, has_teacher: bool, cpu_s: float | None = None) -> dict:
+    def report(self, *, count: float, world_size: int, elapsed_s: float, has_teacher: bool, cpu_s: float) -> dict:
         """The step's metrics from the global (all-reduced) totals; ``count`` is the loss normaliser;
         ``cpu_s``: this rank's process CPU time over the step, every thread's."""
         return {
@@ -59,7 +59,7 @@ class StepTotals:
             "teacher_wait_ms": self.wait_ms / world_size if self.n_requests else None,
             "rollout_ms": self.rollout_ms / world_size,
             "step_ms": elapsed_s * 1e3,
-            "cpu_ms": cpu_s * 1e3 if cpu_s is not None else None,
+            "cpu_ms": cpu_s * 1e3,
             "tokens_per_s": self.n_tokens / elapsed_s,
             "sft_loss": self.sft_sum / self.sft_tokens if self.sft_tokens else None,
             "repetition": self.rep_sum / self.n_sampled if self.n_sampled else None,

@@ -400,8 +400,6 @@ class TeacherEngine:
         inputs = left_padded([p for p, r in zip(group, rows) for _ in range(r)], self.pad_id, self.device)
         if "pixel_values" in inputs:
             inputs["pixel_values"] = inputs["pixel_values"].to(self.dtype)
-        if hasattr(self.model.model, "rope_deltas"):
-            self.model.model.rope_deltas = None  # model state left by an earlier call; never read a stale one
         generators = [g for p, r in zip(group, rows) for g in row_generators(p.request.seed, r, self.device)] if temperature > 0 else None
         sampler = RowSampler(list(self.forbidden_answer_ids), temperature or 1.0, 1.0, generators)
         new, step_logits = decode(self.model, inputs, sampler, max_new_tokens=group[0].max_new_tokens, eos_ids=self.eos_ids,

@@ -1,19 +1,22 @@
 """models/decode.py against HF `generate` on the same inputs and sampler: the same new tokens and
 the same raw logits, bit for bit. Qwen2.5-VL and Qwen3-VL prompts with images (left-padded, of
-different lengths, one without an image), a Qwen3-VL batch without any image, and a text-only LM; greedy and seeded samples; rows that
-end at different steps (then padding) beside rows that run to the limit."""
+different lengths, one without an image), a Qwen3-VL batch without any image, and a text-only
+LM; greedy and seeded samples; rows that end at different steps (then padding) beside rows that
+run to the limit."""
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 import pytest
 import torch
 from student_fixtures import data_dir  # noqa: F401 (fixture)
 from teacher_fixtures import build_text_lm, png_bytes, sha, user
-from transformers import LogitsProcessorList
+from transformers import GenerationConfig, LogitsProcessorList
 
 from models.decode import decode
 from models.loading import load_model, load_processor
-from models.sampling import RowSampler, generation_config, left_padded, row_generators
+from models.sampling import RowSampler, left_padded, row_generators
 from protocol.schema import GenerateRequest, ImageBlob
 from student_worker.data import load_records
 from student_worker.rollout import render_prompt
@@ -21,6 +24,19 @@ from teacher_server.engine import EngineConfig, TeacherEngine
 
 MAX_NEW = 12
 IMG = png_bytes(40, 56, seed=1)
+
+
+def generation_config(max_new_tokens: int, eos_ids: Sequence[int], pad_id: int, *, output_logits: bool = False) -> GenerationConfig:
+    """HF `generate`'s settings for what `decode` does: greedy on `RowSampler`'s scores, every other
+    knob neutral, so nothing is taken from the checkpoint's own generation config."""
+    return GenerationConfig(
+        do_sample=False, num_beams=1, max_new_tokens=max_new_tokens,
+        eos_token_id=list(eos_ids), pad_token_id=pad_id,
+        # explicit neutral values: what is not set is taken from the model's generation_config, and
+        # real checkpoints set repetition_penalty (1.05), top_k, temperature there
+        repetition_penalty=1.0, no_repeat_ngram_size=0, temperature=1.0, top_k=50, top_p=1.0,
+        output_logits=output_logits, return_dict_in_generate=True,
+    )
 
 
 def _prompts(role: str, folder, data_dir):  # noqa: F811

@@ -14,7 +14,9 @@ Five sides, each a real training job of `--steps` measured steps after `--warmup
 - *sopd local*: `sopd student train --teacher local:DIR --full-logprobs --method gkd --beta 0.5`
   (the teacher engine in the trainer's process, like TRL);
 - *sopd HTTP*: the same with `--teacher http://...` against `sopd teacher serve` as a child
-  process (its own interpreter, `--teacher-threads`; it competes for the same 2 cores);
+  process (its own interpreter, `--teacher-threads`; it competes for the same 2 cores), a fresh
+  one per job, as TRL's job builds its teacher (a teacher shared by the jobs would hold every image,
+  decoded and processed, from the second job on);
 - *sopd local / HTTP async*: the two above with `--async-rollouts 1` (the next step's rollouts
   generated during this step, one step off-policy).
 
@@ -23,8 +25,8 @@ split between the processes that compute, `--cpu-threads 0`), or `--sopd-threads
 `--teacher-threads`, so that each side runs at its own placement in one run.
 
 TRL feeds the student processor's pixel tensors to the teacher, so it runs only with a teacher of
-patch 14 (FIELD-NOTES; a patch-16 teacher fails on the first step). So that all three sides do the
-same work, ONE teacher serves all three: the size-s Qwen3-VL preset with patch 14 and the
+patch 14 (a patch-16 teacher fails on the first step). So that every side does the same work,
+ONE teacher model serves them all: the size-s Qwen3-VL preset with patch 14 and the
 student's image-processor settings (the same image tokens as the student's). The real pair (patch
 16 vs 14) runs only on the sopd sides; it is not what is timed here.
 
@@ -40,12 +42,15 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
+import json
 import os
 import shutil
 import statistics
 import sys
 import tempfile
+import threading
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -85,8 +90,7 @@ def _parse(argv=None) -> argparse.Namespace:
                    help="the HTTP teacher's torch threads (default 0: `sopd teacher serve`'s own, half the cores)")
     p.add_argument("--teacher-feature-cache", type=int, default=0, metavar="IMAGES",
                    help="the served teacher's --feature-cache-entries. 0 (the default) runs the vision tower on every "
-                        "request, as TRL's co-located teacher does every step: every job of a run shares the one served "
-                        "teacher, which would otherwise hold all the prompts' images from the second job on")
+                        "request, as TRL's co-located teacher does every step, also in a job longer than an epoch")
     p.add_argument("--teacher-size", default="s", choices=("s", "m"),
                    help="the teacher's preset: s (4.55M, TRL's peer setting) or m (the larger-teacher setting)")
     p.add_argument("--sides", nargs="+", default=list(SIDES), choices=SIDES)
@@ -172,6 +176,43 @@ def run_sopd(args, teacher_address: str, student: Path, data: Path, out: Path, a
     shutil.rmtree(out, ignore_errors=True)
     return [{"step_s": r["step_ms"] / 1e3, "tokens": r["n_tokens"], "loss": r["loss"], "rollout_s": r["rollout_ms"] / 1e3,
              "wait_s": r["teacher_wait_ms"] / 1e3, "cpu_s": r["cpu_ms"] / 1e3} for r in rows[args.warmup:]]
+
+
+@contextlib.contextmanager
+def probe_at_step(metrics: Path, step: int, probe: Callable[[], float]) -> Iterator[list[float]]:
+    """Yields a list that gets `probe()` once the job's `metrics` (its metrics.jsonl, line-buffered)
+    holds `step` train rows, i.e. as step `step` + 1 begins; at once for step 0."""
+    got: list[float] = []
+    done = threading.Event()
+
+    def rows() -> int:
+        try:
+            lines = metrics.read_text().splitlines()
+        except FileNotFoundError:
+            return 0
+        n = 0
+        for line in lines:
+            try:
+                n += json.loads(line).get("kind") == "train"
+            except json.JSONDecodeError:  # a line being written
+                pass
+        return n
+
+    def watch() -> None:
+        while rows() < step:
+            if done.wait(0.02):
+                return
+        got.append(probe())
+
+    thread = threading.Thread(target=watch, name="probe-at-step", daemon=True)
+    thread.start()
+    try:
+        yield got
+    finally:
+        done.set()
+        thread.join()
+    if not got:
+        raise RuntimeError(f"{metrics}: the job ended before its step {step + 1}")
 
 
 def trl_dataset(data: Path, n: int):
@@ -260,32 +301,37 @@ def main(argv=None) -> int:
             teacher, student = build_models(tmp / "models", args.seed, args.teacher_size)
         data = write_data(tmp / "data", args.prompts)
         t_start = time.perf_counter()
-        with (http_teacher(teacher, "process", args.teacher_threads, tmp / "server.log",
-                           ["--feature-cache-entries", str(args.teacher_feature_cache)]) if http
-              else contextlib.nullcontext(None)) as url:
-            before = teacher_batches(url) if url else None
-            for r in range(args.rounds):
-                order = args.sides[r % len(args.sides):] + args.sides[: r % len(args.sides)]
-                for side in order:
-                    out = tmp / f"round{r}-{side}"
-                    served = side.startswith("http")
-                    cpu0 = teacher_cpu_seconds(url) if served else 0.0
-                    if side == "trl":
-                        got = run_trl(args, teacher, student, data, out)
-                    else:
-                        got = run_sopd(args, url if served else f"local:{teacher}", student, data, out,
-                                       async_rollouts=int(side.endswith("-async")))
-                    # the served teacher's CPU, per step of the job (warm-up included): the process is shared by every job
-                    teacher_cpu = (teacher_cpu_seconds(url) - cpu0) / (args.warmup + args.steps) if served else 0.0
+        batches = [0.0, 0.0]  # the served teachers' device batches and the requests in them, over every HTTP job
+        for r in range(args.rounds):
+            order = args.sides[r % len(args.sides):] + args.sides[: r % len(args.sides)]
+            for side in order:
+                out = tmp / f"round{r}-{side}"
+                if side == "trl":
+                    got = run_trl(args, teacher, student, data, out)
+                elif side.startswith("http"):
+                    # A teacher of its own per job, as TRL's job builds its own: a shared one would
+                    # hold every image (decoded and processed) from the second job on.
+                    with http_teacher(teacher, "process", args.teacher_threads, out.with_suffix(".server.log"),
+                                      ["--feature-cache-entries", str(args.teacher_feature_cache)]) as url:
+                        before = teacher_batches(url)
+                        # its CPU per measured step: from the end of the warm-up steps (a fresh
+                        # process's first forwards cost more) to the end of the job
+                        with probe_at_step(out / "metrics.jsonl", args.warmup, lambda: teacher_cpu_seconds(url)) as cpu0:
+                            got = run_sopd(args, url, student, data, out, async_rollouts=int(side.endswith("-async")))
+                        teacher_cpu = (teacher_cpu_seconds(url) - cpu0[0]) / args.steps
+                        after = teacher_batches(url)
+                    batches = [batches[0] + after[0] - before[0], batches[1] + after[1] - before[1]]
                     for x in got:
                         x["cpu_s"] += teacher_cpu
-                    rows[side] += got
-                    first_loss.setdefault(side, got[0]["loss"] if got else float("nan"))
-                    parts = "".join(f", {key.removesuffix('_s')} {statistics.median(x[key] for x in got):.3f} s"
-                                    for key in ("rollout_s", "wait_s") if key in got[0])
-                    print(f"round {r + 1}/{args.rounds} {side}: median {statistics.median(x['step_s'] for x in got):.3f} s/step{parts}, "
-                          f"{statistics.median(x['tokens'] for x in got):.0f} tokens/step", flush=True)
-            per_batch = requests_per_batch(before, teacher_batches(url)) if url else float("nan")
+                else:
+                    got = run_sopd(args, f"local:{teacher}", student, data, out, async_rollouts=int(side.endswith("-async")))
+                rows[side] += got
+                first_loss.setdefault(side, got[0]["loss"] if got else float("nan"))
+                parts = "".join(f", {key.removesuffix('_s')} {statistics.median(x[key] for x in got):.3f} s"
+                                for key in ("rollout_s", "wait_s") if key in got[0])
+                print(f"round {r + 1}/{args.rounds} {side}: median {statistics.median(x['step_s'] for x in got):.3f} s/step{parts}, "
+                      f"{statistics.median(x['tokens'] for x in got):.0f} tokens/step", flush=True)
+        per_batch = requests_per_batch((0.0, 0.0), tuple(batches)) if http else float("nan")
         wall = time.perf_counter() - t_start
         sizes = {"teacher": n_parameters(teacher), "student": n_parameters(student)}
     finally:
@@ -318,7 +364,8 @@ def main(argv=None) -> int:
         print(f"| {LABELS[s]} | {step[s]:.3f} | {tok_s[s]:.0f} | {ratio} | {cpu[s]:.3f} | {cpu[s] / step[s]:.2f} of {cores} | {first_loss[s]:.3f} |")
     print()
     print("CPU s/step: the CPU time of every process of a side, median over steps: the trainer's threads, and a served "
-          "teacher's CPU over the job divided by its steps (attach and warm-up included, so a short job overstates it); "
+          "teacher's CPU over the measured steps (its /metrics process_cpu_seconds_total at the end of the warm-up steps "
+          "and of the job) divided by their number; "
           "cores busy = CPU s/step over the step's time")
     if base:  # no overlap can beat the machine: the step if every core computed all of it
         print("the step with every core busy all the time (CPU s/step / cores): " + ", ".join(
@@ -331,7 +378,7 @@ def main(argv=None) -> int:
     if base:  # the issue's targets: HTTP <= 0.6x, local <= 0.8x of TRL's step
         for side, target in (("http-async", 0.6), ("local-async", 0.8), ("http", 0.6), ("local", 0.8)):
             if side in step:
-                print(f"target {side} <= {target}x TRL: {step[side] / base:.2f}x, {'met' if step[side] / base <= target else 'NOT met'}")
+                print(f"target {side} <= {target}x TRL: {step[side] / base:.3f}x, {'met' if step[side] / base <= target else 'NOT met'}")
         print()
     key = {s: s.replace("-", "_") for s in args.sides}
     summary = " ".join(f"{key[s]}_s_per_step={step[s]:.3f} {key[s]}_tok_s={tok_s[s]:.0f} {key[s]}_cpu_s={cpu[s]:.3f}" for s in args.sides)

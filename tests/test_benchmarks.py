@@ -55,7 +55,7 @@ SMOKE = [
     ("step_time.py", ["--size", "xs", "--rounds", "1", "--steps", "1", "--warmup", "0", "--batch-size", "2", "--samples", "1",
                       "--max-new-tokens", "4", "--records", "2", "--threads", "1", "--cache-dir", "tmp"], "SUMMARY step_time"),
     ("divergence_memory.py", ["--positions", "32", "--vocab", "256", "--k", "4", "--chunk-size", "16"], "|"),
-    ("vs_trl.py", ["--rounds", "1", "--steps", "1", "--warmup", "0", "--prompts", "2", "--batch-size", "2", "--max-new-tokens", "4",
+    ("vs_trl.py", ["--rounds", "1", "--steps", "1", "--warmup", "1", "--prompts", "4", "--batch-size", "2", "--max-new-tokens", "4",
                    "--threads", "1"], "SUMMARY vs_trl"),
     ("wire_size.py", ["--top-k", "1", "--answers", "1", "--answer-len", "4", "--full-positions", "2", "--cache-dir", "models"],
      "SUMMARY wire_size: binary marginal"),
@@ -119,3 +119,35 @@ def test_benchmark_smoke_run_at_its_smallest_size(script, args, expect, tmp_path
     held_failed = script == "reliability.py" and proc.returncode == 1 and "a must-hold line failed" in proc.stderr
     assert proc.returncode == 0 or held_failed, (proc.stdout + proc.stderr)[-4000:]
     assert expect in proc.stdout, proc.stdout[-2000:]
+
+
+def test_vs_trl_reads_the_served_teacher_as_the_first_measured_step_begins(tmp_path, monkeypatch):
+    """vs_trl charges a served teacher's CPU from the end of the job's warm-up steps on:
+    `probe_at_step` calls its probe once metrics.jsonl holds that many train rows, not before,
+    and counts no other kind of row."""
+    import json
+    import threading
+    import time
+
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    import vs_trl
+
+    metrics = tmp_path / "metrics.jsonl"
+    seen = lambda: sum(json.loads(line)["kind"] == "train" for line in metrics.read_text().splitlines())  # noqa: E731
+    with vs_trl.probe_at_step(metrics, 2, seen) as got:
+        with metrics.open("a", buffering=1) as fh:
+            for row in ({"kind": "train", "step": 1}, {"kind": "eval", "step": 1}):
+                fh.write(json.dumps(row) + "\n")
+            time.sleep(0.2)
+            assert got == []  # one train row of two: the warm-up is not over
+            fh.write(json.dumps({"kind": "train", "step": 2}) + "\n")
+            deadline = time.monotonic() + 5
+            while not got and time.monotonic() < deadline:
+                time.sleep(0.01)
+            fh.write(json.dumps({"kind": "train", "step": 3}) + "\n")
+    assert got == [2]
+    assert not any(t.name == "probe-at-step" for t in threading.enumerate())
+
+    with pytest.raises(RuntimeError, match="ended before its step 5"):
+        with vs_trl.probe_at_step(tmp_path / "never.jsonl", 4, lambda: 0.0):
+            pass

@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 
 .PHONY: install demo test bench clean
 
-# torch first, pinned to the CPU build that lies on this machine's disk (FIELD-NOTES): an open range
+# torch first, pinned to the CPU build that lies on the build machine's disk: an open range
 # would pull a multi-GB CUDA build. On a GPU box, install your CUDA torch into .venv before `make`.
 $(STAMP): pyproject.toml
 	test -d $(VENV) || $(PYTHON) -m venv $(VENV)

@@ -113,7 +113,7 @@ def cpu_threads(requested: int, *, share: int = 1) -> int:
     """torch intra-op threads for a process that computes on the CPU: `requested` when > 0, else
     $OMP_NUM_THREADS when set, else the cores divided by `share` (the processes that split them),
     at least 1. A teacher and a trainer on one machine must split its cores: two OpenMP teams as
-    wide as the machine made both 2-3x slower on 2 cores (FIELD-NOTES; teacher_server/local.py)."""
+    wide as the machine made both 2-3x slower on 2 cores (teacher_server/local.py)."""
     if requested > 0:
         return requested
     if os.environ.get("OMP_NUM_THREADS", "").isdigit() and int(os.environ["OMP_NUM_THREADS"]) > 0:

@@ -59,6 +59,7 @@ class HeldOut:
         per_rank = len(records) // dist.world_size  # equal shares: FSDP needs every rank in every forward
         self.mine = list(range(dist.rank * per_rank, (dist.rank + 1) * per_rank))
         self._batches: list[tuple[MicroBatch, TeacherTargets | None]] | None = None  # built at the first call
+        self._prompts: dict | None = None  # this rank's records rendered, at the first call (`_rendered`)
         self._encoder = None  # the Sentence-BERT encoder, loaded at the first task evaluation
 
     @torch.no_grad()
@@ -90,13 +91,20 @@ class HeldOut:
             self._batches = []
             for start in range(0, len(self.mine), self.cfg.batch_size):
                 chunk = self.mine[start : start + self.cfg.batch_size]
-                mb = MicroBatch([render_prompt(self.records[i], self.processor) for i in chunk], [answers[i] for i in chunk])
+                mb = MicroBatch([self._rendered()[i] for i in chunk], [answers[i] for i in chunk])
                 targets = None
                 if self.scorer is not None:
                     self.scorer.submit(mb, self.records)
                     targets = self.scorer.join(mb)
                 self._batches.append((mb, targets))
         return self._batches
+
+    def _rendered(self) -> dict:
+        """This rank's held-out prompts by record index, rendered once: the sampled answers and
+        the scored batches (which keep them for the run) share them."""
+        if self._prompts is None:
+            self._prompts = {i: render_prompt(self.records[i], self.processor) for i in self.mine}
+        return self._prompts
 
     def _task_figures(self) -> dict:
         """Action accuracy, macro-F1, Per-cos, Rea-cos and unparseable answers of greedy answers to
@@ -132,7 +140,7 @@ class HeldOut:
         with unsharded(self.hf) if self.fsdp else contextlib.nullcontext():
             for start in range(0, len(self.mine), cfg.batch_size):
                 chunk = self.mine[start : start + cfg.batch_size]
-                prompts = [render_prompt(self.records[i], self.processor) for i in chunk]
+                prompts = [self._rendered()[i] for i in chunk]
                 answers = generate(self.hf, prompts, self.sampling, [rollout_seed(cfg.seed, EVAL_EPOCH, i) for i in chunk])
                 mine.update(zip(chunk, answers))
         everything = {str(i): a for part in dist_utils.all_gather_object(mine) for i, a in part.items()}

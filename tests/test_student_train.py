@@ -270,6 +270,24 @@ def test_sopd_reduces_the_heldout_divergence(tiny_student, teacher, data_dir, tm
     assert [p.name for p in checkpoint.list_checkpoints(out)] == ["step_000015", "step_000030"]
 
 
+def test_each_heldout_record_is_rendered_once_a_run(tiny_student, teacher, data_dir, tmp_path, monkeypatch):
+    """The held-out answers are sampled from the prompts that the scored batches then keep: one
+    rendering per record for the whole run, over every evaluation."""
+    from student_worker import heldout
+
+    rendered = []
+    real = heldout.render_prompt
+    monkeypatch.setattr(heldout, "render_prompt", lambda record, processor: rendered.append(record) or real(record, processor))
+    cfg = make_config(tiny_student, teacher.url, data_dir, tmp_path / "run", max_steps=2, eval_every=1,
+                      eval_data=str(data_dir / "heldout.jsonl"))
+    assert cfg.on_policy and cfg.eval_answers == "auto"  # sampled held-out answers: they need the prompts first
+    assert train(cfg) == 0
+    assert [r["step"] for r in eval_records(tmp_path / "run")] == [0, 1, 2]
+    records = load_records(data_dir / "heldout.jsonl")
+    assert len(rendered) == len(records) == 4
+    assert sorted(map(repr, rendered)) == sorted(map(repr, records))
+
+
 def test_gradient_accumulation_equals_one_big_batch(tiny_student, teacher, data_dir, tmp_path):
     """2 micro-batches of 2 prompts give the step of one batch of 4: the loss is normalised by the
     selected tokens of the whole step, once."""

@@ -331,8 +331,8 @@ class SelfScorer:
         self._prompts: dict[int, list] = {}  # id(micro-batch) -> the teacher's prompts, from submit to join
 
     def submit(self, mb: MicroBatch, records) -> None:
-        self._prompts[id(mb)] = [render_prompt(privileged_record(records[p.index]) if self.privileged else records[p.index],
-                                               self.processor, p.image_bytes) for p in mb.prompts]
+        self._prompts[id(mb)] = ([render_prompt(privileged_record(records[p.index]), self.processor, p.image_bytes) for p in mb.prompts]
+                                 if self.privileged else list(mb.prompts))  # the student's own prompts, as rendered
 
     def join(self, mb: MicroBatch, totals: StepTotals | None = None) -> TeacherTargets:
         """The teacher's targets for the answers of `mb`, in answer order."""

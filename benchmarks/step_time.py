@@ -55,10 +55,11 @@ import json
 import os
 import shutil
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -123,9 +124,10 @@ def write_data(folder: Path, n: int) -> Path:
 
 
 @contextlib.contextmanager
-def http_teacher(teacher: Path, how: str, threads: int, log: Path, serve_args: Sequence[str] = ()):
+def http_teacher(teacher: Path, how: str, threads: int, log: Path, serve_args: Sequence[str] = (),
+                 on_spawn: Callable[[subprocess.Popen], None] | None = None):
     """The teacher over HTTP on a free loopback port; yields its URL. serve_args: more
-    `sopd teacher serve` flags, for the "process" teacher."""
+    `sopd teacher serve` flags, and on_spawn gets the process as it starts, for the "process" teacher."""
     if how == "thread":
         from teacher_server.engine import EngineConfig
         from teacher_server.http import ServeConfig
@@ -137,7 +139,7 @@ def http_teacher(teacher: Path, how: str, threads: int, log: Path, serve_args: S
     from teacher_server.serve import teacher_process
 
     env = {"TOKENIZERS_PARALLELISM": "false", **({"OMP_NUM_THREADS": str(threads)} if threads else {})}
-    with teacher_process(teacher, args=serve_args, env=env, log=log) as url:
+    with teacher_process(teacher, args=serve_args, env=env, log=log, on_spawn=on_spawn) as url:
         yield url
 
 

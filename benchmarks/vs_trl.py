@@ -24,6 +24,12 @@ Threads: TRL gets `--threads`; sopd's trainers and served teacher their own defa
 split between the processes that compute, `--cpu-threads 0`), or `--sopd-threads` and
 `--teacher-threads`, so that each side runs at its own placement in one run.
 
+Placement: `shared` (the default) lets every process run on every core, so TRL and sopd each get
+the whole machine. `split` gives the student's side the same hardware and the teacher service
+its own, as in production, where the teacher runs on GPUs of its own: this process (TRL and its
+co-located teacher, sopd's trainer, a `local:` teacher) on core 0, each served teacher on
+core 1, one thread each. Then TRL has one core and sopd's HTTP sides two.
+
 TRL feeds the student processor's pixel tensors to the teacher, so it runs only with a teacher of
 patch 14 (a patch-16 teacher fails on the first step). So that every side does the same work,
 ONE teacher model serves them all: the size-s Qwen3-VL preset with patch 14 and the
@@ -83,7 +89,7 @@ def _parse(argv=None) -> argparse.Namespace:
     p.add_argument("--batch-size", type=int, default=4)
     p.add_argument("--max-new-tokens", type=int, default=32)
     p.add_argument("--temperature", type=float, default=2.0)
-    p.add_argument("--threads", type=int, default=2, help="torch intra-op threads of TRL's trainer (and sopd's, unless --sopd-threads)")
+    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads of TRL's trainer (default 2; 1 with --placement split)")
     p.add_argument("--sopd-threads", type=int, default=0,
                    help="torch intra-op threads of sopd's trainers (default 0: the trainer's own, --cpu-threads 0)")
     p.add_argument("--teacher-threads", type=int, default=0,
@@ -93,10 +99,20 @@ def _parse(argv=None) -> argparse.Namespace:
                         "request, as TRL's co-located teacher does every step, also in a job longer than an epoch")
     p.add_argument("--teacher-size", default="s", choices=("s", "m"),
                    help="the teacher's preset: s (4.55M, TRL's peer setting) or m (the larger-teacher setting)")
+    p.add_argument("--placement", default="shared", choices=("shared", "split"),
+                   help="shared (the default): every process may run on every core. split: the student's hardware "
+                        "alike, the teacher's apart, as a teacher service runs: this process (TRL with its co-located "
+                        "teacher, sopd's trainer, a local teacher) on core 0 and each served teacher on core 1, one thread "
+                        "each unless --threads / --sopd-threads / --teacher-threads say otherwise (Linux, 2+ cores)")
     p.add_argument("--sides", nargs="+", default=list(SIDES), choices=SIDES)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--verbose", action="store_true", help="show the trainers' own output")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    if args.threads is None:
+        args.threads = 1 if args.placement == "split" else 2
+    if args.placement == "split":  # one core each: a wider team would only wait
+        args.sopd_threads, args.teacher_threads = args.sopd_threads or 1, args.teacher_threads or 1
+    return args
 
 
 # ---------------------------------------------------------------------------------------------
@@ -289,6 +305,14 @@ def main(argv=None) -> int:
     if not args.verbose:
         hf_logging.disable_progress_bar()
         hf_logging.set_verbosity_error()
+    teacher_core = None
+    if args.placement == "split":
+        cores = sorted(os.sched_getaffinity(0))
+        if len(cores) < 2:
+            print(f"--placement split needs 2 cores, this process has {len(cores)}", file=sys.stderr)
+            return 2
+        os.sched_setaffinity(0, {cores[0]})  # every thread it starts from here on inherits it
+        teacher_core = {cores[1]}
     torch.set_num_threads(args.threads)
     os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
     load0 = os.getloadavg()
@@ -311,8 +335,10 @@ def main(argv=None) -> int:
                 elif side.startswith("http"):
                     # A teacher of its own per job, as TRL's job builds its own: a shared one would
                     # hold every image (decoded and processed) from the second job on.
+                    # split: the child on the teacher's core before it starts a thread
+                    pin = (lambda proc: os.sched_setaffinity(proc.pid, teacher_core)) if teacher_core else None
                     with http_teacher(teacher, "process", args.teacher_threads, out.with_suffix(".server.log"),
-                                      ["--feature-cache-entries", str(args.teacher_feature_cache)]) as url:
+                                      ["--feature-cache-entries", str(args.teacher_feature_cache)], on_spawn=pin) as url:
                         before = teacher_batches(url)
                         # its CPU per measured step: from the end of the warm-up steps (a fresh
                         # process's first forwards cost more) to the end of the job
@@ -343,12 +369,16 @@ def main(argv=None) -> int:
     step = {s: med(s, "step_s") for s in args.sides}
     cpu = {s: med(s, "cpu_s") for s in args.sides}
     cores = os.cpu_count() or 1
+    # the cores each side may use: split gives TRL and a local teacher's side one, an HTTP side two
+    avail = {s: (2 if s.startswith("http") else 1) if args.placement == "split" else cores for s in args.sides}
     tok_s = {s: statistics.median(x["tokens"] / x["step_s"] for x in rows[s]) for s in args.sides}
     base = step.get("trl")
     threads = f"threads: TRL {args.threads}, sopd's trainer {args.sopd_threads or 'its default'}"
     if http:
         threads += (f", the HTTP teacher {args.teacher_threads or 'its default'} (vision-tower cache "
                     f"{args.teacher_feature_cache or 'off: every request runs it, as TRL does'})")
+    if args.placement == "split":
+        threads += "; placement split: TRL and sopd's trainer on core 0, each served teacher on core 1"
     print()
     print(f"sopd vs TRL {trl.__version__} `DistillationTrainer`: tiny Qwen3-VL teacher ({sizes['teacher'] / 1e6:.2f}M, patch 14) and "
           f"Qwen2.5-VL student ({sizes['student'] / 1e6:.2f}M), same tokenizer; {args.prompts} image prompts, batch {args.batch_size}, "
@@ -361,15 +391,15 @@ def main(argv=None) -> int:
     print("|---|---:|---:|---:|---:|---:|---:|")
     for s in args.sides:
         ratio = f"{step[s] / base:.2f}x" if base else "-"
-        print(f"| {LABELS[s]} | {step[s]:.3f} | {tok_s[s]:.0f} | {ratio} | {cpu[s]:.3f} | {cpu[s] / step[s]:.2f} of {cores} | {first_loss[s]:.3f} |")
+        print(f"| {LABELS[s]} | {step[s]:.3f} | {tok_s[s]:.0f} | {ratio} | {cpu[s]:.3f} | {cpu[s] / step[s]:.2f} of {avail[s]} | {first_loss[s]:.3f} |")
     print()
     print("CPU s/step: the CPU time of every process of a side, median over steps: the trainer's threads, and a served "
           "teacher's CPU over the measured steps (its /metrics process_cpu_seconds_total at the end of the warm-up steps "
           "and of the job) divided by their number; "
           "cores busy = CPU s/step over the step's time")
     if base:  # no overlap can beat the machine: the step if every core computed all of it
-        print("the step with every core busy all the time (CPU s/step / cores): " + ", ".join(
-            f"{s} {cpu[s] / cores:.3f} s ({cpu[s] / cores / base:.2f}x TRL)" for s in args.sides if s != "trl"))
+        print("the step with every core busy all the time (CPU s/step / its cores): " + ", ".join(
+            f"{s} {cpu[s] / avail[s]:.3f} s ({cpu[s] / avail[s] / base:.2f}x TRL)" for s in args.sides if s != "trl"))
     print()
     if http:
         print(f"HTTP teacher: {per_batch:.2f} requests per device batch (its /metrics sopd_batch_requests; "

@@ -57,6 +57,8 @@ SMOKE = [
     ("divergence_memory.py", ["--positions", "32", "--vocab", "256", "--k", "4", "--chunk-size", "16"], "|"),
     ("vs_trl.py", ["--rounds", "1", "--steps", "1", "--warmup", "1", "--prompts", "4", "--batch-size", "2", "--max-new-tokens", "4",
                    "--threads", "1"], "SUMMARY vs_trl"),
+    ("vs_trl.py", ["--rounds", "1", "--steps", "1", "--warmup", "1", "--prompts", "4", "--batch-size", "2", "--max-new-tokens", "4",
+                   "--placement", "split", "--sides", "trl", "http-async"], "placement split: TRL and sopd's trainer on core 0"),
     ("wire_size.py", ["--top-k", "1", "--answers", "1", "--answer-len", "4", "--full-positions", "2", "--cache-dir", "models"],
      "SUMMARY wire_size: binary marginal"),
     ("serving_overhead.py", ["--repeats", "1", "--warmup", "0", "--top-k", "4", "--answers", "1", "--answer-len", "4", "--image-size", "32",

@@ -58,6 +58,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import TypeVar
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -70,6 +71,7 @@ from student_worker.config import TrainConfig  # noqa: E402
 from student_worker.metrics import read_jsonl  # noqa: E402
 from student_worker.train import train  # noqa: E402
 
+T = TypeVar("T")
 SIDES = ("trl", "local", "http", "local-async", "http-async")
 LABELS = {"trl": "TRL `DistillationTrainer`, co-located", "local": "sopd `--teacher local:DIR --full-logprobs`",
           "local-async": "sopd `--teacher local:DIR --full-logprobs --async-rollouts 1`",
@@ -195,10 +197,10 @@ def run_sopd(args, teacher_address: str, student: Path, data: Path, out: Path, a
 
 
 @contextlib.contextmanager
-def probe_at_step(metrics: Path, step: int, probe: Callable[[], float]) -> Iterator[list[float]]:
+def probe_at_step(metrics: Path, step: int, probe: Callable[[], T]) -> Iterator[list[T]]:
     """Yields a list that gets `probe()` once the job's `metrics` (its metrics.jsonl, line-buffered)
     holds `step` train rows, i.e. as step `step` + 1 begins; at once for step 0."""
-    got: list[float] = []
+    got: list[T] = []
     done = threading.Event()
 
     def rows() -> int:
@@ -340,11 +342,14 @@ def main(argv=None) -> int:
                     with http_teacher(teacher, "process", args.teacher_threads, out.with_suffix(".server.log"),
                                       ["--feature-cache-entries", str(args.teacher_feature_cache)], on_spawn=pin) as url:
                         before = teacher_batches(url)
-                        # its CPU per measured step: from the end of the warm-up steps (a fresh
-                        # process's first forwards cost more) to the end of the job
-                        with probe_at_step(out / "metrics.jsonl", args.warmup, lambda: teacher_cpu_seconds(url)) as cpu0:
+                        # its CPU from the end of the warm-up steps (a fresh process's first
+                        # forwards cost more) to the end of the job, per batch of prompts it scored
+                        # meanwhile (async: the first measured step's may be scored before it begins)
+                        probe = lambda: (teacher_cpu_seconds(url), teacher_batches(url)[1])  # noqa: E731
+                        with probe_at_step(out / "metrics.jsonl", args.warmup, probe) as at_warmup:
                             got = run_sopd(args, url, student, data, out, async_rollouts=int(side.endswith("-async")))
-                        teacher_cpu = (teacher_cpu_seconds(url) - cpu0[0]) / args.steps
+                        (cpu0, requests0), (cpu1, requests1) = at_warmup[0], probe()
+                        teacher_cpu = (cpu1 - cpu0) / max((requests1 - requests0) / args.batch_size, 1.0)
                         after = teacher_batches(url)
                     batches = [batches[0] + after[0] - before[0], batches[1] + after[1] - before[1]]
                     for x in got:
@@ -394,8 +399,8 @@ def main(argv=None) -> int:
         print(f"| {LABELS[s]} | {step[s]:.3f} | {tok_s[s]:.0f} | {ratio} | {cpu[s]:.3f} | {cpu[s] / step[s]:.2f} of {avail[s]} | {first_loss[s]:.3f} |")
     print()
     print("CPU s/step: the CPU time of every process of a side, median over steps: the trainer's threads, and a served "
-          "teacher's CPU over the measured steps (its /metrics process_cpu_seconds_total at the end of the warm-up steps "
-          "and of the job) divided by their number; "
+          "teacher's CPU from the end of the warm-up steps to the end of the job (its /metrics process_cpu_seconds_total) "
+          "per batch of prompts it scored meanwhile; "
           "cores busy = CPU s/step over the step's time")
     if base:  # no overlap can beat the machine: the step if every core computed all of it
         print("the step with every core busy all the time (CPU s/step / its cores): " + ", ".join(

@@ -353,6 +353,7 @@ def main(argv=None) -> int:
                         after = teacher_batches(url)
                     batches = [batches[0] + after[0] - before[0], batches[1] + after[1] - before[1]]
                     for x in got:
+                        x["teacher_cpu_s"] = teacher_cpu
                         x["cpu_s"] += teacher_cpu
                 else:
                     got = run_sopd(args, f"local:{teacher}", student, data, out, async_rollouts=int(side.endswith("-async")))
@@ -374,7 +375,17 @@ def main(argv=None) -> int:
     step = {s: med(s, "step_s") for s in args.sides}
     cpu = {s: med(s, "cpu_s") for s in args.sides}
     cores = os.cpu_count() or 1
-    # the cores each side may use: split gives TRL and a local teacher's side one, an HTTP side two
+    # The step if every core the side may use computed all the time. Shared: its CPU over the cores.
+    # Split: one core for TRL or a local teacher's side; an HTTP side's trainer and teacher each on
+    # a core of their own, so the busier of the two.
+    def bound(s: str) -> float:
+        if args.placement == "shared":
+            return cpu[s] / cores
+        if not s.startswith("http"):
+            return cpu[s]
+        teacher_cpu = med(s, "teacher_cpu_s")
+        return max(cpu[s] - teacher_cpu, teacher_cpu)
+
     avail = {s: (2 if s.startswith("http") else 1) if args.placement == "split" else cores for s in args.sides}
     tok_s = {s: statistics.median(x["tokens"] / x["step_s"] for x in rows[s]) for s in args.sides}
     base = step.get("trl")
@@ -403,8 +414,9 @@ def main(argv=None) -> int:
           "per batch of prompts it scored meanwhile; "
           "cores busy = CPU s/step over the step's time")
     if base:  # no overlap can beat the machine: the step if every core computed all of it
-        print("the step with every core busy all the time (CPU s/step / its cores): " + ", ".join(
-            f"{s} {cpu[s] / avail[s]:.3f} s ({cpu[s] / avail[s] / base:.2f}x TRL)" for s in args.sides if s != "trl"))
+        how = "CPU s/step / cores" if args.placement == "shared" else "split: the busier of its trainer's core and its teacher's"
+        print(f"the step with every core busy all the time ({how}): " + ", ".join(
+            f"{s} {bound(s):.3f} s ({bound(s) / base:.2f}x TRL)" for s in args.sides if s != "trl"))
     print()
     if http:
         print(f"HTTP teacher: {per_batch:.2f} requests per device batch (its /metrics sopd_batch_requests; "

@@ -159,10 +159,13 @@ def teacher_batches(url: str) -> tuple[float, float]:
     return samples.get("sopd_batch_requests_count", 0.0), samples.get("sopd_batch_requests_sum", 0.0)
 
 
-def teacher_cpu_seconds(url: str) -> float:
-    """The CPU time the HTTP teacher's process has used so far (its /metrics'
-    `process_cpu_seconds_total`; NaN where the platform exports none)."""
-    return _metrics(url).get("process_cpu_seconds_total", float("nan"))
+def teacher_counters(url: str) -> tuple[float, float, float]:
+    """(CPU seconds, device batches, requests in them) of the HTTP teacher so far, from one /metrics
+    read: its process's `process_cpu_seconds_total` (NaN where the platform exports none) and
+    `teacher_batches`' histogram."""
+    samples = _metrics(url)
+    return (samples.get("process_cpu_seconds_total", float("nan")),
+            samples.get("sopd_batch_requests_count", 0.0), samples.get("sopd_batch_requests_sum", 0.0))
 
 
 def requests_per_batch(before: tuple[float, float], after: tuple[float, float]) -> float:

@@ -64,7 +64,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from step_time import QUESTIONS, http_teacher, requests_per_batch, teacher_batches, teacher_cpu_seconds, write_data  # noqa: E402
+from step_time import QUESTIONS, http_teacher, requests_per_batch, teacher_counters, write_data  # noqa: E402
 
 from models import tiny  # noqa: E402
 from student_worker.config import TrainConfig  # noqa: E402
@@ -328,6 +328,8 @@ def main(argv=None) -> int:
         data = write_data(tmp / "data", args.prompts)
         t_start = time.perf_counter()
         batches = [0.0, 0.0]  # the served teachers' device batches and the requests in them, over every HTTP job
+        # split: each served teacher on its core, set as it spawns (before it starts a thread)
+        pin = (lambda proc: os.sched_setaffinity(proc.pid, teacher_core)) if teacher_core else None
         for r in range(args.rounds):
             order = args.sides[r % len(args.sides):] + args.sides[: r % len(args.sides)]
             for side in order:
@@ -337,21 +339,18 @@ def main(argv=None) -> int:
                 elif side.startswith("http"):
                     # A teacher of its own per job, as TRL's job builds its own: a shared one would
                     # hold every image (decoded and processed) from the second job on.
-                    # split: the child on the teacher's core before it starts a thread
-                    pin = (lambda proc: os.sched_setaffinity(proc.pid, teacher_core)) if teacher_core else None
                     with http_teacher(teacher, "process", args.teacher_threads, out.with_suffix(".server.log"),
                                       ["--feature-cache-entries", str(args.teacher_feature_cache)], on_spawn=pin) as url:
-                        before = teacher_batches(url)
+                        start = teacher_counters(url)
                         # its CPU from the end of the warm-up steps (a fresh process's first
                         # forwards cost more) to the end of the job, per batch of prompts it scored
                         # meanwhile (async: the first measured step's may be scored before it begins)
-                        probe = lambda: (teacher_cpu_seconds(url), teacher_batches(url)[1])  # noqa: E731
-                        with probe_at_step(out / "metrics.jsonl", args.warmup, probe) as at_warmup:
+                        with probe_at_step(out / "metrics.jsonl", args.warmup, lambda: teacher_counters(url)) as at_warmup:
                             got = run_sopd(args, url, student, data, out, async_rollouts=int(side.endswith("-async")))
-                        (cpu0, requests0), (cpu1, requests1) = at_warmup[0], probe()
-                        teacher_cpu = (cpu1 - cpu0) / max((requests1 - requests0) / args.batch_size, 1.0)
-                        after = teacher_batches(url)
-                    batches = [batches[0] + after[0] - before[0], batches[1] + after[1] - before[1]]
+                        end = teacher_counters(url)
+                    (cpu0, _, requests0), (cpu1, _, requests1) = at_warmup[0], end
+                    teacher_cpu = (cpu1 - cpu0) / max((requests1 - requests0) / args.batch_size, 1.0)
+                    batches = [batches[0] + end[1] - start[1], batches[1] + end[2] - start[2]]
                     for x in got:
                         x["teacher_cpu_s"] = teacher_cpu
                         x["cpu_s"] += teacher_cpu
@@ -375,18 +374,16 @@ def main(argv=None) -> int:
     step = {s: med(s, "step_s") for s in args.sides}
     cpu = {s: med(s, "cpu_s") for s in args.sides}
     cores = os.cpu_count() or 1
-    # The step if every core the side may use computed all the time. Shared: its CPU over the cores.
-    # Split: one core for TRL or a local teacher's side; an HTTP side's trainer and teacher each on
-    # a core of their own, so the busier of the two.
-    def bound(s: str) -> float:
-        if args.placement == "shared":
-            return cpu[s] / cores
-        if not s.startswith("http"):
-            return cpu[s]
-        teacher_cpu = med(s, "teacher_cpu_s")
-        return max(cpu[s] - teacher_cpu, teacher_cpu)
-
+    # the cores each side may use: split gives TRL and a local teacher's side one, an HTTP side two
     avail = {s: (2 if s.startswith("http") else 1) if args.placement == "split" else cores for s in args.sides}
+
+    def bound(s: str) -> float:
+        """The step if every core the side may use computed all the time: its CPU over them, or for
+        a split HTTP side (trainer and teacher on a core each) the busier of the two."""
+        if args.placement == "split" and s.startswith("http"):
+            teacher_cpu = med(s, "teacher_cpu_s")
+            return max(cpu[s] - teacher_cpu, teacher_cpu)
+        return cpu[s] / avail[s]
     tok_s = {s: statistics.median(x["tokens"] / x["step_s"] for x in rows[s]) for s in args.sides}
     base = step.get("trl")
     threads = f"threads: TRL {args.threads}, sopd's trainer {args.sopd_threads or 'its default'}"

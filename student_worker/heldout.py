@@ -88,10 +88,10 @@ class HeldOut:
         """This rank's held-out micro-batches and the teacher's targets for them, scored once."""
         if self._batches is None:
             answers = self.eval_answers()
-            self._batches = []
+            self._batches, prompts = [], self._rendered()
             for start in range(0, len(self.mine), self.cfg.batch_size):
                 chunk = self.mine[start : start + self.cfg.batch_size]
-                mb = MicroBatch([self._rendered()[i] for i in chunk], [answers[i] for i in chunk])
+                mb = MicroBatch([prompts[i] for i in chunk], [answers[i] for i in chunk])
                 targets = None
                 if self.scorer is not None:
                     self.scorer.submit(mb, self.records)
@@ -136,12 +136,11 @@ class HeldOut:
             stored = json.loads(self.answers_file.read_text())
             if all(str(i) in stored for i in self.mine):
                 return {i: stored[str(i)] for i in self.mine}
-        mine = {}
+        mine, prompts = {}, self._rendered()
         with unsharded(self.hf) if self.fsdp else contextlib.nullcontext():
             for start in range(0, len(self.mine), cfg.batch_size):
                 chunk = self.mine[start : start + cfg.batch_size]
-                prompts = [self._rendered()[i] for i in chunk]
-                answers = generate(self.hf, prompts, self.sampling, [rollout_seed(cfg.seed, EVAL_EPOCH, i) for i in chunk])
+                answers = generate(self.hf, [prompts[i] for i in chunk], self.sampling, [rollout_seed(cfg.seed, EVAL_EPOCH, i) for i in chunk])
                 mine.update(zip(chunk, answers))
         everything = {str(i): a for part in dist_utils.all_gather_object(mine) for i, a in part.items()}
         if self.dist.is_main:

@@ -11,6 +11,11 @@ mean log-prob and why it ended.
 Filters: `--min-confidence` drops answers whose mean log-prob (untempered) is below it;
 `--require-parse navigation` drops answers the task's parser (task/answer.py) cannot read an
 action from. An empty answer (EOS first) is always dropped: a record needs a reference.
+
+Resumable: each answer is kept in `<out>.partial` as it arrives (sopd/label_journal.py). A job
+killed halfway (SIGKILL, a lost teacher, Ctrl-C) and run again with the same arguments asks the
+teacher only for the prompts that have no answer yet; the output is written once every prompt
+has one, checked against the prompt list (count and ids), and the journal is then deleted.
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ import argparse
 import json
 import os
 import sys
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,6 +33,7 @@ from protocol.client import RetryPolicy, TeacherClient, TeacherUnavailable
 from protocol.errors import SopdError
 from protocol.flags import add_token_file_flag
 from protocol.schema import GeneratedAnswer
+from sopd.label_journal import LabelJournal, record_key, verify_output
 from student_worker.data import DataError, Record, parse_record, read_objects
 from student_worker.rollout import teacher_messages
 from task.answer import parse_answer
@@ -68,37 +74,72 @@ def labelled_record(obj: dict, record: Record, answer: GeneratedAnswer, model: s
 
 def label(teacher: str, data: Path, out: Path, *, max_new_tokens: int | None = None, min_confidence: float | None = None,
           require_parse: str | None = None, workers: int = 16, timeout: float = 300.0, token: str | None = None) -> Summary:
-    """Label every record of `data` with the teacher's greedy answer into `out` (written atomically)."""
+    """Label every record of `data` with the teacher's greedy answer into `out` (written atomically).
+
+    Resumable: the answers go to a journal beside `out` as they come (sopd/label_journal.py), and a
+    rerun with the same arguments asks only for the prompts it lacks."""
     records = read_records(data)
-    summary = Summary(records=len(records))
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
     with TeacherClient(teacher, timeout=timeout, retry=RetryPolicy(deadline_s=timeout), token=token) as client:
         model = client.info().model
+        with open_journal(out, records, {"model": model, "max_new_tokens": max_new_tokens}) as journal:
 
-        def answer(item: tuple[dict, Record]) -> GeneratedAnswer:
-            messages, images = teacher_messages(item[1])
-            return client.generate(messages, images=images, max_new_tokens=max_new_tokens).answers[0]
+            def answer(item: tuple[dict, Record]) -> GeneratedAnswer:
+                messages, images = teacher_messages(item[1])
+                return client.generate(messages, images=images, max_new_tokens=max_new_tokens).answers[0]
 
-        pool = ThreadPoolExecutor(max(1, workers), thread_name_prefix="label")
-        try:
-            with tmp.open("w", encoding="utf-8") as fh:
-                for (obj, record), ans in zip(records, pool.map(answer, records)):  # in the data's order
-                    if not ans.text.strip():
-                        summary.empty += 1
-                    elif min_confidence is not None and ans.mean_logprob < min_confidence:
-                        summary.low_confidence += 1
-                    elif require_parse == "navigation" and parse_answer(ans.text).action is None:
-                        summary.unparseable += 1
-                    else:
-                        fh.write(json.dumps(labelled_record(obj, record, ans, model, out.parent), ensure_ascii=False) + "\n")
-                        summary.labelled += 1
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
-        finally:
-            pool.shutdown(cancel_futures=True)  # after a failure, the requests not sent yet are not sent
+            answer_missing(journal, records, answer, workers)
+    return write_output(journal, records, out, model, min_confidence=min_confidence, require_parse=require_parse)
+
+
+def open_journal(out: Path, records: list[tuple[dict, Record]], settings: dict) -> LabelJournal:
+    """The job's journal beside `out`: new, or the one a killed run with the same prompts and
+    `settings` left (JournalError when it was another job's)."""
+    return LabelJournal(out, [record_key(obj) for obj, _ in records], settings)
+
+
+def answer_missing(journal: LabelJournal, records: list[tuple[dict, Record]], answer, workers: int) -> None:
+    """`answer(record)` for every record the journal lacks, `workers` at a time, each kept as it
+    arrives (a kill loses only the answers in flight). The first failure stops the job: the
+    requests not sent yet are not sent, the answers already kept stay for the rerun."""
+    todo = journal.missing()
+    pool = ThreadPoolExecutor(max(1, workers), thread_name_prefix="label")
+    try:
+        futures = {pool.submit(answer, records[i]): i for i in todo}
+        for fut in as_completed(futures):
+            journal.add(futures[fut], fut.result().model_dump())
+    finally:
+        pool.shutdown(cancel_futures=True)
+
+
+def write_output(journal: LabelJournal, records: list[tuple[dict, Record]], out: Path, model: str, *,
+                 min_confidence: float | None = None, require_parse: str | None = None) -> Summary:
+    """`out` from a complete journal, in the data's order, through the filters; read back and
+    checked against the prompt list (count and ids) before the journal is deleted."""
+    journal.verify()  # every prompt answered once, by its own key
+    summary = Summary(records=len(records))
+    kept_ids = []
+    tmp = out.with_name(out.name + ".tmp")
+    with tmp.open("w", encoding="utf-8") as fh:
+        for entry in journal.entries():
+            obj, record = records[entry["index"]]
+            ans = GeneratedAnswer.model_validate(entry["answer"])
+            if not ans.text.strip():
+                summary.empty += 1
+            elif min_confidence is not None and ans.mean_logprob < min_confidence:
+                summary.low_confidence += 1
+            elif require_parse == "navigation" and parse_answer(ans.text).action is None:
+                summary.unparseable += 1
+            else:
+                fh.write(json.dumps(labelled_record(obj, record, ans, model, out.parent), ensure_ascii=False) + "\n")
+                summary.labelled += 1
+                kept_ids.append(obj.get("id"))
+    try:
+        verify_output(tmp, kept_ids, summary.labelled)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     tmp.replace(out)
+    journal.remove()
     return summary
 
 
@@ -108,7 +149,7 @@ def add_cli(subparsers) -> None:
                               description=__doc__, epilog=epilog, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--teacher", required=True, help="teacher address: http://127.0.0.1:8000 or zenoh:tcp/127.0.0.1:7447 (comma-separated for several)")
     p.add_argument("--data", type=Path, required=True, help="chat JSONL (a file or a folder of *.jsonl): the prompts")
-    p.add_argument("--out", type=Path, required=True, help="the labelled chat JSONL to write")
+    p.add_argument("--out", type=Path, required=True, help="the labelled chat JSONL to write (answers are kept in OUT.partial until it is whole: rerun to continue)")
     p.add_argument("--max-new-tokens", type=int, default=None, help="longest answer (default: the teacher's --max-new-tokens)")
     p.add_argument("--min-confidence", type=float, default=None, metavar="LOGPROB",
                    help="drop answers whose mean token log-prob (the teacher's, untempered) is below this, e.g. -0.5")

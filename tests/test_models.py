@@ -119,6 +119,29 @@ def test_parameter_counts_per_size(tiny_teacher, tiny_student):
         assert preset["num_parameters"] == sum(p.numel() for p in model.parameters())
 
 
+def test_wide_preset_has_the_real_text_widths():
+    """`wide` = the hub configs' text widths (Qwen2.5-VL-3B, Qwen3-VL-8B) with few layers; shapes only."""
+    tokenizer = tiny.build_tokenizer("teacher")
+    real = {  # (hidden, heads, kv heads, MLP, head_dim, layers kept) of the hub checkouts' text models
+        "student": (2048, 16, 2, 11008, 128, 4),
+        "teacher": (4096, 32, 8, 12288, 128, 2),
+    }
+    counts = {}
+    for role, (hidden, heads, kv_heads, mlp, head_dim, layers) in real.items():
+        config = tiny.build_config(role, "wide", tokenizer, "tiny")
+        text = config.get_text_config()
+        assert (text.hidden_size, text.num_attention_heads, text.num_key_value_heads, text.intermediate_size,
+                getattr(text, "head_dim", None) or text.hidden_size // text.num_attention_heads,
+                text.num_hidden_layers) == (hidden, heads, kv_heads, mlp, head_dim, layers), role
+        assert sum(text.rope_parameters["mrope_section"]) == head_dim // 2
+        assert config.vision_config.out_hidden_size == hidden
+        with torch.device("meta"):
+            counts[role] = sum(p.numel() for p in loading.VL_FAMILIES[config.model_type][1](config).parameters())
+    assert 300e6 <= counts["student"] <= 330e6 and 380e6 <= counts["teacher"] <= 420e6, counts
+    # The other sizes keep one width for both roles.
+    assert tiny.size_preset("student", "s") == tiny.size_preset("teacher", "s") == tiny.PRESETS["s"]
+
+
 def test_tying_like_the_real_models(tiny_teacher, tiny_student):
     teacher, student = loading.load_model(tiny_teacher), loading.load_model(tiny_student)
     embed = lambda m: m.get_input_embeddings().weight  # noqa: E731

@@ -43,6 +43,10 @@ def build_parser() -> argparse.ArgumentParser:
         from sopd import label
 
         label.add_cli(teacher)
+    if _wants(("teacher", "score-store")):  # the trainer's records and reference ids, so torch
+        from sopd import score_store
+
+        score_store.add_cli(teacher)
     if _wants(("student",)):
         from student_worker import train
 

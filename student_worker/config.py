@@ -43,6 +43,7 @@ EVAL_ANSWERS = ("auto", "reference", "sampled")
 ANSWER_FORMATS = ("none", "navigation")
 COLLAPSE_GUARD = ("warn", "stop", "off")
 REPORT_TO = ("none", "tensorboard", "wandb", "trackio")  # student_worker/tracking.py
+ROLLOUT_ENGINES = ("hf", "vllm")  # student_worker/rollout_engine.py
 
 PRESETS: dict[str, dict] = {
     # The paper's setting exactly: fixed tau on the tempered teacher entropy, only selected
@@ -111,6 +112,13 @@ class TrainConfig:
     skd_top_k: int = _f(25, "skd: K; a drafted token outside the teacher's top-K at its prefix is replaced by a sample from that top-K (1 = the teacher's greedy answer, vocabulary size = plain on-policy)")
     skd_draft: int = _f(5, "skd: tokens the student drafts between two teacher checks")
     async_rollouts: int = _f(0, "0 | 1: steps the rollouts may run ahead of the weights. 1: the next step's rollouts are generated during this step, with its weights (before its update): one step off-policy, as verl's async mode; a step then costs about max(rollouts, the rest) instead of their sum (in line under FSDP, dropout and skd)")
+    rollout_engine: str = _f("hf", "what generates the rollouts: hf (the trainer's model, sopd's decode loop) | vllm (a vLLM engine in this process, one per rank on its device, the trainer's weights pushed into it after optimizer steps; needs vllm: pip install 'sopd[vllm]')", choices=ROLLOUT_ENGINES)
+    vllm_sync_every: int = _f(1, "vllm: push the trainer's weights into the engine every N optimizer steps (1 = exactly on-policy; N > 1 samples from weights up to N-1 steps old)")
+    vllm_gpu_memory_utilization: float = _f(0.3, "vllm: the share of the device's memory the engine takes for its weights and KV cache (on the CPU: of RAM); the trainer needs the rest")
+    vllm_max_model_len: int = _f(4096, "vllm: the longest prompt + answer in tokens the engine accepts (sizes its KV cache)")
+    vllm_max_num_seqs: int = _f(256, "vllm: sequences the engine decodes at once")
+    vllm_dtype: str = _f("auto", "vllm: the engine's dtype: auto (bfloat16 on GPU with --autocast-bf16, else float32, the trainer's forward precision) | float32 | bfloat16 | float16", choices=("auto", "float32", "bfloat16", "float16"))
+    rollout_is_cap: float = _f(0.0, "vllm: truncated importance weights on the sampled tokens, min(p_trainer / p_vllm, CAP), as TRL and verl correct for the engine's numerics (bf16); 0 = off")
     pipeline: bool = _f(True, "generate micro-batch i+1's rollouts on a worker thread while micro-batch i is scored by the teacher and trained on (same weights, same samples, same losses; off with --no-pipeline; in line under FSDP, dropout and skd)")
 
     # ---- optimisation ---------------------------------------------------------------------------
@@ -147,6 +155,7 @@ class TrainConfig:
     strict_tokenizer: bool = _f(False, "refuse a teacher tokenizer that is a superset of the student's (by default it is accepted, and the teacher-only ids are never sampled)")
     teacher_token_file: str | None = _f(None, "file holding the teacher's bearer token (HTTP); default $SOPD_TEACHER_TOKEN_FILE, else the token in $SOPD_TEACHER_TOKEN (the file's path is saved in the config, never the token)", metavar="FILE")
     teacher_workers: int = _f(8, "concurrent teacher requests per rank (one request per prompt)")
+    teacher_store: str | None = _f(None, "a store of the teacher's replies to reference answers (sopd teacher score-store, or sopd teacher label --store-distributions) at this run's temperature and top_k: a reference it holds is trained on without asking the teacher, the live teacher scores the rest (the student's own samples); without --teacher, a method that trains on references only (kd, or --on-policy-fraction 0 on labelled data) needs no teacher at all. A store of another teacher, tokenizer, temperature or k is refused", metavar="DIR")
 
     # ---- checkpoints and logs -------------------------------------------------------------------
     save_every: int = _f(0, "checkpoint every N optimizer steps (0 = only at the end and on SIGTERM)")
@@ -164,8 +173,11 @@ class TrainConfig:
         for name in ("model", "data", "out"):
             if not getattr(self, name):
                 raise ConfigError(f"{name}: required (--{_flag(name)} or `{name}:` in the YAML file)")
-        if self.needs_teacher and not self.teacher:
-            raise ConfigError(f"teacher: required for method {self.method!r} (--teacher ADDRESS[,ADDRESS...] or local:DIR); only sft trains without one")
+        if self.needs_teacher and not self.teacher and not self.teacher_store:
+            raise ConfigError(f"teacher: required for method {self.method!r} (--teacher ADDRESS[,ADDRESS...] or local:DIR, or "
+                              "--teacher-store DIR for references scored before); only sft trains without one")
+        if self.teacher_store:
+            self._check_store()
         if self.teacher == SELF_TEACHER and not (self.method in METHODS and METHODS[self.method].privileged):
             raise ConfigError(f"teacher: self is the student given the reference answer, for --method opsd; with {self.method!r} "
                               "it would see what the student sees and every divergence would be zero")
@@ -213,6 +225,18 @@ class TrainConfig:
         if not self.needs_teacher and self.selection not in ("auto", "all"):
             raise ConfigError(f"selection: {self.selection!r} needs teacher entropies; {self.method} has no teacher (use auto)")
         return self
+
+    def _check_store(self) -> None:
+        """What --teacher-store can stand in for: the teacher's replies to reference answers, top-k."""
+        if not self.needs_teacher:
+            raise ConfigError(f"teacher_store: {self.method} has no teacher to stand in for")
+        if self.teacher == SELF_TEACHER:
+            raise ConfigError("teacher_store: --teacher self scores with the student's current weights, which change every step")
+        if self.full_logprobs:
+            raise ConfigError("teacher_store: a store holds top-k replies; --full-logprobs asks for the full distribution")
+        if not self.teacher and self.on_policy and (self.on_policy_fraction > 0 or self.method == "skd"):
+            raise ConfigError("teacher: the student's own samples need a live teacher (--teacher); the store holds replies to "
+                              "reference answers only (without --teacher: --on-policy-fraction 0, or --method kd)")
 
     @property
     def tau_nats(self) -> float | None:

@@ -40,6 +40,7 @@ class StepTotals:
     skd_replaced: float = 0.0  # skd: drafted tokens the teacher replaced, drafted tokens, teacher calls
     skd_drafted: float = 0.0
     skd_calls: float = 0.0
+    n_stored: float = 0.0  # prompts whose teacher reply came from --teacher-store (n_requests: those asked live)
 
     def as_list(self) -> list[float]:
         return list(vars(self).values())
@@ -56,6 +57,9 @@ class StepTotals:
             "answer_len": self.n_tokens / max(self.n_answers, 1.0),
             "sampled_frac": self.n_sampled / self.n_answers if self.n_answers else None,
             "teacher_ms": self.teacher_ms / self.n_requests if self.n_requests else None,
+            # the step's scorings: asked of the live teacher, or read from the teacher store
+            "teacher_live": int(self.n_requests) if has_teacher else None,
+            "teacher_stored": int(self.n_stored) if has_teacher else None,
             "teacher_wait_ms": self.wait_ms / world_size if self.n_requests else None,
             "rollout_ms": self.rollout_ms / world_size,
             "step_ms": elapsed_s * 1e3,

@@ -27,7 +27,7 @@ import dataclasses
 import time
 import uuid
 from collections.abc import Callable
-from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
+from concurrent.futures import FIRST_EXCEPTION, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -47,6 +47,7 @@ from student_worker.data import DataError, Record
 from student_worker.loss import METHODS, TeacherTargets
 from student_worker.metrics import StepTotals
 from student_worker.rollout import MicroBatch, answer_logits, build_answer_batch, render_prompt, teacher_messages
+from student_worker.teacher_store import TeacherStore
 
 SHOWN_EXTRA_IDS = 8  # a warning names at most this many teacher-only ids
 # OPSD's privileged context, after the prompt's last user turn; only the teacher's prompt has it
@@ -189,6 +190,56 @@ def attach(cfg: TrainConfig, device: torch.device, tokenizer, *, student_rows: i
     return client, info, attachment
 
 
+def attach_store(cfg: TrainConfig, info: TeacherInfo | None, tokenizer, *, student_rows: int,
+                 needs_images: bool) -> tuple[TeacherStore, Attachment | None]:
+    """Open `--teacher-store` and check it belongs to this run -> (store, the attachment of a run
+    without a live teacher, else None).
+
+    Refused (AttachError naming the difference): a store of another teacher than the attached one
+    (`info`: model, revision, architecture, dtype, vocabulary, tokenizer), or of another
+    temperature or k than the run's; a damaged shard. Without a live teacher the checks
+    `attach_check` makes on one are made on the store's header: the student's tokenizer must be
+    the one the store was scored with, its vocabulary no smaller, and the data's images need a
+    vision teacher."""
+    from student_worker.teacher_store import StoreError
+
+    try:
+        store = TeacherStore(cfg.teacher_store)
+        store.check(info=info, temperature=cfg.temperature, top_k=cfg.top_k, logprobs_dtype="float16")
+    except StoreError as e:
+        raise AttachError(str(e)) from None
+    if info is not None:
+        return store, None
+    header = store.header
+    vocab, special = tokenizer_vocab(tokenizer)
+    mine = fingerprint(vocab, special).sha256
+    if mine != header.tokenizer:
+        raise AttachError(f"the teacher store {store.root} was scored with another tokenizer (the store's {header.tokenizer[:16]}, "
+                          f"the student's {mine[:16]}): its ids would not be the student's tokens. Score a store with this "
+                          "student's teacher, or give --teacher to train against a live one")
+    if header.vocab_size > student_rows:
+        raise AttachError(f"the teacher store's vocabulary ({header.vocab_size} rows) is larger than the student's ({student_rows})")
+    if needs_images and not header.is_vision:
+        raise AttachError(f"the data has images but the teacher store's teacher {header.model} ({header.model_type}) is text-only")
+    return store, Attachment(tuple(range(header.vocab_size, student_rows)))
+
+
+def store_coverage(scorer: TeacherScorer, records, tokenizer, eos_id: int) -> tuple[int, list]:
+    """(references the store holds, the records with a reference whose reply it lacks)."""
+    from student_worker.rollout import reference_answer
+
+    held, missing = 0, []
+    for record in records:
+        if record.reference is None:
+            continue
+        messages, _ = scorer.messages(record)
+        if scorer.store.reply(messages, [reference_answer(record, tokenizer, eos_id)]) is not None:
+            held += 1
+        else:
+            missing.append(record)
+    return held, missing
+
+
 # ---------------------------------------------------------------------------------------------
 # One request
 # ---------------------------------------------------------------------------------------------
@@ -212,23 +263,42 @@ class TeacherScorer:
     stopping: returns True once a stop signal arrived (the wait gives up, "signal").
     """
 
-    def __init__(self, client, cfg: TrainConfig, stopping: Callable[[], bool]):
-        self.client, self.cfg, self.stopping = client, cfg, stopping
+    def __init__(self, client, cfg: TrainConfig, stopping: Callable[[], bool], store: TeacherStore | None = None):
+        """client: None when every reply comes from `store` (a method trained on stored references
+        only): a prompt the store lacks then ends the step as refused."""
+        self.client, self.cfg, self.stopping, self.store = client, cfg, stopping, store
         self.pool = ThreadPoolExecutor(max_workers=cfg.teacher_workers, thread_name_prefix="teacher")
+
+    def messages(self, record: Record, image_bytes=()) -> tuple[list, dict[str, bytes]]:
+        """What the teacher is asked about `record`: its prompt (OPSD's with the reference added)."""
+        privileged = METHODS[self.cfg.method].privileged  # OPSD from a served frozen copy
+        return teacher_messages(privileged_record(record) if privileged else record, image_bytes)
 
     def submit(self, mb: MicroBatch, records) -> None:
         """One request per prompt of `mb` (`records`: the list its prompts index), in flight, as one
-        `ScoreGroup`: the teacher batches the micro-batch together."""
-        privileged = METHODS[self.cfg.method].privileged  # OPSD from a served frozen copy
+        `ScoreGroup`: the teacher batches the micro-batch together. A prompt whose answers the
+        store holds (a reference answer, scored before) is not sent: its reply is the stored one."""
+        live = []
+        for prompt, answers in zip(mb.prompts, mb.answers):
+            messages, images = self.messages(records[prompt.index], prompt.image_bytes)
+            stored = self.store.reply(messages, answers) if self.store is not None else None
+            future: Future = Future()
+            if stored is not None:
+                future.set_result((stored, None))  # no latency: `join` counts it as stored
+            elif self.client is None:
+                future.set_exception(SopdError(ErrorCode.INVALID_REQUEST, f"{records[prompt.index].source}: the teacher store "
+                                               f"{self.store.root} holds no reply to this answer, and no live teacher was given "
+                                               "(--teacher): fill the store with `sopd teacher score-store`, or give --teacher"))
+            else:
+                live.append((len(mb.futures), messages, answers, images))
+            mb.futures.append(future)
         # A group no larger than the requests the pool keeps in flight, or its last members would
         # wait on the client for the first ones, and the teacher for them.
         width = self.cfg.teacher_workers
-        for i, (prompt, answers) in enumerate(zip(mb.prompts, mb.answers)):
+        for i, (slot, messages, answers, images) in enumerate(live):
             if i % width == 0:
-                group = ScoreGroup(id=uuid.uuid4().hex, size=min(width, len(mb.prompts) - i))
-            record = records[prompt.index]
-            messages, images = teacher_messages(privileged_record(record) if privileged else record, prompt.image_bytes)
-            mb.futures.append(self.pool.submit(timed_score, self.client, messages, answers, images, self.cfg, group))
+                group = ScoreGroup(id=uuid.uuid4().hex, size=min(width, len(live) - i))
+            mb.futures[slot] = self.pool.submit(timed_score, self.client, messages, answers, images, self.cfg, group)
 
     def join(self, mb: MicroBatch, totals: StepTotals | None = None) -> TeacherTargets:
         """Wait for every reply of the micro-batch -> its targets, in answer order.
@@ -260,8 +330,12 @@ class TeacherScorer:
         if totals is not None:
             totals.wait_ms += (time.perf_counter() - t0) * 1e3
             for f in mb.futures:
-                totals.teacher_ms += f.result()[1]
-                totals.n_requests += 1
+                latency = f.result()[1]
+                if latency is None:  # from the store
+                    totals.n_stored += 1
+                else:
+                    totals.teacher_ms += latency
+                    totals.n_requests += 1
         return TeacherTargets.from_replies([f.result()[0] for f in mb.futures], full=self.cfg.full_logprobs)
 
     def vet(self, records, prompts, which: list[int], answers: list[list[list[int]]], k: int) -> list:
@@ -287,7 +361,8 @@ class TeacherScorer:
     def close(self) -> None:
         """Cancel what is queued; the client's close ends retry loops still running on the pool."""
         self.pool.shutdown(wait=False, cancel_futures=True)
-        self.client.close()
+        if self.client is not None:
+            self.client.close()
 
 
 # ---------------------------------------------------------------------------------------------

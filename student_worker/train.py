@@ -105,8 +105,8 @@ class Recipe:
            another run refuses, --overwrite clears it);
         2. data (a bad file fails before any model loads);
         3. the student's processor (the tokenizer the attach check compares);
-        4. the teacher: connect and attach check, before the student's weights load;
-        5. the student, its DDP/FSDP wrapper and its sampling settings;
+        4. the teacher: connect and attach check (and the teacher store's), before the student's weights load;
+        5. the student, its DDP/FSDP wrapper and its sampling settings; the references the store holds;
         6. the loss;
         7. optimizer and LR schedule;
         8. the resumed state, when resuming;
@@ -118,6 +118,7 @@ class Recipe:
         self._setup_processor()
         self._attach_teacher()
         self._setup_student()
+        self._check_store()
         self._setup_loss()
         self._setup_optimizer()
         self._resume()
@@ -170,13 +171,40 @@ class Recipe:
         self.suppress: set[int] = set()
         if not METHODS[cfg.method].needs_teacher or cfg.teacher == SELF_TEACHER:  # self: set with the student (step 5)
             return
-        client, info, attachment = teacher.attach(cfg, self.device, self.tokenizer, student_rows=self.student_rows,
-                                                  needs_images=self.needs_images)
+        client = info = attachment = store = None
+        if cfg.teacher:
+            client, info, attachment = teacher.attach(cfg, self.device, self.tokenizer, student_rows=self.student_rows,
+                                                      needs_images=self.needs_images)
+        if cfg.teacher_store:  # checked against the attached teacher, or on its own without one
+            try:
+                store, alone = teacher.attach_store(cfg, info, self.tokenizer, student_rows=self.student_rows,
+                                                    needs_images=self.needs_images)
+            except AttachError:
+                if client is not None:
+                    client.close()
+                raise
+            attachment = attachment or alone
         if attachment.warning:
             dist_utils.print0(attachment.warning)
         self.suppress = set(attachment.suppress)
-        self.scorer = TeacherScorer(client, cfg, stopping=lambda: self.stop_requested)
-        dist_utils.print0(f"teacher {info.model} ({info.model_type}, {info.device}) at {', '.join(client.endpoints)}")
+        self.scorer = TeacherScorer(client, cfg, stopping=lambda: self.stop_requested, store=store)
+        if info is not None:
+            dist_utils.print0(f"teacher {info.model} ({info.model_type}, {info.device}) at {', '.join(client.endpoints)}")
+
+    def _check_store(self) -> None:
+        """With --teacher-store: how many references it holds; without a live teacher, every one
+        this run trains (and evaluates) on, or it stops here, before the first step."""
+        if self.scorer is None or getattr(self.scorer, "store", None) is None:
+            return
+        store, alone = self.scorer.store, self.scorer.client is None
+        held, missing = teacher.store_coverage(self.scorer, self.records + (self.eval_records if alone else []),
+                                               self.tokenizer, self.eos_ids[0])
+        if alone and missing:
+            raise DataError(f"{len(missing)} reference answers have no reply in the teacher store {store.root} (the first: "
+                            f"{missing[0].source}), and no live teacher was given: fill the store for this data "
+                            "(sopd teacher score-store --data ...), or give --teacher")
+        dist_utils.print0(f"teacher store {store.root}: {held} of {held + len(missing)} reference answers held "
+                          f"({store.bytes / 1e6:.1f} MB); " + ("no live teacher" if alone else "the live teacher scores the rest and the student's own samples"))
 
     def _setup_student(self) -> None:
         cfg = self.cfg

@@ -9,7 +9,9 @@ before the model loads; `/readyz` turns 200 once it is in memory; SIGTERM drains
 
 Errors are protocol/errors.py's table (`HTTP_STATUS`), mapped by the teacher's handlers
 (`teacher_server.http.add_error_handlers`): a request that is not JSON, lacks `image`, holds no
-image or one over the limits is a 4xx naming the field, and the server goes on serving. With a
+image or one over the limits is a 4xx naming the field, and the server goes on serving. Past
+`--max-queue` requests inside, one more is refused at the door (protocol/admission.py): 503
+`overloaded` + Retry-After, before its body is read. With a
 token (`--student-token-file`, $SOPD_STUDENT_TOKEN_FILE or $SOPD_STUDENT_TOKEN: protocol/auth.py) every
 path but health and readiness needs it (the teacher's `BearerAuth`).
 
@@ -39,6 +41,7 @@ from pydantic import ValidationError
 
 from models.loading import resolve_device
 from protocol import auth
+from protocol.admission import AdmissionLimit, Gate
 from protocol.act import ActReply, ActRequest
 from protocol.errors import ErrorCode, ErrorReply, SopdError, from_validation_error
 from student_worker.policy import PolicyConfig, StudentPolicy
@@ -92,6 +95,9 @@ class StudentService:
         self.policy: StudentPolicy | None = None
         self.batcher: Batcher | None = None
         self.load_error: str | None = None
+        # at most max_queue act requests inside, from arrival to reply; one more refused at the door (503 + Retry-After)
+        self.gate = Gate(config.max_queue, retry_after=lambda: self.batcher.retry_after() if self.batcher is not None else 1.0,
+                         on_refuse=lambda: self.metrics.requests.labels(code=ErrorCode.OVERLOADED.value).inc(), what="this student server")
 
     async def load(self) -> None:
         """Load the policy off the event loop (health answers meanwhile), then start the batcher."""
@@ -205,6 +211,7 @@ def create_app(service: StudentService, token: str | None = None) -> FastAPI:
     app.state.service = service
     app.include_router(router)
     add_error_handlers(app)
+    app.add_middleware(AdmissionLimit, gate=service.gate, paths=("/v1/act",))  # refused before the body is read
     if token:
         app.add_middleware(BearerAuth, token=token, who="this student server",
                            hint=f"send the token of --student-token-file, ${auth.STUDENT_TOKEN_FILE_ENV} or ${auth.STUDENT_TOKEN_ENV}")
@@ -240,6 +247,8 @@ def add_cli(subparsers) -> None:
     p.add_argument("--max-new-tokens", type=int, default=256, help="answer budget; above the five-part answer's length (default 256)")
     p.add_argument("--max-batch", type=int, default=8, help="requests per generate call (default 8)")
     p.add_argument("--max-wait-ms", type=float, default=20.0, help="longest a request waits for batch-mates (default 20)")
+    p.add_argument("--max-queue", type=int, default=256, metavar="REQUESTS",
+                   help="act requests inside the server at once; one more is refused at once, 503 overloaded + Retry-After (default 256)")
     p.add_argument("--max-image-mb", type=float, default=16.0, help="largest image file (default 16)")
     p.add_argument("--max-image-pixels", type=int, default=16_777_216, help="decoded pixels per image (bomb guard)")
     p.add_argument("--threads", type=int, default=None, help="torch threads of the generating thread (default torch's)")
@@ -257,12 +266,12 @@ def serve_main(args: argparse.Namespace) -> int:
     except auth.TokenError as e:
         log.error("%s", e)
         return 2
-    if args.max_new_tokens < 1 or args.max_batch < 1:
-        log.error("--max-new-tokens and --max-batch must be at least 1")
+    if args.max_new_tokens < 1 or args.max_batch < 1 or args.max_queue < 1:
+        log.error("--max-new-tokens, --max-batch and --max-queue must be at least 1")
         return 2
     policy = PolicyConfig(model=args.model, device=resolve_device(args.device), dtype=args.dtype, max_new_tokens=args.max_new_tokens)
     config = StudentServeConfig(policy, host=args.host, port=args.port, token=token, max_batch=args.max_batch, max_wait_ms=args.max_wait_ms,
-                                max_image_bytes=int(args.max_image_mb * 2**20), max_image_pixels=args.max_image_pixels, threads=args.threads)
+                                max_queue=args.max_queue, max_image_bytes=int(args.max_image_mb * 2**20), max_image_pixels=args.max_image_pixels, threads=args.threads)
     if not token and args.host not in ("127.0.0.1", "localhost", "::1"):
         log.warning("serving on %s without a bearer token: anyone who reaches the port can drive the robot's policy", args.host)
     sock = bind(config.host, config.port)

@@ -8,7 +8,9 @@ included) answers 401 without it (`BearerAuth`). `POST /v1/generate` takes and a
 (a prompt to answer: no tensors cross).
 
 Backpressure: a busy replica answers 503 `overloaded` with `Retry-After` (whole seconds; the
-body's `retry_after_s` is the precise figure). A client may send `x-sopd-timeout` (seconds it
+body's `retry_after_s` is the precise figure). Score and generate requests pass the service's
+admission gate first (protocol/admission.py, `--max-queue` requests inside at once): one more is
+refused before its body is read, so a refusal costs microseconds, not a place in line. A client may send `x-sopd-timeout` (seconds it
 will wait): a request still queued past it is dropped unscored. A client that disconnects while
 its request waits has it dropped too (`_unless_disconnected`).
 """
@@ -17,7 +19,6 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import math
 from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
 from typing import Annotated
@@ -29,6 +30,7 @@ from starlette.requests import ClientDisconnect
 from prometheus_client import CONTENT_TYPE_LATEST
 
 from protocol import auth, codec, schema
+from protocol.admission import AdmissionLimit, retry_after_header
 from protocol.errors import HTTP_STATUS, ErrorCode, ErrorReply, SopdError, field_path
 from teacher_server.service import ServiceConfig, TeacherService
 
@@ -53,9 +55,7 @@ Service = Annotated[TeacherService, Depends(teacher_service)]
 
 def _error(e: SopdError, headers: dict[str, str] | None = None) -> JSONResponse:
     if e.code in (ErrorCode.NOT_READY, ErrorCode.OVERLOADED):
-        # Retry-After takes whole seconds (RFC 9110); the body's retry_after_s is exact
-        wait = max(1, math.ceil(e.retry_after)) if e.retry_after is not None else 1
-        headers = {"Retry-After": str(wait), **(headers or {})}
+        headers = {"Retry-After": retry_after_header(e.retry_after), **(headers or {})}
     return JSONResponse(ErrorReply(error=e.info).model_dump(mode="json"), status_code=HTTP_STATUS[e.code], headers=headers)
 
 
@@ -294,6 +294,9 @@ def add_error_handlers(app: FastAPI) -> None:
 # ---------------------------------------------------------------------------------------------
 
 
+GATED = ("/v1/score", "/v1/generate")  # the operations that queue for the device: admitted by `TeacherService.gate`
+
+
 def create_app(service: TeacherService, token: str | None = None) -> FastAPI:
     """The HTTP frontend of `service`; its lifespan loads the model and drains the queue on exit.
     token: require this bearer token on every path but health and readiness."""
@@ -315,6 +318,7 @@ def create_app(service: TeacherService, token: str | None = None) -> FastAPI:
     app.openapi = lambda: _openapi(app, token_required=bool(token))
     app.include_router(router)
     add_error_handlers(app)
+    app.add_middleware(AdmissionLimit, gate=service.gate, paths=GATED)  # refused before the body is read
     if token:
-        app.add_middleware(BearerAuth, token=token)
+        app.add_middleware(BearerAuth, token=token)  # outermost: a caller without the token learns nothing of the load
     return app

@@ -28,6 +28,7 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info
 from pydantic import ValidationError
 
 from protocol import codec
+from protocol.admission import Gate
 from protocol.errors import ErrorCode, SopdError, from_validation_error
 from protocol.load import load
 from protocol.schema import (
@@ -127,7 +128,7 @@ class Metrics:
         self.model_info = Info("sopd_model", "The model this replica serves (its /v1/info identity)", registry=r)
         self.generate_rows = Histogram("sopd_generate_batch_rows", "Rows per decode call (answers decoded together)", buckets=(1, 2, 4, 8, 16, 32, 64, 128), registry=r)
         self.shed = Counter("sopd_shed_requests", "Requests turned away busy or dropped unscored, by reason "
-                            "(queue_full, queue_tokens, deadline, client_gone)", ["reason"], registry=r)
+                            "(admission, queue_full, queue_tokens, deadline, client_gone)", ["reason"], registry=r)
 
 
 @dataclass(frozen=True)
@@ -156,6 +157,10 @@ class TeacherService:
         self.load_error: str | None = None
         self.stopped = False
         self.engine_factory, self.on_load_error, self.device = engine_factory, on_load_error, device
+        # Admission for every transport (HTTP's middleware, zenoh's queryables): at most max_queue
+        # score / generate requests inside, from arrival to reply; refused ones told the queue's drain time.
+        self.gate = Gate(config.max_queue, retry_after=lambda: self.batcher.retry_after() if self.batcher is not None else 1.0,
+                         on_refuse=lambda: self.metrics.shed.labels(reason="admission").inc(), what="this teacher")
 
     # ---- lifetime ----------------------------------------------------------------------------
 

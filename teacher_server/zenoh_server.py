@@ -31,6 +31,7 @@ from pydantic import ValidationError
 from teacher_server.service import TeacherService
 
 log = logging.getLogger("sopd.teacher.zenoh")
+GATED = ("score", "generate")  # the operations that queue for the device (TeacherService.gate)
 
 
 def default_replica_id() -> str:
@@ -79,8 +80,12 @@ class ZenohReplica:
 
     async def _answer(self, op: str, query: zenoh.Query) -> None:
         key = f"{self.prefix}/{op}"  # reply on our own key, not the query's
+        gated = False
         try:
             try:
+                if op in GATED:  # the HTTP requests' gate: one bound per replica, whatever the transport
+                    self.service.gate.enter()
+                    gated = True
                 payload, content_type = await self._handle(op, query)
                 limit = query.parameters.get("max_reply")
                 if limit and limit.isdigit() and len(payload) > int(limit):
@@ -94,6 +99,8 @@ class ZenohReplica:
                 err = SopdError(ErrorCode.INTERNAL, f"{type(e).__name__}: {e}")
                 query.reply_err(ErrorReply(error=err.info).model_dump_json().encode(), encoding=codec.JSON)
         finally:
+            if gated:
+                self.service.gate.leave()
             query.drop()  # keep no reference: the client's get ends when every replica drops it
 
     async def _handle(self, op: str, query: zenoh.Query) -> tuple[bytes, str]:

@@ -79,11 +79,12 @@ def post(url, body, timeout=60.0, headers=None):
 def test_a_full_queue_answers_503_with_retry_after_at_once(server):
     info = httpx.get(server.url + "/v1/info").json()
     assert info["limits"]["max_queue"] == MAX_QUEUE and info["limits"]["max_queue_tokens"] is None
-    before = shed(server.url).get("queue_full", 0)
+    before = shed(server.url).get("admission", 0)
     with ThreadPoolExecutor(MAX_QUEUE) as pool, device_held(server):
         queued = [pool.submit(post, server.url, frame(i)) for i in range(MAX_QUEUE)]
         wait_for(lambda: server.service.batcher.depth == MAX_QUEUE)
-        refused = [post(server.url, frame(9)) for _ in range(5)]  # answered while the device is still held: not queued
+        refused = [post(server.url, frame(9)) for _ in range(4)]  # answered while the device is still held: not queued
+        refused.append(post(server.url, b"not a frame"))  # refused at the door: its body is never read (else a 400)
         assert not any(q.done() for q in queued)
     for r in refused:
         assert r.status_code == 503, r.text
@@ -91,7 +92,7 @@ def test_a_full_queue_answers_503_with_retry_after_at_once(server):
         err = r.json()["error"]
         assert err["code"] == "overloaded" and "queue is full" in err["message"] and err["retry_after_s"] > 0
     assert [q.result().status_code for q in queued] == [200] * MAX_QUEUE  # what was queued is answered
-    assert shed(server.url)["queue_full"] - before == 5
+    assert shed(server.url)["admission"] - before == 5
 
 
 def test_a_request_past_its_deadline_is_dropped_uncomputed(server):
@@ -146,7 +147,7 @@ def test_the_client_prefers_a_free_replica_and_waits_out_a_busy_one(tiny_teacher
                     served = {r["address"]: r["served"] for r in c.replicas()}
             assert blocker.result().status_code == 200
         assert served == {busy.url: 0, free.url: 4}
-        assert shed(busy.url)["queue_full"] >= 1
+        assert shed(busy.url)["admission"] >= 1
 
         # One replica, busy for ~1 s: the client backs off by Retry-After and gets its answer.
         with ThreadPoolExecutor(2) as pool, TeacherClient(busy.url, retry=RetryPolicy(deadline_s=60)) as c:
@@ -174,6 +175,6 @@ def test_a_trainer_facing_a_busy_teacher_finishes(tiny_teacher, tiny_student, da
     with serve(tiny_teacher, max_queue=1, max_wait_ms=0) as srv:
         with device_held(srv):
             trainer = ThreadPoolExecutor(1).submit(train, make_config(tiny_student, srv.url, data_dir, tmp_path / "run", max_steps=2))
-            wait_for(lambda: shed(srv.url).get("queue_full", 0) >= 1, timeout=180)
+            wait_for(lambda: shed(srv.url).get("admission", 0) >= 1, timeout=180)
         assert trainer.result(timeout=240) == 0
     assert [r["step"] for r in train_records(tmp_path / "run")] == [1, 2]

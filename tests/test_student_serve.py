@@ -12,6 +12,7 @@ import io
 import shutil
 import sys
 import threading
+import time
 from pathlib import Path
 
 import httpx
@@ -192,3 +193,28 @@ def test_serve_refuses_an_unreadable_token_file_with_exit_2(tmp_path, monkeypatc
     monkeypatch.setattr(sys, "argv", ["sopd"])  # main() rewrites it
     code = main(["student", "serve", "--model", str(tmp_path), "--student-token-file", str(tmp_path / "no-such-token")])
     assert code == 2 and "no-such-token" in caplog.text
+
+
+def test_past_max_queue_a_request_is_refused_at_the_door_with_retry_after(taught_student):
+    config = StudentServeConfig(PolicyConfig(str(taught_student), max_new_tokens=64), port=0, max_queue=1, max_wait_ms=0)
+    with background_server(config) as s, httpx.Client(base_url=s.url, timeout=60) as own:
+        service = s.app.state.service
+        held = threading.Event()
+        service.batcher.executor.submit(held.wait, 60)  # the generating thread is busy until set
+        first = []
+        inside = threading.Thread(target=lambda: first.append(act(own, {"image": b64(IMAGE)}, token=None)))
+        inside.start()
+        try:
+            deadline = time.monotonic() + 30
+            while service.batcher.depth < 1:
+                assert time.monotonic() < deadline
+                time.sleep(0.01)
+            refused = act(own, token=None, content=b"not even JSON", headers={"content-type": "application/json"})
+            health = own.get("/healthz")
+        finally:
+            held.set()
+            inside.join(timeout=60)
+    assert refused.status_code == 503 and int(refused.headers["retry-after"]) >= 1  # refused before its body was read (else a 400)
+    err = refused.json()["error"]
+    assert err["code"] == "overloaded" and err["retry_after_s"] > 0 and "queue is full" in err["message"]
+    assert health.status_code == 200 and first[0].status_code == 200  # health is never held back; what was inside is answered

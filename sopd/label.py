@@ -16,6 +16,14 @@ Resumable: each answer is kept in `<out>.partial` as it arrives (sopd/label_jour
 killed halfway (SIGKILL, a lost teacher, Ctrl-C) and run again with the same arguments asks the
 teacher only for the prompts that have no answer yet; the output is written once every prompt
 has one, checked against the prompt list (count and ids), and the journal is then deleted.
+
+`--store-distributions [DIR]`: once the output is whole, the teacher scores each answer it wrote,
+as the trainer will send it, at the training `--temperature` and `--top-k`, into a teacher store
+(`sopd teacher score-store` on the output: sopd/score_store.py), so that training on these
+labels asks the teacher only about the student's own samples. The store is resumable in turn: a
+job killed while filling it, rerun, scores only what it lacks. With `--workers 1` the rerun's
+store is the uninterrupted one's byte for byte; with concurrent requests the teacher batches
+them, and its numbers move in their last digits with the batch (docs/WIRE.md).
 """
 
 from __future__ import annotations
@@ -33,9 +41,11 @@ from protocol.client import RetryPolicy, TeacherClient, TeacherUnavailable
 from protocol.errors import SopdError
 from protocol.flags import add_token_file_flag
 from protocol.schema import GeneratedAnswer
+from sopd import score_store
 from sopd.label_journal import LabelJournal, record_key, verify_output
 from student_worker.data import DataError, Record, parse_record, read_objects
 from student_worker.rollout import teacher_messages
+from student_worker.teacher_store import default_path
 from task.answer import parse_answer
 
 EXIT_CODES = {0: "labelled (some records may have been dropped by the filters: the summary says how many)",
@@ -157,6 +167,11 @@ def add_cli(subparsers) -> None:
                    help="drop answers the task's parser reads no action from (task/answer.py)")
     p.add_argument("--workers", type=int, default=16, help="requests in flight at once: the teacher decodes the concurrent ones together, so enough to fill its batches")
     p.add_argument("--timeout", type=float, default=300.0, help="seconds to wait for the teacher per request, retries included")
+    p.add_argument("--store-distributions", nargs="?", const="beside", default=None, type=str, metavar="DIR",
+                   help="also store the teacher's reply to each answer it wrote, at the training --temperature and --top-k, in "
+                        "a teacher store (default DIR: beside OUT, teacher.jsonl -> teacher.store/) that `sopd student train "
+                        "--teacher-store DIR` trains on without asking the teacher again (sopd/score_store.py; resumable too)")
+    score_store.add_store_flags(p)
     add_token_file_flag(p)
     p.set_defaults(func=_main)
 
@@ -175,4 +190,11 @@ def _main(args: argparse.Namespace) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(summary.line(args.out))
-    return 0
+    if args.store_distributions is None:
+        return 0
+    store = default_path(args.out) if args.store_distributions == "beside" else Path(args.store_distributions)
+    return score_store.run_and_report(
+        lambda: score_store.score_store(args.teacher, args.out, store, temperature=args.temperature, top_k=args.top_k,
+                                        student=args.student, workers=args.workers, timeout=args.timeout,
+                                        token=read_token(args.teacher_token_file), shard_entries=args.shard_entries),
+        lambda result: result[1].line(result[0]))

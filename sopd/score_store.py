@@ -170,6 +170,8 @@ def add_store_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--temperature", type=float, default=DEFAULTS.temperature,
                    help=f"lambda of the stored replies: the trainer's --temperature (default {DEFAULTS.temperature})")
     p.add_argument("--top-k", type=int, default=DEFAULTS.top_k, help=f"top-k entries stored per position: the trainer's --top-k (default {DEFAULTS.top_k})")
+    p.add_argument("--shard-entries", type=int, default=SHARD_ENTRIES, metavar="N",
+                   help=f"answers per store shard (default {SHARD_ENTRIES}): a killed job loses at most the shard it was filling")
     p.add_argument("--student", default=None, metavar="DIR",
                    help="the student model folder: its tokenizer turns the references into ids, as the trainer does (default: the teacher's tokenizer, the same ids when the two are identical)")
 
@@ -209,6 +211,6 @@ def _main(args: argparse.Namespace) -> int:
     return run_and_report(
         lambda: score_store(args.teacher, args.data, args.store, temperature=args.temperature, top_k=args.top_k,
                             student=args.student, workers=args.workers, timeout=args.timeout,
-                            token=read_token(args.teacher_token_file)),
+                            token=read_token(args.teacher_token_file), shard_entries=args.shard_entries),
         lambda result: result[1].line(result[0]))
 

@@ -286,3 +286,86 @@ def test_a_store_only_run_refuses_what_needs_a_live_teacher(tiny_student, data_d
 
     with pytest.raises(DataError, match="1 reference answers have no reply in the teacher store"):
         train(dataclasses.replace(cfg, data=str(extra)))
+
+
+# ---------------------------------------------------------------------------------------------
+# sopd teacher label --store-distributions
+# ---------------------------------------------------------------------------------------------
+
+
+def test_label_stores_its_answers_distributions_and_a_run_on_them_asks_no_teacher(tiny_teacher, tiny_student, data_dir, tmp_path, monkeypatch):  # noqa: F811
+    from protocol.client import TeacherClient
+    from sopd import cli
+    from student_fixtures import start_teacher
+    from student_worker.rollout import reference_answer, teacher_messages
+    from student_worker.teacher_store import default_path
+
+    out = tmp_path / "labels" / "teacher.jsonl"
+    monkeypatch.setattr("sys.argv", ["sopd"])
+    with start_teacher(tiny_teacher) as server:
+        assert cli.main(["teacher", "label", "--teacher", server.url, "--data", str(data_dir / "train.jsonl"), "--out", str(out),
+                         "--max-new-tokens", "8", "--workers", "1", "--store-distributions", "--top-k", str(K)]) == 0
+        labelled = load_records(out)
+        store = TeacherStore(default_path(out))
+        assert 0 < len(store) <= len(labelled) and store.header.top_k == K and store.header.temperature == T
+        from models.loading import load_processor
+        from student_worker.rollout import tokenizer_of
+
+        tokenizer = tokenizer_of(load_processor(str(tiny_student)))
+        with TeacherClient(server.url) as client:
+            for record in labelled[:3]:  # what the trainer would be told, asked now: the same numbers
+                messages, images = teacher_messages(record)
+                answer = reference_answer(record, tokenizer, tokenizer.eos_token_id)
+                live = client.score(messages, [answer], images=images, temperature=T, top_k=K)
+                got = store.reply(messages, [answer])
+                assert got is not None and got.topk_ids.tobytes() == live.topk_ids.tobytes()
+                assert np.array_equal(got.entropy, live.entropy) and np.array_equal(got.topk_logprobs, live.topk_logprobs)
+    cfg = make_config(tiny_student, None, data_dir, tmp_path / "kd", method="kd", full_logprobs=False, top_k=K,
+                      teacher_store=str(default_path(out)), max_steps=2)
+    assert train(dataclasses.replace(cfg, data=str(out))) == 0  # the teacher is gone: every reply is stored
+    assert [(r["teacher_live"], r["teacher_stored"]) for r in train_records(tmp_path / "kd")] == [(0, 2), (0, 2)]
+
+
+@pytest.mark.slow
+def test_a_label_job_killed_while_storing_and_rerun_gives_the_same_store(tiny_teacher, tmp_path):
+    """SIGKILL once two shards are whole; the rerun (the same arguments) ends with the store an
+    uninterrupted job writes, file for file (one request at a time: the teacher's numbers do not
+    depend on batch-mates)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from student_fixtures import write_dataset
+    from teacher_server.serve import teacher_process
+
+    data = write_dataset(tmp_path / "data", n=24, seed=5, name="prompts.jsonl")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    with teacher_process(tiny_teacher, env=env) as url:
+        def cmd(out):
+            return [sys.executable, "-m", "sopd.cli", "teacher", "label", "--teacher", url, "--data", str(data), "--out", str(out),
+                    "--max-new-tokens", "12", "--workers", "1", "--store-distributions", "--top-k", str(K), "--shard-entries", "3"]
+
+        killed = tmp_path / "killed" / "teacher.jsonl"
+        job = subprocess.Popen(cmd(killed), env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        manifest, deadline = killed.parent / "teacher.store" / MANIFEST, time.monotonic() + 240
+        while True:
+            assert job.poll() is None, job.stdout.read()
+            assert time.monotonic() < deadline, "the job did not write two shards in 240 s"
+            try:
+                if len(json.loads(manifest.read_text())["shards"]) >= 2:
+                    break
+            except (FileNotFoundError, json.JSONDecodeError):
+                pass
+            time.sleep(0.01)
+        job.send_signal(signal.SIGKILL)
+        assert job.wait(timeout=30) == -signal.SIGKILL
+        assert len(json.loads(manifest.read_text())["shards"]) < 8  # halfway: 24 answers make 8 shards
+        rerun = subprocess.run(cmd(killed), env=env, capture_output=True, text=True, timeout=300)
+        assert rerun.returncode == 0 and "held already" in rerun.stdout, rerun.stdout + rerun.stderr
+        fresh = tmp_path / "fresh" / "teacher.jsonl"
+        once = subprocess.run(cmd(fresh), env=env, capture_output=True, text=True, timeout=300)
+        assert once.returncode == 0, once.stdout + once.stderr
+    assert files(killed.parent / "teacher.store") == files(fresh.parent / "teacher.store")
+    assert len(TeacherStore(fresh.parent / "teacher.store")) > 12

@@ -1,0 +1,150 @@
+"""The teacher store, side by side in one run: training on stored replies against asking the teacher.
+
+What is measured
+- A real `sopd teacher serve` child process on 127.0.0.1 serving the tiny Qwen3-VL teacher
+  (`--size`, default xs: the demo's), one torch thread, and the trainer in this process on one
+  thread, the tiny Qwen2.5-VL student, on `--records` synthetic navigation scenes with their
+  labels (`task.synth`, 112x112, the demo's).
+- The store, filled once (`sopd.score_store.score_store`, what `sopd teacher score-store` runs) at
+  k 20 (the trainer's default) and at k 64: its seconds, the teacher's CPU seconds spent filling
+  it, and the bytes stored per answer token (the shards' bytes over the answer tokens they hold).
+- Training runs from the same student and seed, each `--warmup + --steps` steps, the first
+  `--warmup` left out of the step times:
+  - kd (every step on references): live (`--teacher`), and from the store alone (no teacher);
+  - SOPD as the demo runs it (`--on-policy-fraction 0.25 --on-policy-draw batch`: three steps in
+    four on references, the fourth on the student's own samples), live, and with the store
+    beside the live teacher (which then scores only the student's samples).
+  Per run: the mean step time of its reference steps and of its sampled steps, the requests the
+  teacher was sent and the replies read from the store (`teacher_live`, `teacher_stored` in
+  metrics.jsonl), and the teacher's CPU seconds over the run (its process's
+  `process_cpu_seconds_total` from /metrics, before and after; an idle teacher spends ~0).
+  The losses with and without the store must agree (same rollouts, same replies up to the
+  teacher's batching): the script checks it (relative 1e-3 on each step's loss).
+
+Run: `.venv/bin/python benchmarks/teacher_store.py [--records 64] [--steps 16] [--warmup 2]`
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import math
+import os
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+
+def _parse() -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--records", type=int, default=64, help="labelled scenes trained on (and stored)")
+    p.add_argument("--steps", type=int, default=16, help="measured optimizer steps per run")
+    p.add_argument("--warmup", type=int, default=2, help="steps left out of the step times")
+    p.add_argument("--batch-size", type=int, default=8, help="prompts per step (the demo's 8)")
+    p.add_argument("--samples", type=int, default=2, help="SOPD: answers sampled per prompt (the demo's 2)")
+    p.add_argument("--max-new-tokens", type=int, default=160, help="longest sampled answer (the demo's 160)")
+    p.add_argument("--ks", type=int, nargs="+", default=[20, 64], help="top-k of the stores whose size is measured; the first is trained with")
+    p.add_argument("--size", default="xs", choices=["xs", "s", "m"], help="tiny model sizes (xs: the demo's)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--cache-dir", type=Path, default=None, help="where the tiny models are built and reused (default ~/.cache/sopd/bench-models; 'tmp' = a fresh temp dir)")
+    return p.parse_args()
+
+
+ARGS = _parse() if __name__ == "__main__" else None
+if ARGS is not None:  # before torch is imported: one OpenMP thread for the trainer, as the teacher has
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+from models.tiny import cached_tiny  # noqa: E402
+from sopd.score_store import score_store  # noqa: E402
+from step_time import teacher_counters  # noqa: E402
+from student_worker.config import TrainConfig  # noqa: E402
+from student_worker.metrics import read_jsonl  # noqa: E402
+from student_worker.train import train  # noqa: E402
+from task.synth import synthesize  # noqa: E402
+from teacher_server.serve import teacher_process  # noqa: E402
+
+
+def run(args, name: str, student: Path, data: Path, work: Path, url: str, *, teacher: bool, store: Path | None, sopd: bool) -> dict:
+    """One training run -> its figures; the teacher's CPU read before and after."""
+    out = work / name
+    flags = (dict(method="sopd", on_policy_fraction=0.25, on_policy_draw="batch", samples_per_prompt=args.samples,
+                  unselected_weight=0.0, sft_weight=0.0) if sopd else dict(method="kd"))
+    cfg = TrainConfig(model=str(student), teacher=url if teacher else None, data=str(data), out=str(out), lr=3e-3,
+                      max_steps=args.warmup + args.steps, batch_size=args.batch_size, max_new_tokens=args.max_new_tokens,
+                      top_k=args.ks[0], seed=args.seed, progress=False, keep_last=1, cpu_threads=1, warmup=0.05,
+                      teacher_store=str(store) if store else None, **flags)
+    cpu0 = teacher_counters(url)[0]
+    t0 = time.perf_counter()
+    sink = io.StringIO()
+    with contextlib.redirect_stdout(sink), contextlib.redirect_stderr(sink):
+        code = train(cfg)
+    wall = time.perf_counter() - t0
+    if code != 0:
+        raise RuntimeError(f"{name} exited {code}:\n{sink.getvalue()[-3000:]}")
+    cpu = teacher_counters(url)[0] - cpu0
+    rows = [r for r in read_jsonl(out / "metrics.jsonl") if r["kind"] == "train"]
+    shutil.rmtree(out, ignore_errors=True)
+    timed = rows[args.warmup:]
+    mean = lambda xs: sum(xs) / len(xs) if xs else float("nan")  # noqa: E731
+    return {"name": name, "wall_s": wall, "teacher_cpu_s": cpu, "losses": [r["loss"] for r in rows],
+            "ref_ms": mean([r["step_ms"] for r in timed if r["sampled_frac"] == 0]),
+            "own_ms": mean([r["step_ms"] for r in timed if r["sampled_frac"]]),
+            "n_ref": sum(1 for r in timed if r["sampled_frac"] == 0), "n_own": sum(1 for r in timed if r["sampled_frac"]),
+            "live": sum(r["teacher_live"] for r in rows), "stored": sum(r["teacher_stored"] for r in rows)}
+
+
+def main(args: argparse.Namespace) -> int:
+    load0 = os.getloadavg()[0]
+    teacher_dir = cached_tiny("teacher", args.size, "tiny", 0, args.cache_dir)
+    student_dir = cached_tiny("student", args.size, "tiny", 0, args.cache_dir)
+    env = {"OMP_NUM_THREADS": "1"}
+    with tempfile.TemporaryDirectory(prefix="sopd-store-bench-") as tmp, teacher_process(teacher_dir, env=env) as url:
+        work = Path(tmp)
+        synthesize(work / "data", n=max(2, math.ceil(args.records / 0.8)), size=112, seed=args.seed, balance="uniform")
+        lines = (work / "data" / "train.jsonl").read_text().splitlines()[: args.records]
+        data = work / "data" / "labelled.jsonl"
+        data.write_text("\n".join(lines) + "\n")
+        stores = {}
+        for k in args.ks:
+            cpu0, t0 = teacher_counters(url)[0], time.perf_counter()
+            path, summary = score_store(url, data, work / f"store-k{k}", top_k=k, workers=8)
+            stores[k] = (path, summary, time.perf_counter() - t0, teacher_counters(url)[0] - cpu0)
+        store = stores[args.ks[0]][0]
+        runs = [run(args, "kd, live teacher", student_dir, data, work, url, teacher=True, store=None, sopd=False),
+                run(args, "kd, from the store (no teacher)", student_dir, data, work, url, teacher=False, store=store, sopd=False),
+                run(args, "SOPD (demo recipe), live teacher", student_dir, data, work, url, teacher=True, store=None, sopd=True),
+                run(args, "SOPD (demo recipe), store + live teacher", student_dir, data, work, url, teacher=True, store=store, sopd=True)]
+    agree = all(len(a["losses"]) == len(b["losses"]) and all(math.isclose(x, y, rel_tol=1e-3) for x, y in zip(a["losses"], b["losses"]))
+                for a, b in ((runs[0], runs[1]), (runs[2], runs[3])))
+    print(f"The teacher store: {args.records} labelled navigation scenes (112x112), tiny teacher and student {args.size}, "
+          f"batch {args.batch_size}, {args.warmup} + {args.steps} steps a run, SOPD {args.samples} samples a prompt, "
+          f"max_new_tokens {args.max_new_tokens}; trainer and teacher one torch thread each; load average {load0:.1f} at start\n")
+    print("| store | answers | answer tokens | bytes | bytes per answer token | fill s | teacher CPU s to fill |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    for k, (_, s, dt, cpu) in stores.items():
+        print(f"| k {k} | {s.scored + s.already} | {s.positions} | {s.bytes} | {s.bytes / s.positions:.1f} | {dt:.1f} | {cpu:.1f} |")
+    print("\n| run | reference step ms (n) | sampled step ms (n) | requests to the teacher | replies from the store | teacher CPU s | run wall s |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    for r in runs:
+        own = f"{r['own_ms']:.0f} ({r['n_own']})" if r["n_own"] else "-"
+        print(f"| {r['name']} | {r['ref_ms']:.0f} ({r['n_ref']}) | {own} | {r['live']} | {r['stored']} | {r['teacher_cpu_s']:.1f} | {r['wall_s']:.1f} |")
+    k0 = stores[args.ks[0]][1]
+    print(f"\nSUMMARY teacher_store: reference steps {runs[0]['ref_ms']:.0f} -> {runs[1]['ref_ms']:.0f} ms (kd, "
+          f"{runs[1]['ref_ms'] / runs[0]['ref_ms']:.2f}x), {runs[2]['ref_ms']:.0f} -> {runs[3]['ref_ms']:.0f} ms (SOPD, "
+          f"{runs[3]['ref_ms'] / runs[2]['ref_ms']:.2f}x); teacher CPU per run {runs[0]['teacher_cpu_s']:.1f} -> "
+          f"{runs[1]['teacher_cpu_s']:.1f} s (kd), {runs[2]['teacher_cpu_s']:.1f} -> {runs[3]['teacher_cpu_s']:.1f} s (SOPD), "
+          f"against {stores[args.ks[0]][3]:.1f} s to fill the store once; "
+          + ", ".join(f"k {k}: {s.bytes / s.positions:.0f} bytes per answer token" for k, (_, s, _, _) in stores.items())
+          + f" (k {args.ks[0]}: {k0.positions} tokens); losses agree: {agree}")
+    return 0 if agree else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main(ARGS))

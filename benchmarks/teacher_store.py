@@ -14,10 +14,14 @@ What is measured
   - SOPD as the demo runs it (`--on-policy-fraction 0.25 --on-policy-draw batch`: three steps in
     four on references, the fourth on the student's own samples), live, and with the store
     beside the live teacher (which then scores only the student's samples).
-  Per run: the mean step time of its reference steps and of its sampled steps, the requests the
+  Each run `--rounds` times, interleaved. Per run: the median step time of its reference steps and
+  of its sampled steps over every round, the requests the
   teacher was sent and the replies read from the store (`teacher_live`, `teacher_stored` in
   metrics.jsonl), and the teacher's CPU seconds over the run (its process's
-  `process_cpu_seconds_total` from /metrics, before and after; an idle teacher spends ~0).
+  `process_cpu_seconds_total` from /metrics, before and after, a round's mean; an idle teacher
+  spends ~0). With `--pipeline` (the default) the trainer's own forward overlaps the teacher's
+  reply, so a reference step gains only what the teacher took beyond that forward; what the store
+  saves in full is the teacher's compute (its CPU column).
   The losses with and without the store must agree (same rollouts, same replies up to the
   teacher's batching): the script checks it (relative 1e-3 on each step's loss).
 
@@ -37,6 +41,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -46,6 +52,7 @@ def _parse() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--records", type=int, default=64, help="labelled scenes trained on (and stored)")
     p.add_argument("--steps", type=int, default=16, help="measured optimizer steps per run")
+    p.add_argument("--rounds", type=int, default=2, help="each run this many times, interleaved (live, stored, live, ...): the step times are the medians over every round's steps")
     p.add_argument("--warmup", type=int, default=2, help="steps left out of the step times")
     p.add_argument("--batch-size", type=int, default=8, help="prompts per step (the demo's 8)")
     p.add_argument("--samples", type=int, default=2, help="SOPD: answers sampled per prompt (the demo's 2)")
@@ -92,12 +99,19 @@ def run(args, name: str, student: Path, data: Path, work: Path, url: str, *, tea
     rows = [r for r in read_jsonl(out / "metrics.jsonl") if r["kind"] == "train"]
     shutil.rmtree(out, ignore_errors=True)
     timed = rows[args.warmup:]
-    mean = lambda xs: sum(xs) / len(xs) if xs else float("nan")  # noqa: E731
     return {"name": name, "wall_s": wall, "teacher_cpu_s": cpu, "losses": [r["loss"] for r in rows],
-            "ref_ms": mean([r["step_ms"] for r in timed if r["sampled_frac"] == 0]),
-            "own_ms": mean([r["step_ms"] for r in timed if r["sampled_frac"]]),
-            "n_ref": sum(1 for r in timed if r["sampled_frac"] == 0), "n_own": sum(1 for r in timed if r["sampled_frac"]),
+            "ref": [r["step_ms"] for r in timed if r["sampled_frac"] == 0], "own": [r["step_ms"] for r in timed if r["sampled_frac"]],
             "live": sum(r["teacher_live"] for r in rows), "stored": sum(r["teacher_stored"] for r in rows)}
+
+
+def merge(rounds: list[dict]) -> dict:
+    """One run's rounds -> medians of the step times, means of the rest per round."""
+    med = lambda xs: float(np.median(xs)) if xs else float("nan")  # noqa: E731
+    ref, own = [x for r in rounds for x in r["ref"]], [x for r in rounds for x in r["own"]]
+    n = len(rounds)
+    return {"name": rounds[0]["name"], "ref_ms": med(ref), "own_ms": med(own), "n_ref": len(ref), "n_own": len(own),
+            "wall_s": sum(r["wall_s"] for r in rounds) / n, "teacher_cpu_s": sum(r["teacher_cpu_s"] for r in rounds) / n,
+            "live": rounds[0]["live"], "stored": rounds[0]["stored"], "losses": rounds[0]["losses"]}
 
 
 def main(args: argparse.Namespace) -> int:
@@ -117,20 +131,25 @@ def main(args: argparse.Namespace) -> int:
             path, summary = score_store(url, data, work / f"store-k{k}", top_k=k, workers=8)
             stores[k] = (path, summary, time.perf_counter() - t0, teacher_counters(url)[0] - cpu0)
         store = stores[args.ks[0]][0]
-        runs = [run(args, "kd, live teacher", student_dir, data, work, url, teacher=True, store=None, sopd=False),
-                run(args, "kd, from the store (no teacher)", student_dir, data, work, url, teacher=False, store=store, sopd=False),
-                run(args, "SOPD (demo recipe), live teacher", student_dir, data, work, url, teacher=True, store=None, sopd=True),
-                run(args, "SOPD (demo recipe), store + live teacher", student_dir, data, work, url, teacher=True, store=store, sopd=True)]
+        plans = [("kd, live teacher", dict(teacher=True, store=None, sopd=False)),
+                 ("kd, from the store (no teacher)", dict(teacher=False, store=store, sopd=False)),
+                 ("SOPD (demo recipe), live teacher", dict(teacher=True, store=None, sopd=True)),
+                 ("SOPD (demo recipe), store + live teacher", dict(teacher=True, store=store, sopd=True))]
+        done: dict[str, list[dict]] = {name: [] for name, _ in plans}
+        for _ in range(args.rounds):  # interleaved, so a change in the machine's load falls on both sides
+            for name, kw in plans:
+                done[name].append(run(args, name, student_dir, data, work, url, **kw))
+        runs = [merge(done[name]) for name, _ in plans]
     agree = all(len(a["losses"]) == len(b["losses"]) and all(math.isclose(x, y, rel_tol=1e-3) for x, y in zip(a["losses"], b["losses"]))
                 for a, b in ((runs[0], runs[1]), (runs[2], runs[3])))
     print(f"The teacher store: {args.records} labelled navigation scenes (112x112), tiny teacher and student {args.size}, "
-          f"batch {args.batch_size}, {args.warmup} + {args.steps} steps a run, SOPD {args.samples} samples a prompt, "
+          f"batch {args.batch_size}, {args.warmup} + {args.steps} steps a run, {args.rounds} rounds, SOPD {args.samples} samples a prompt, "
           f"max_new_tokens {args.max_new_tokens}; trainer and teacher one torch thread each; load average {load0:.1f} at start\n")
     print("| store | answers | answer tokens | bytes | bytes per answer token | fill s | teacher CPU s to fill |")
     print("|---|---:|---:|---:|---:|---:|---:|")
     for k, (_, s, dt, cpu) in stores.items():
         print(f"| k {k} | {s.scored + s.already} | {s.positions} | {s.bytes} | {s.bytes / s.positions:.1f} | {dt:.1f} | {cpu:.1f} |")
-    print("\n| run | reference step ms (n) | sampled step ms (n) | requests to the teacher | replies from the store | teacher CPU s | run wall s |")
+    print("\n| run | reference step ms, median (n) | sampled step ms, median (n) | requests to the teacher | replies from the store | teacher CPU s | run wall s |")
     print("|---|---:|---:|---:|---:|---:|---:|")
     for r in runs:
         own = f"{r['own_ms']:.0f} ({r['n_own']})" if r["n_own"] else "-"

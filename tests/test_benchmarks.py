@@ -65,7 +65,7 @@ SMOKE = [
                              "--size", "xs", "--threads", "1", "--cache-dir", "models"], "SUMMARY serving_overhead: HTTP/in-process"),
     ("label_throughput.py", ["--n", "2", "--workers", "1", "2", "--max-new-tokens", "4", "--threads", "1", "--cache-dir", "models"],
      "same labels: True"),
-    ("teacher_store.py", ["--records", "4", "--steps", "1", "--warmup", "1", "--batch-size", "2", "--samples", "1",
+    ("teacher_store.py", ["--records", "4", "--steps", "1", "--warmup", "1", "--rounds", "1", "--batch-size", "2", "--samples", "1",
                           "--max-new-tokens", "4", "--ks", "4", "--cache-dir", "models"], "losses agree: True"),
     ("student_fps.py", ["--size", "xs", "--image-size", "56", "--requests", "1", "--concurrency", "1", "2", "--max-new-tokens", "2",
                         "--threads", "1", "--cache-dir", "models", "--write", "fps.md"], "SUMMARY student_fps batch1_fps="),

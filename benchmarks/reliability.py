@@ -6,16 +6,16 @@
 
 Scenarios (every process on loopback; the tiny xs teacher and student, one torch thread each):
 
-1. *Load*: `--clients` closed-loop clients (threads), each sending one small score request after
-   another for `--seconds`, against one `sopd teacher serve --max-queue Q` (HTTP). A refused
-   request (503) must carry Retry-After; the client then waits the body's `retry_after_s`, as
-   `TeacherClient` does. Every outcome is counted: 200, 503 with Retry-After, and anything else
-   (another status, a 503 without Retry-After, a dropped connection), which must be 0. p50/p99 of
-   the answered requests; the server's resident memory (VmRSS) after `--warmup` seconds and at the
-   end, which must stay within 10%.
+1. *Load*: `--clients` closed-loop clients (threads), each scoring one small request after
+   another for `--seconds` through a `TeacherClient` of its own with the client's retry policy,
+   against one `sopd teacher serve --max-queue Q` (HTTP). A refused try (503) must carry
+   Retry-After. Every try is counted (the client's `on_try` hook): 200, 503 with Retry-After, and
+   anything else (another status, a 503 without Retry-After, a dropped connection), which must be
+   0. p50/p99 of the answered tries beside the queue's drain time, the refusals' p99; the server's
+   resident memory (VmRSS) after `--warmup` seconds and at the end, which must stay within 10%.
 2. *The same load behind zenoh*: the largest client count through a router to the same replica
-   alone, then to it and a second replica (round robin over the replicas' keys, the same wait on
-   a refusal): with twice the queue in the pool, the share of refusals falls.
+   alone, then to it and a second replica, the clients sharing one `TeacherClient` (least
+   outstanding requests first): one replica answers about as many as over HTTP, two nearly twice.
 3. *Faults over zenoh*: `sopd student train --teacher zenoh:ROUTER` against two `sopd teacher serve
    --no-http` replicas (the README's two-replica journey); `--kills` times, a replica is SIGKILLed
    (in turn, so one is always alive) and started again. Once every fault has happened the run is
@@ -56,9 +56,8 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 
 import hostile_input  # noqa: E402 (benchmarks/ is not a package)
 from protocol import codec  # noqa: E402
-from protocol.client import make_request  # noqa: E402
-from protocol.errors import HTTP_STATUS, ErrorReply  # noqa: E402
-from protocol.zenoh_transport import NoReply, Router, ZenohPool, free_endpoint  # noqa: E402
+from protocol.client import RetryPolicy, TeacherClient, TeacherUnavailable, make_request  # noqa: E402
+from protocol.zenoh_transport import Router, ZenohPool, free_endpoint  # noqa: E402
 
 MARK_BEGIN, MARK_END = "<!-- reliability:begin -->", "<!-- reliability:end -->"
 SOPD = [sys.executable, "-m", "sopd.cli"]
@@ -178,10 +177,12 @@ class LoadResult:
     clients: int
     seconds: float
     max_queue: int
-    outcomes: dict[str, int]  # "200", "503" (with Retry-After), anything else by what it was
-    p50_ms: float | None
+    outcomes: dict[str, int]  # tries: "200", "503" (with Retry-After), anything else by what it was (protocol.client.try_outcome)
+    p50_ms: float | None  # answered tries
     p99_ms: float | None
     refusal_p99_ms: float | None  # a refusal should come at once
+    requests: int = 0  # calls the clients completed with a reply (each may have taken several tries)
+    gave_up: int = 0  # calls that ended TeacherUnavailable (their deadline or retry budget spent)
     rss_warm_mb: float | None = None  # the server's VmRSS after the warm-up (the first replica's)
     rss_end_mb: float | None = None
 
@@ -198,89 +199,81 @@ class LoadResult:
         return self.outcomes.get("503", 0) / max(1, self.sent)
 
     @property
+    def drain_ms(self) -> float | None:
+        """How long the replicas take to work off a full queue (`max_queue` requests each) at the
+        rate they answered in this run: the wait an accepted request should be held to."""
+        answered = self.outcomes.get("200", 0)
+        return 1e3 * self.max_queue * self.seconds / answered * self.replicas if answered else None
+
+    @property
+    def replicas(self) -> int:
+        return 2 if "2 replicas" in self.target else 1
+
+    @property
     def rss_growth(self) -> float | None:
         return None if not self.rss_warm_mb or self.rss_end_mb is None else self.rss_end_mb / self.rss_warm_mb - 1
 
 
-def score_body(i: int) -> bytes:
+def score_request(i: int):
     """A small score request (text prompt, 2 answers of 6 tokens, top_k 8), distinct per client."""
     answers = [[(7 * i + 3 * t + a) % 200 + 5 for t in range(6)] for a in range(2)]
-    req = make_request([{"role": "user", "content": "Where should the robot go?"}], answers, top_k=8, logprobs_dtype="float32")
-    return codec.encode_request(req, codec.BINARY)
+    return make_request([{"role": "user", "content": "Where should the robot go?"}], answers, top_k=8, logprobs_dtype="float32")
 
 
-# A sender makes one try: (outcome, seconds to wait before the next try). The outcome is "200",
-# "503" (refused, with Retry-After), or what else came back; a refusal waits its retry_after_s.
+# The clients are `TeacherClient`s with the client's own retry policy (jittered exponential
+# back-off that honours retry_after_s, retries spread over the replicas, a deadline per call);
+# every try they make is counted through the client's `on_try` hook.
+LOAD_POLICY = dict(deadline_s=60.0)  # RetryPolicy's defaults otherwise: what a student uses
 
 
-def http_sender(url: str, clients: int, timeout: float = 60.0):
-    """One keep-alive connection per client; returns (send, close)."""
-    import httpx
+class Tally:
+    """Every try of every client (`on_try`), by outcome, and the latency of answered and refused ones."""
 
-    http = httpx.Client(timeout=timeout, limits=httpx.Limits(max_connections=clients + 4, max_keepalive_connections=clients + 4))
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.outcomes: Counter = Counter()
+        self.answered: list[float] = []
+        self.refused: list[float] = []
 
-    def send(body: bytes, _i: int) -> tuple[str, float]:
-        try:
-            r = http.post(url + "/v1/score", content=body, headers={"content-type": codec.BINARY, codec.TIMEOUT_HEADER: f"{timeout:g}"})
-        except httpx.TransportError as e:
-            return f"dropped: {type(e).__name__}", 0.0
-        if r.status_code != 503:
-            return str(r.status_code), 0.0
-        if not r.headers.get("retry-after", "").isdigit():
-            return "503 without Retry-After", 0.0
-        return "503", ErrorReply.model_validate_json(r.content).error.retry_after_s or float(r.headers["retry-after"])
-
-    return send, http.close
+    def on_try(self, _address: str, path: str, outcome: str, took: float) -> None:
+        if path != "/v1/score":  # (a replica's info probe before its first request)
+            return
+        with self.lock:
+            self.outcomes[outcome] += 1
+            (self.answered if outcome == "200" else self.refused if outcome == "503" else []).append(took)
 
 
-def zenoh_sender(pool: ZenohPool, prefixes: list[str], timeout: float = 60.0):
-    """Client i's n-th try goes to replica (i + n) mod R: round robin, as a client without load figures would."""
-    turn = Counter()
-
-    def send(body: bytes, i: int) -> tuple[str, float]:
-        prefix = prefixes[(i + turn[i]) % len(prefixes)]
-        turn[i] += 1
-        try:
-            r = pool.request(prefix, "score", body, codec.BINARY, timeout)
-        except NoReply as e:
-            return f"dropped: {e}", 0.0
-        if r.ok:
-            return "200", 0.0
-        err = ErrorReply.model_validate_json(r.content).error
-        if err.code != "overloaded":
-            return str(HTTP_STATUS[err.code]), 0.0
-        if err.retry_after_s is None:
-            return "503 without Retry-After", 0.0
-        return "503", err.retry_after_s
-
-    return send
+def http_clients(url: str, clients: int, tally: Tally) -> list[TeacherClient]:
+    """A client per closed-loop client, as separate students would be (each its own connection)."""
+    return [TeacherClient(url, retry=RetryPolicy(**LOAD_POLICY), on_try=tally.on_try, timeout=60.0) for _ in range(clients)]
 
 
-def run_load(send, target: str, *, clients: int, seconds: float, warmup: float, max_queue: int, pid: int | None) -> LoadResult:
-    """`clients` threads, each `send`ing one request after another for `seconds`; `pid`: the server
-    whose VmRSS is read after `warmup` seconds and at the end."""
+def zenoh_clients(address: str, clients: int, tally: Tally) -> list[TeacherClient]:
+    """One client (one zenoh session) shared by every closed-loop client: it picks the replica with
+    the fewest outstanding requests, as a trainer's client does."""
+    shared = TeacherClient(address, retry=RetryPolicy(**LOAD_POLICY), on_try=tally.on_try, timeout=60.0)
+    return [shared] * clients
+
+
+def run_load(clients: list[TeacherClient], tally: Tally, target: str, *, seconds: float, warmup: float, max_queue: int,
+             pid: int | None) -> LoadResult:
+    """One thread per entry of `clients`, each scoring one request after another for `seconds`
+    through its client; `pid`: the server whose VmRSS is read after `warmup` seconds and at the end."""
     stop = threading.Event()
-    lock = threading.Lock()
-    outcomes: Counter = Counter()
-    answered: list[float] = []
-    refused: list[float] = []
+    done = Counter()
 
     def client(i: int) -> None:
-        body = score_body(i)
+        req = score_request(i)
         while not stop.is_set():
-            t0 = time.perf_counter()
-            outcome, wait = send(body, i)
-            took = time.perf_counter() - t0
-            with lock:
-                outcomes[outcome] += 1
-                if outcome == "200":
-                    answered.append(took)
-                elif outcome == "503":
-                    refused.append(took)
-            if wait:
-                stop.wait(wait)
+            try:
+                clients[i].score_request(req)
+                outcome = "requests"
+            except TeacherUnavailable:
+                outcome = "gave_up"
+            with tally.lock:
+                done[outcome] += 1
 
-    threads = [threading.Thread(target=client, args=(i,), daemon=True) for i in range(clients)]
+    threads = [threading.Thread(target=client, args=(i,), daemon=True) for i in range(len(clients))]
     for t in threads:
         t.start()
     time.sleep(min(warmup, seconds))
@@ -289,14 +282,17 @@ def run_load(send, target: str, *, clients: int, seconds: float, warmup: float, 
     end = rss_mb(pid) if pid else None
     stop.set()
     for t in threads:
-        t.join(timeout=90)  # a try in flight ends within its timeout
+        t.join(timeout=90)  # a call in flight ends within its deadline
     if any(t.is_alive() for t in threads):
-        raise TimeoutError(f"{target}: a client did not finish its last try within 90 s")
+        raise TimeoutError(f"{target}: a client did not finish its last call within 90 s")
+    for c in {id(c): c for c in clients}.values():
+        c.close()
 
     def pct(xs: list[float], q: float) -> float | None:
         return 1e3 * statistics.quantiles(xs, n=100, method="inclusive")[q - 1] if len(xs) >= 2 else (1e3 * xs[0] if xs else None)
 
-    return LoadResult(target, clients, seconds, max_queue, dict(outcomes), pct(answered, 50), pct(answered, 99), pct(refused, 99), warm, end)
+    return LoadResult(target, len(clients), seconds, max_queue, dict(tally.outcomes), pct(tally.answered, 50), pct(tally.answered, 99),
+                      pct(tally.refused, 99), done["requests"], done["gave_up"], warm, end)
 
 
 def load_scenarios(teacher: Path, logs: Path, *, clients: list[int], seconds: float, warmup: float, max_queue: int,
@@ -307,20 +303,19 @@ def load_scenarios(teacher: Path, logs: Path, *, clients: list[int], seconds: fl
     with Replicas(teacher, logs, args=("--max-queue", str(max_queue))) as pool:
         pool.start("r0", http=True)
 
-        def measure(send, target: str, n: int) -> None:
-            r = run_load(send, target, clients=n, seconds=seconds, warmup=warmup, max_queue=max_queue, pid=pool.procs["r0"].pid)
-            say(f"{target}, {n} clients: {r.outcomes}, p50 {_ms(r.p50_ms)} ms, p99 {_ms(r.p99_ms)} ms, RSS {r.rss_warm_mb:.0f} -> {r.rss_end_mb:.0f} MiB")
+        def measure(make, where: str, target: str, n: int) -> None:
+            tally = Tally()
+            r = run_load(make(where, n, tally), tally, target, seconds=seconds, warmup=warmup, max_queue=max_queue, pid=pool.procs["r0"].pid)
+            say(f"{target}, {n} clients: {r.outcomes}, p50 {_ms(r.p50_ms)} ms, p99 {_ms(r.p99_ms)} ms, refusal p99 {_ms(r.refusal_p99_ms)} ms, "
+                f"drain {_ms(r.drain_ms)} ms, RSS {r.rss_warm_mb:.0f} -> {r.rss_end_mb:.0f} MiB")
             out.append(r)
 
         for n in clients:
-            send, close = http_sender(pool.urls["r0"], n)
-            try:
-                measure(send, "HTTP, 1 replica", n)
-            finally:
-                close()
-        measure(zenoh_sender(pool.watch, [pool.prefixes["r0"]]), "zenoh, 1 replica", max(clients))
+            measure(http_clients, pool.urls["r0"], "HTTP, 1 replica", n)
+        # the zenoh runs see only r0 at first: the second replica starts after
+        measure(zenoh_clients, pool.address, "zenoh, 1 replica", max(clients))
         pool.start("r1")
-        measure(zenoh_sender(pool.watch, [pool.prefixes["r0"], pool.prefixes["r1"]]), "zenoh, 2 replicas", max(clients))
+        measure(zenoh_clients, pool.address, "zenoh, 2 replicas", max(clients))
         say(f"replicas stopped: exit codes {pool.close()}")
     return out
 
@@ -442,14 +437,15 @@ def _ms(x: float | None) -> str:
 
 
 def load_table(rows: list[LoadResult]) -> list[str]:
-    out = ["| target | clients x s | requests | 200 | 503 + Retry-After | anything else | refused | p50 (ms) | p99 (ms) "
-           "| refusal p99 (ms) | server RSS after warm-up -> end (MiB) |",
-           "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+    out = ["| target | clients x s | tries | 200 | 503 + Retry-After | anything else | refused | calls gave up | p50 (ms) | p99 (ms) "
+           "| queue drain (ms) | refusal p99 (ms) | server RSS after warm-up -> end (MiB) |",
+           "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
     for r in rows:
         rss = "-" if r.rss_warm_mb is None else f"{r.rss_warm_mb:.0f} -> {r.rss_end_mb:.0f} ({100 * r.rss_growth:+.1f}%)"
         other = ", ".join(f"{k}: {v}" for k, v in r.outcomes.items() if k not in ("200", "503")) or "0"
         out.append(f"| {r.target} | {r.clients} x {r.seconds:g} | {r.sent:,} | {r.outcomes.get('200', 0):,} | {r.outcomes.get('503', 0):,} "
-                   f"| **{other}** | {100 * r.refused_share:.1f}% | {_ms(r.p50_ms)} | {_ms(r.p99_ms)} | {_ms(r.refusal_p99_ms)} | {rss} |")
+                   f"| **{other}** | {100 * r.refused_share:.1f}% | {r.gave_up:,} | {_ms(r.p50_ms)} | {_ms(r.p99_ms)} | {_ms(r.drain_ms)} "
+                   f"| {_ms(r.refusal_p99_ms)} | {rss} |")
     return out
 
 
@@ -471,8 +467,16 @@ def verdicts(loads: list[LoadResult], fault: FaultResult, hostile: dict) -> list
     z1 = next(r for r in loads if r.target == "zenoh, 1 replica")
     z2 = next(r for r in loads if r.target == "zenoh, 2 replicas")
     http = [r for r in loads if r.target.startswith("HTTP")]
+    top = max(http, key=lambda r: r.clients)
     return [
         ("every request answered 200 or refused 503 + Retry-After, nothing else", all(r.other == 0 for r in loads)),
+        (f"HTTP at {top.clients} clients: refusals' p99 <= 250 ms and at most a fifth of accepted requests' p99",
+         top.refusal_p99_ms is not None and top.p99_ms is not None and top.refusal_p99_ms <= min(250.0, top.p99_ms / 5)),
+        (f"HTTP at {top.clients} clients: accepted requests' p99 within 2x of the queue's drain time",
+         top.p99_ms is not None and top.drain_ms is not None and top.p99_ms <= 2 * top.drain_ms),
+        (f"zenoh at {z1.clients} clients: one replica answers at least 90% as many requests as HTTP",
+         z1.outcomes.get("200", 0) >= 0.9 * top.outcomes.get("200", 0)),
+        ("zenoh: two replicas answer at least 1.7x as many requests as one", z2.outcomes.get("200", 0) >= 1.7 * z1.outcomes.get("200", 0)),
         ("the server's RSS at the end within 10% of after warm-up", all(r.rss_growth is not None and abs(r.rss_growth) <= 0.10 for r in one)),
         ("the refusals fall with two replicas behind zenoh", z2.refused_share < z1.refused_share),
         ("the queue bound was reached (some 503s at the largest load)", max(http, key=lambda r: r.clients).outcomes.get("503", 0) > 0),
@@ -501,10 +505,14 @@ def report(args: argparse.Namespace, loads: list[LoadResult], fault: FaultResult
         "",
         f"### Load: closed-loop clients against `sopd teacher serve --max-queue {args.max_queue}`",
         "",
-        "Each client sends one request after another; a refused one waits the reply's `retry_after_s` (as `TeacherClient` "
-        "does) before its next try. Over zenoh the clients go round robin over the replicas' keys. \"Anything else\" is "
-        "another status, a 503 without Retry-After or a request that got no reply: it must be 0. p50/p99: answered "
-        f"requests, client side. RSS: the first replica's VmRSS after {args.warmup:g} s of the run and at its end.",
+        "Each client scores one request after another through a `TeacherClient` with the client's own retry policy "
+        "(jittered exponential back-off that honours `retry_after_s`, retries spread over replicas, a 60 s deadline per "
+        "call); every try is counted through its `on_try` hook. Over HTTP each client has its own connection; over zenoh "
+        "they share one client (one session), which sends each try to the replica with the fewest outstanding requests. "
+        "\"Anything else\" is another status, a 503 without Retry-After or a try that got no reply: it must be 0. "
+        "p50/p99: answered tries, client side; queue drain: the time the replica takes to work off a full queue at the "
+        f"rate it answered in that run ({args.max_queue} requests). RSS: the first replica's VmRSS after {args.warmup:g} s "
+        "of the run and at its end.",
         "",
         *load_table(loads),
         "",

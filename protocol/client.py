@@ -11,7 +11,9 @@
 - Backpressure: a busy replica (503 `overloaded`) is benched for the `retry_after_s` it answered
   with (HTTP: the body's figure, else the Retry-After header), and the try goes at once to
   another replica that is not benched; when every one is, the client sleeps until the first is
-  free again (with jitter), without growing its back-off. Each try tells the replica how long it
+  free again, that wait doubling with each busy reply of the same call and jittered upwards
+  (`RetryPolicy.busy_wait`: never sooner than the replica asked), so clients refused together
+  neither come back together nor hammer a full queue. Each try tells the replica how long it
   will wait (`x-sopd-timeout`, zenoh's `timeout` parameter), so a replica drops what it could not
   reach in time instead of computing it for nobody.
 - Identity: before a replica's first request its info is checked against the pool's (the first
@@ -19,7 +21,9 @@
 - Retries: scoring is a pure function, and so is generation (greedy, or seeded), so any request
   may be retried safely, on any replica.
   Connection errors, timeouts, a replica that vanishes mid-request, 5xx and 503 are retried with
-  exponential back-off until `RetryPolicy.deadline_s`, then `TeacherUnavailable` is raised. A
+  jittered exponential back-off, on another replica where there is one, until the call's
+  deadline or its retry budget (`RetryPolicy.deadline_s`, `max_retries`), then
+  `TeacherUnavailable` is raised. A
   refusal (4xx: invalid_request, too_long, invalid_answer_token, unauthorized, ...) is raised at
   once as the `SopdError` the teacher answered with: its `code`, `message`, `param` and `status`
   (the HTTP status; over zenoh the status of the code, `protocol.errors.HTTP_STATUS`), and
@@ -41,7 +45,7 @@ import random
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Collection, Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TypeVar
 
@@ -50,7 +54,7 @@ import httpx
 from protocol import codec
 from protocol.address import ZENOH_PREFIX, client_addresses
 from protocol.auth import authorization
-from protocol.errors import ErrorCode, ErrorReply, SopdError, TransportFailure
+from protocol.errors import HTTP_STATUS, ErrorCode, ErrorReply, SopdError, TransportFailure
 from protocol.load import load, parse_metrics
 from protocol.schema import (
     DetokenizeReply,
@@ -89,13 +93,30 @@ class ReplicaRefused(TransportFailure):
 
 @dataclass
 class RetryPolicy:
+    """How one call retries: at most `max_retries` retries (None: no count) and `deadline_s` seconds
+    in all, whichever ends first, then `TeacherUnavailable`.
+
+    Between tries, jittered exponential back-off: after a failure `initial_backoff_s` doubling to
+    `max_backoff_s`; after a busy reply (503 `overloaded`) the replica's `retry_after_s` doubling
+    with each busy reply of the same call, never sooner than the replica said. Jitter spreads the
+    clients that a full queue refused together, so they do not come back together."""
+
     deadline_s: float = 300.0  # give up after this long without a good reply
     initial_backoff_s: float = 0.25
     max_backoff_s: float = 5.0
+    max_retries: int | None = None  # the call's retry budget (tries after the first)
 
     def backoff(self, attempt: int) -> float:
+        """The wait after the `attempt`-th failure in a row (0-based): half to all of the doubled base."""
         base = min(self.max_backoff_s, self.initial_backoff_s * 2**attempt)
         return base * (0.5 + random.random() / 2)  # jitter: many students must not retry in step
+
+    def busy_wait(self, attempt: int, retry_after: float) -> float:
+        """The wait after the `attempt`-th busy reply in a row (0-based) when no replica is free:
+        `retry_after` doubled per busy reply up to `max_backoff_s` (never below `retry_after`),
+        then up to half again as jitter (so never sooner than the replica asked)."""
+        base = max(retry_after, min(self.max_backoff_s, retry_after * 2**attempt))
+        return base * (1 + random.random() / 2)
 
 
 @dataclass(eq=False)
@@ -144,6 +165,27 @@ def _raise_for(resp: _Reply) -> None:
         where = f"HTTP {resp.status}" if resp.status else "zenoh error reply"
         raise SopdError(code, f"{where}: {resp.content[:300].decode(errors='replace')}", status=resp.status) from None
     raise SopdError.from_info(info, status=resp.status, retry_after=resp.retry_after)
+
+
+def try_outcome(resp: _Reply | None, error: Exception | None) -> str:
+    """One try's outcome as `on_try` reports it: "200"; "503" (busy, and it said when to come back:
+    HTTP's Retry-After header, zenoh's `retry_after_s`); "503 without Retry-After"; another status
+    (over zenoh the status of its code); or "dropped: <exception>" when no reply came."""
+    if resp is None:
+        return f"dropped: {type(error).__name__}"
+    if resp.ok:
+        return "200"
+    try:
+        info = ErrorReply.model_validate_json(resp.content).error
+    except ValueError:
+        return str(resp.status or "an error reply without the error body")
+    if info.code != ErrorCode.OVERLOADED:
+        return str(resp.status or HTTP_STATUS[info.code])
+    told = info.retry_after_s is not None and (resp.status is None or resp.retry_after is not None)
+    return "503" if told else "503 without Retry-After"
+
+
+OnTry = Callable[[str, str, str, float], None]  # (replica address, path, try_outcome, seconds): every try of a client
 
 
 _TRANSPORT = (httpx.TransportError, TransportFailure)  # retried on another replica
@@ -318,6 +360,8 @@ class _Attempts:
         self.b, self.method, self.path, self.decode = b, method, path, decode
         self.req, self.images, self.json = req, images or {}, json
         self.start, self.attempt, self.resend, self.last = time.monotonic(), 0, False, None
+        self.retries = 0  # tries after the first, counted against RetryPolicy.max_retries
+        self.busy_replies = 0  # busy replies in a row with no replica free: the exponent of busy_wait
         self.ep: _Endpoint | None = None
         self.probing = False  # this try asks a new replica for its info before it is used
         self.immediate = False  # the next try needs no back-off (an image re-send, an admission)
@@ -364,8 +408,9 @@ class _Attempts:
             if not failed:
                 raise
             self.last = e
-            if e.code == ErrorCode.OVERLOADED and e.retry_after is not None:
-                self.busy, bench_s = True, e.retry_after
+            if e.retry_after is not None:  # a busy or loading replica said when to come back: not sooner
+                self.busy = e.code == ErrorCode.OVERLOADED
+                bench_s = e.retry_after if self.busy else max(bench_s, e.retry_after)
         except _TRANSPORT as e:
             failed, self.last = True, e
             if ep is not None:
@@ -373,20 +418,30 @@ class _Attempts:
         finally:
             if ep is not None:
                 self.b.release(ep, failed, counted=not self.probing, bench_s=bench_s)
-        if time.monotonic() - self.start > self.b.retry.deadline_s:
-            where = ", ".join(self.b.addresses)
-            raise TeacherUnavailable(f"no teacher answered {self.path} within {self.b.retry.deadline_s:.0f}s ({where}); last error: {self.last}",
+        policy, where = self.b.retry, ", ".join(self.b.addresses)
+        if time.monotonic() - self.start > policy.deadline_s:
+            raise TeacherUnavailable(f"no teacher answered {self.path} within {policy.deadline_s:.0f}s ({where}); last error: {self.last}",
                                      self.last)
+        if not self.immediate and policy.max_retries is not None and self.retries >= policy.max_retries:
+            raise TeacherUnavailable(f"no teacher answered {self.path} in {self.retries + 1} tries, the retry budget ({where}); "
+                                     f"last error: {self.last}", self.last)
         return None
 
     def wait(self) -> float:
+        """Seconds to sleep before the next try (never past the deadline); counts a retry."""
         if self.immediate:
             self.immediate = False
             return 0.0
-        if self.busy:  # no back-off growth: go to a free replica now, or when the first is free
-            return self.b.free_in() * (1 + random.random() / 4)  # jitter: busy clients must not come back in step
+        self.retries += 1
+        left = max(0.0, self.b.retry.deadline_s - (time.monotonic() - self.start))
+        if self.busy:
+            free_in = self.b.free_in()
+            if free_in == 0.0:  # another replica is free now: the retry goes there at once
+                return 0.0
+            self.busy_replies += 1
+            return min(left, self.b.retry.busy_wait(self.busy_replies - 1, free_in))
         self.attempt += 1
-        return self.b.retry.backoff(self.attempt - 1)
+        return min(left, self.b.retry.backoff(self.attempt - 1))
 
 
 def _score_decoder(default_type: str):
@@ -416,12 +471,13 @@ class TeacherClient:
     `timeout` bounds each try (a slow batch is not a dead replica: a vanished one is seen through
     zenoh liveliness or a refused connection); `retry.deadline_s` bounds the whole call.
     `zenoh_config`: a zenoh JSON5 file for zenoh: addresses (default: $ZENOH_CONFIG).
-    `token`: the teacher's bearer token, sent on HTTP (`protocol.auth.read_token()` finds one)."""
+    `token`: the teacher's bearer token, sent on HTTP (`protocol.auth.read_token()` finds one).
+    `on_try`: told of every try (replica, path, `try_outcome`, seconds), from the calling thread."""
 
     def __init__(self, endpoints: str | Sequence[str], *, timeout: float = 120.0, retry: RetryPolicy | None = None,
-                 encoding: str = "binary", zenoh_config: str | None = None, token: str | None = None):
+                 encoding: str = "binary", zenoh_config: str | None = None, token: str | None = None, on_try: OnTry | None = None):
         self._b = _Balancer(endpoints, retry, encoding, zenoh_config)
-        self._timeout = timeout
+        self._timeout, self._on_try = timeout, on_try
         self._http = httpx.Client(timeout=timeout, headers=_headers(token, timeout))
 
     @property
@@ -475,11 +531,15 @@ class TeacherClient:
 
     def _run(self, tries: _Attempts):
         while True:
-            resp = error = None
+            resp = error = call = None
+            t0 = time.perf_counter()
             try:
-                resp = self._exchange(*tries.next())
+                call = tries.next()
+                resp = self._exchange(*call)
             except _TRANSPORT as e:
                 error = e
+            if self._on_try is not None and call is not None:
+                self._on_try(call[0].address, call[2], try_outcome(resp, error), time.perf_counter() - t0)
             out = tries.done(resp, error)
             if out is not None:
                 return out
@@ -515,9 +575,9 @@ class AsyncTeacherClient:
     """The asyncio twin of TeacherClient (same balancing, retries and image bookkeeping)."""
 
     def __init__(self, endpoints: str | Sequence[str], *, timeout: float = 120.0, retry: RetryPolicy | None = None,
-                 encoding: str = "binary", zenoh_config: str | None = None, token: str | None = None):
+                 encoding: str = "binary", zenoh_config: str | None = None, token: str | None = None, on_try: OnTry | None = None):
         self._b = _Balancer(endpoints, retry, encoding, zenoh_config)
-        self._timeout = timeout
+        self._timeout, self._on_try = timeout, on_try
         self._http = httpx.AsyncClient(timeout=timeout, headers=_headers(token, timeout))
 
     @property
@@ -548,11 +608,15 @@ class AsyncTeacherClient:
 
     async def _run(self, tries: _Attempts):
         while True:
-            resp = error = None
+            resp = error = call = None
+            t0 = time.perf_counter()
             try:
-                resp = await self._exchange(*tries.next())
+                call = tries.next()
+                resp = await self._exchange(*call)
             except _TRANSPORT as e:
                 error = e
+            if self._on_try is not None and call is not None:
+                self._on_try(call[0].address, call[2], try_outcome(resp, error), time.perf_counter() - t0)
             out = tries.done(resp, error)
             if out is not None:
                 return out

@@ -178,3 +178,30 @@ def test_a_trainer_facing_a_busy_teacher_finishes(tiny_teacher, tiny_student, da
             wait_for(lambda: shed(srv.url).get("admission", 0) >= 1, timeout=180)
         assert trainer.result(timeout=240) == 0
     assert [r["step"] for r in train_records(tmp_path / "run")] == [1, 2]
+
+
+def test_a_busy_replica_is_retried_no_sooner_than_it_asked_backing_off_until_the_budget_is_spent(tiny_teacher):
+    tries: list[tuple[str, float, float]] = []  # (outcome, when it ended, took)
+    on_try = lambda address, path, outcome, took: tries.append((outcome, time.monotonic(), took)) if path == "/v1/score" else None  # noqa: E731
+    with serve(tiny_teacher, max_queue=1, max_wait_ms=0) as srv:
+        with ThreadPoolExecutor(1) as pool, device_held(srv):
+            pool.submit(post, srv.url, frame(0))
+            wait_for(lambda: srv.service.batcher.depth == 1)
+            policy = RetryPolicy(deadline_s=60, max_retries=4, max_backoff_s=0.8)
+            with TeacherClient(srv.url, retry=policy, on_try=on_try) as c, pytest.raises(TeacherUnavailable, match="retry budget") as e:
+                c.score(MESSAGES, [[5, 6, 7]], top_k=4)
+            told = e.value.last_error.retry_after
+    assert [o for o, _, _ in tries] == ["503"] * 5  # the first try and its 4 retries, each refused with Retry-After
+    assert told == 1.0  # (no batch has run yet: the replica's default guess)
+    gaps = [b[1] - b[2] - a[1] for a, b in zip(tries, tries[1:])]  # from one try's reply to the next try's start
+    assert all(g >= told for g in gaps), gaps  # never sooner than the replica said, though the back-off caps at 0.8 s
+    assert all(g <= told * 1.5 + 0.5 for g in gaps), gaps  # at most half again as jitter (+ slack for a loaded machine)
+    assert all(took < 0.5 for _, _, took in tries), tries  # refused at the door, at once
+
+
+def test_busy_waits_double_from_retry_after_up_to_the_cap_and_jitter_upwards():
+    policy = RetryPolicy(max_backoff_s=2.0)
+    for attempt, base in ((0, 0.3), (1, 0.6), (2, 1.2), (3, 2.0), (6, 2.0)):
+        waits = [policy.busy_wait(attempt, 0.3) for _ in range(200)]
+        assert base <= min(waits) and max(waits) <= base * 1.5 and max(waits) - min(waits) > base * 0.2, (attempt, min(waits), max(waits))
+    assert min(policy.busy_wait(5, 3.0) for _ in range(50)) >= 3.0  # a replica's own wait beats the cap

@@ -35,18 +35,19 @@ def assert_answered_or_refused(r: reliability.LoadResult) -> None:
 
 
 def test_a_full_queue_under_load_answers_or_refuses_with_retry_after_over_http_and_zenoh(busy_server):
-    send, close = reliability.http_sender(busy_server.url, clients=8)
-    try:
-        over_http = reliability.run_load(send, "HTTP, 1 replica", clients=8, seconds=1.5, warmup=0.5, max_queue=1, pid=None)
-    finally:
-        close()
+    tally = reliability.Tally()
+    clients = reliability.http_clients(busy_server.url, 8, tally)
+    over_http = reliability.run_load(clients, tally, "HTTP, 1 replica", seconds=1.5, warmup=0.5, max_queue=1, pid=None)
     assert_answered_or_refused(over_http)
-    with hostile_input.zenoh_beside(busy_server) as (pool, prefix):
-        send = reliability.zenoh_sender(pool, [prefix])
-        over_zenoh = reliability.run_load(send, "zenoh, 1 replica", clients=8, seconds=1.5, warmup=0.5, max_queue=1, pid=None)
+    assert over_http.requests == over_http.outcomes["200"] and over_http.gave_up == 0  # every call ended with its reply
+    with hostile_input.zenoh_beside(busy_server) as (pool, _prefix):
+        tally = reliability.Tally()
+        clients = reliability.zenoh_clients("zenoh:" + pool.endpoint, 8, tally)
+        over_zenoh = reliability.run_load(clients, tally, "zenoh, 1 replica", seconds=1.5, warmup=0.5, max_queue=1, pid=None)
     assert_answered_or_refused(over_zenoh)
     table = reliability.load_table([over_http, over_zenoh])
     assert len(table) == 4 and f"| {over_http.sent:,} | {over_http.outcomes['200']:,} |" in table[2]
+    assert over_http.drain_ms == pytest.approx(1e3 * 1.5 / over_http.outcomes["200"])  # one request's share of the run
 
 
 @pytest.mark.slow

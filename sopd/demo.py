@@ -6,12 +6,16 @@ architectures:
 
 1. data: synthetic corridor scenes with rule-derived five-part answers (`sopd data synth`); a
    labelled pool for the teacher, a small labelled set for the student (like SNEI's few hundred
-   pictures), many unlabelled prompts, a validation split for the curves and a held-out test split;
+   pictures), 3,000 unlabelled prompts, a validation split for the curves and a held-out test split;
 2. the teacher (tiny Qwen3-VL) is SFT'd on the labelled pool (`sopd student train --method sft`);
 3. it is served by `sopd teacher serve` on loopback;
 4. the student (tiny Qwen2.5-VL) is warm-started with a short SFT on its small labelled set;
-5. from the warm start, with the same number of updates: SFT only on the labelled set, and SOPD
-   against the live teacher on the labelled and the unlabelled prompts;
+5. the teacher answers the unlabelled prompts (`sopd teacher label --store-distributions`), and its
+   distributions over its own answers are stored with them: SOPD trains on those answers without
+   asking the teacher again, and the live teacher scores only the student's own samples. The
+   time saved goes to transfer: from the warm start, with the same number of updates (1,125),
+   SFT only on the labelled set, and SOPD on the labelled set and the teacher's 3,000 answers
+   (the budget that reached 97% of the teacher in docs/RESULTS.md, "Distillation that lasts");
 6. `sopd eval` of the teacher, the warm start and both students on the test split: one table,
    `report.md`, the curves and confusion matrices as PNGs under the run folder.
 
@@ -48,7 +52,9 @@ class DemoConfig:
     scenes: int = 2500  # labelled scenes synthesised: 80% training pool, 20% the test split
     validation: int = 100  # taken from the end of the training pool: the curves, never the test split
     student_labelled: int = 50  # the student's labelled set: the first records of the pool (why 50: DECISIONS)
-    unlabelled: int = 1000  # prompts without answers, for distillation
+    unlabelled: int = 1000  # prompts without answers in the synth stage (what the benchmarks' tables read)
+    more_prompts: int = 2000  # more unlabelled prompts, from another seed (`more_seed`): 3,000 for the teacher to answer
+    more_seed: int = 777  # transfer_remedies.py's EXTRA_SEED: the very prompts its 3,000-prompt rows measured
     labelled_repeat: int = 5  # the labelled set's copies in data/distil (compare_methods' and the README's runs; SOPD's data has them once)
     image_size: int = 112
     balance: str = "uniform"  # six actions equally often: accuracy then means what it says
@@ -58,10 +64,10 @@ class DemoConfig:
     teacher_lr: float = 3e-3
     warm_steps: int = 400  # SFT to its plateau: a weak start's samples are mostly off the task's format
     warm_lr: float = 3e-3
-    steps: int = 375  # updates after the warm start, the same for SFT-only and SOPD: 3 passes over the prompts
+    steps: int = 1125  # updates after the warm start, the same for SFT-only and SOPD: 3 passes over the 3,000 prompts
     lr: float = 3e-3  # SOPD's; each student at the learning rate that did best for it at this budget
-    sft_lr: float = 3e-3  # SFT-only's, searched over 3e-4 / 1e-3 / 3e-3 and chosen on the validation split
-    # (docs/RESULTS.md, "Distillation that lasts": 0.500 ± 0.010 against 1e-3's 0.475 ± 0.013)
+    sft_lr: float = 3e-3  # SFT-only's, searched over 1e-3 / 3e-3 at 1,125 updates and chosen on the validation split
+    # (docs/RESULTS.md, "Distillation that lasts": 0.513 ± 0.042 against 1e-3's 0.497 ± 0.025)
     on_policy_fraction: float = 0.25  # SOPD: the share of steps trained on the student's own samples
     on_policy_draw: str = "batch"  # drawn per micro-batch: a quarter of the steps sample, each its whole batch
     # SOPD's anchors (w and the SFT term) off: the three steps in four on the references already hold
@@ -71,16 +77,18 @@ class DemoConfig:
     batch_size: int = 8
     samples_per_prompt: int = 2
     max_new_tokens: int = 160  # above the longest reference answer (117 tokens): no cut answers
-    eval_every: int = 125  # the students' curves
+    eval_every: int = 375  # the students' curves: 4 points (0, 375, 750, 1,125)
     teacher_eval_every: int = 200
     eval_records: int = 300  # of the test split
-    curve_records: int = 48  # of the validation split, at each evaluation during training (0 = none)
+    # of the validation split, at each evaluation during training (0 = none): all 100, drawn with
+    # +-2 standard errors, so that a gap the table resolves is not shown reversed by noise
+    curve_records: int = 100
     seed: int = 0
 
 
 # The smoke test pays for process starts (~10 s of imports each), not for steps: no evaluation
 # during training, and no warm-start stage (its command is the SFT-only stage's with other numbers).
-QUICK = DemoConfig(scenes=60, validation=8, student_labelled=16, unlabelled=8, labelled_repeat=1, image_size=64,
+QUICK = DemoConfig(scenes=60, validation=8, student_labelled=16, unlabelled=8, more_prompts=4, labelled_repeat=1, image_size=64,
                    teacher_steps=4, warm_steps=0, steps=2, batch_size=4, max_new_tokens=24, eval_records=8,
                    curve_records=0)
 
@@ -115,16 +123,29 @@ def prepare_data(cfg: DemoConfig, root: Path) -> dict[str, Path]:
     unlabelled = [_rebase(line, synth, distil) for line in files["unlabelled"].read_text().splitlines()]
     (distil / "unlabelled.jsonl").write_text("".join(line + "\n" for line in unlabelled))
     files["distil"] = distil
+    # What the teacher answers: the unlabelled prompts and as many more from another seed (their
+    # scenes differ from every split's), side by side in one folder.
+    more = data / f"more-seed{cfg.more_seed}"
+    stages.run(more, ["data", "synth", "--out", str(more), "--n", "1", "--unlabelled", str(cfg.more_prompts),
+                      "--size", str(cfg.image_size), "--balance", cfg.balance, "--seed", str(cfg.more_seed)], quiet=True)
+    prompts = data / "prompts"
+    prompts.mkdir(exist_ok=True)
+    (prompts / "a-unlabelled.jsonl").write_text("".join(_rebase(line, synth, prompts) + "\n" for line in files["unlabelled"].read_text().splitlines()))
+    (prompts / "b-more.jsonl").write_text("".join(_rebase(line, more, prompts, prefix="more-") + "\n"
+                                                  for line in (more / "unlabelled.jsonl").read_text().splitlines()))
+    files["prompts"] = prompts
     return files
 
 
-def _rebase(line: str, src: Path, dst: Path, copy: int = 0) -> str:
-    """A record of SRC/*.jsonl as written in DST (its image paths, a unique id per copy)."""
+def _rebase(line: str, src: Path, dst: Path, copy: int = 0, prefix: str = "") -> str:
+    """A record of SRC/*.jsonl as written in DST (its image paths, a unique id per copy or prefix)."""
     from student_worker.data import rebase_images
 
     record = rebase_images(json.loads(line), src, dst)
     if copy:
         record["id"] = f"{record.get('id', 'record')}-copy{copy}"
+    if prefix:
+        record["id"] = prefix + record.get("id", "record")
     return json.dumps(record)
 
 
@@ -176,6 +197,7 @@ def _data(cfg: DemoConfig, root: Path, *, quiet: bool) -> tuple[dict[str, Path],
         cached_tiny(role, size)  # built here, before two lanes that share the cache start
     files = prepare_data(cfg, root)
     n = {k: sum(1 for _ in open(v)) for k, v in files.items() if v.is_file()}
+    n["prompts"] = sum(1 for f in files["prompts"].glob("*.jsonl") for _ in open(f))
     if not quiet:
         _say("data: " + ", ".join(f"{k} {c}" for k, c in n.items()) + f" records ({cfg.balance} actions, "
              f"{cfg.image_size}px) in {files['teacher'].parent}")
@@ -214,25 +236,26 @@ def prepare_models(cfg: DemoConfig, root: Path, *, quiet: bool = False) -> tuple
         return files, {"teacher": teacher, "warm": warm.result()}
 
 
-def label_stage(cfg: DemoConfig, folder: Path, files: dict[str, Path], url: str, teacher_model: Path) -> Path:
-    """SOPD's data: the teacher's greedy answers to the unlabelled prompts (`sopd teacher label`,
-    marked as the teacher's, so they get no SFT term) beside the student's labelled scenes, once.
-    Every prompt then has a reference; `--on-policy-fraction` decides, per record and epoch,
-    whether the student trains on it or on its own samples. (The labels' five copies of the
-    distillation data, there to give half its prompts a reference, would now only repeat spent
-    labels: measured, 0.497 with them against 0.537 without, docs/RESULTS.md.) One replica: the
-    labels are then the same bytes on every run (two replicas form different batches, and the
-    greedy answers of a few prompts change), and a second one gained nothing measurable here,
-    its core being busy with the teacher's evaluation."""
-    args = ["teacher", "label", "--data", str(files["distil"] / "unlabelled.jsonl"), "--out", str(folder / "teacher.jsonl"),
-            "--max-new-tokens", str(cfg.max_new_tokens)]
-    _say(f"4/5 the teacher answers the {sum(1 for _ in open(files['distil'] / 'unlabelled.jsonl'))} unlabelled prompts:\n"
+def label_stage(cfg: DemoConfig, folder: Path, files: dict[str, Path], url: str, teacher_model: Path) -> tuple[Path, Path]:
+    """SOPD's data and the teacher's store: the teacher's greedy answers to the unlabelled prompts
+    (`sopd teacher label`, marked as the teacher's, so they get no SFT term) beside the student's
+    labelled scenes, once, and with `--store-distributions` the teacher's tempered top-k over each
+    of its answers, as the trainer would ask for it (temperature 2, k 20: the trainer's), in
+    FOLDER/teacher.store. SOPD then trains on those answers without asking the teacher again.
+    Every prompt has a reference; `--on-policy-fraction` decides, per batch and epoch, whether
+    the student trains on it or on its own samples. One replica: the labels are then the same
+    bytes on every run (two replicas form different batches, and the greedy answers of a few
+    prompts change). Returns (the data folder, the store)."""
+    args = ["teacher", "label", "--data", str(files["prompts"]), "--out", str(folder / "teacher.jsonl"),
+            "--max-new-tokens", str(cfg.max_new_tokens), "--store-distributions"]
+    n = sum(1 for f in files["prompts"].glob("*.jsonl") for _ in open(f))
+    _say(f"4/5 the teacher answers the {n} unlabelled prompts, and its distributions over its answers are stored with them:\n"
          f"       {shlex.join(['sopd', *args[:2], '--teacher', url, *args[2:]])}")
     stages.run(folder, [*args[:2], "--teacher", url, *args[2:]], key=args, quiet=True,
                inputs={"SERVED-TEACHER": teacher_model})
     labelled = files["student"].read_text().splitlines()
     (folder / "student.jsonl").write_text("".join(_rebase(line, files["student"].parent, folder) + "\n" for line in labelled))
-    return folder
+    return folder, folder / "teacher.store"
 
 
 def _query(url: str, files: dict[str, Path]) -> None:
@@ -301,7 +324,7 @@ def run_demo(cfg: DemoConfig, root: Path) -> dict:
         with teacher_process(models["teacher"], log=root / "teacher-serve.log", timeout=300) as url:
             _say(f"teacher ready at {url}")
             _query(url, files)
-            data = label_stage(cfg, root / "data" / "sopd", files, url, models["teacher"])
+            data, store = label_stage(cfg, root / "data" / "sopd", files, url, models["teacher"])
             while not warm_ready.wait(5):
                 if side.done():  # the student's lane failed before its warm start: raise its error
                     side.result()
@@ -309,16 +332,33 @@ def run_demo(cfg: DemoConfig, root: Path) -> dict:
                 cfg, runs / "sopd", models["warm"], data,
                 ["--method", "sopd", "--lr", str(cfg.lr), "--max-steps", str(cfg.steps),
                  "--on-policy-fraction", str(cfg.on_policy_fraction), "--on-policy-draw", cfg.on_policy_draw,
-                 "--unselected-weight", str(cfg.unselected_weight), "--sft-weight", str(cfg.sft_weight)],
-                f"4/5 SOPD student: {cfg.steps} steps from the warm start against the live teacher, on "
-                f"{n['student']} labelled + {n['unlabelled']} teacher-labelled prompts, "
+                 "--unselected-weight", str(cfg.unselected_weight), "--sft-weight", str(cfg.sft_weight),
+                 "--teacher-store", str(store)],
+                f"4/5 SOPD student: {cfg.steps} steps from the warm start, on {n['student']} labelled + "
+                f"{n['prompts']} teacher-labelled prompts (their teacher replies read from its store; the live "
+                f"teacher scores the student's own samples), "
                 f"{cfg.on_policy_fraction:.0%} of the steps on the student's own samples, w {cfg.unselected_weight:g}, "
                 f"SFT-term weight {cfg.sft_weight:g}", teacher=url,
                 teacher_model=models["teacher"], curves=files["validation"])
         ends["sopd"] = lanes.submit(evaluate, "sopd")
         results = {"teacher": ends["teacher"].result(), **side.result(), "sopd": ends["sopd"].result()}
     return {"config": dataclasses.asdict(cfg), "results": results, "runs": {k: str(v) for k, v in models.items()},
-            "seconds": round(time.monotonic() - t0), "selected": stages.mean_selected(runs / "sopd")}
+            "seconds": round(time.monotonic() - t0), "selected": stages.mean_selected(runs / "sopd"),
+            "scorings": scorings(runs / "sopd"), "stage_seconds": stage_seconds(root)}
+
+
+def scorings(run_dir: Path) -> dict[str, int]:
+    """The teacher replies SOPD's logged steps asked the live teacher for and read from the store."""
+    rows = stages.train_rows(run_dir)
+    return {kind: int(sum(r.get(f"teacher_{kind}") or 0 for r in rows)) for kind in ("live", "stored")}
+
+
+def stage_seconds(root: Path) -> dict[str, float]:
+    """Each stage's own seconds (its stage.json) as this run found or made it."""
+    out = {}
+    for record in sorted(root.glob("*/*/stage.json")):
+        out[f"{record.parent.parent.name}/{record.parent.name}"] = json.loads(record.read_text()).get("seconds")
+    return out
 
 
 NAMES = {"teacher": "teacher (Qwen3-VL, SFT on the labelled pool)", "warm": "student warm start (SFT)",
@@ -386,8 +426,8 @@ def write_report(summary: dict, root: Path) -> Path:
     results = summary["results"]
     for name, r in results.items():
         save_confusion_png(np.array(r["confusion"]), figures / f"confusion-{name}.png", title=f"{NAMES[name]}")
-    _plot_curves(root / "runs", results, figures / "curves.png")
     cfg = summary["config"]
+    _plot_curves(root / "runs", results, figures / "curves.png", min(cfg["curve_records"], cfg["validation"]))
     lines = [
         "# sopd demo report", "",
         f"Held-out test split, {results['teacher']['n']} scenes, greedy answers (`sopd eval`). "
@@ -395,12 +435,17 @@ def write_report(summary: dict, root: Path) -> Path:
         table(results), "",
         *[f"- {v}" for v in verdict(results)],
         f"- SOPD selected {summary['selected']:.1%} of the answer tokens of its own samples per step on average (tau auto)."
-        if summary["selected"] is not None else "- SOPD selected fraction: not logged.", "",
+        if summary["selected"] is not None else "- SOPD selected fraction: not logged.",
+        *([f"- SOPD's teacher replies on its logged steps: {summary['scorings']['stored']} read from the teacher store "
+           f"(the teacher's answers, scored once when they were written), {summary['scorings']['live']} asked of the live "
+           "teacher (the student's own samples, and the labelled scenes)."] if summary.get("scorings") else []), "",
         "## What ran", "",
         f"- teacher: {cfg['teacher_steps']} SFT steps at lr {cfg['teacher_lr']} on the labelled pool;",
         f"- student warm start: {cfg['warm_steps']} SFT steps at lr {cfg['warm_lr']} on {cfg['student_labelled']} labelled scenes;",
         f"- then {cfg['steps']} steps: SFT only on the same labelled scenes (lr {cfg['sft_lr']}), or SOPD (lr {cfg['lr']}) "
-        f"against the served teacher on them and its answers to {cfg['unlabelled']} unlabelled prompts (`sopd teacher label`), "
+        f"on them and the teacher's answers to {cfg['unlabelled'] + cfg.get('more_prompts', 0)} unlabelled prompts "
+        f"(`sopd teacher label --store-distributions`: the teacher's replies to its answers read from its store, the live "
+        f"teacher asked about the rest), "
         f"{cfg['on_policy_fraction']:.0%} of the {'steps' if cfg.get('on_policy_draw') == 'batch' else 'records each epoch'} "
         f"on the student's own samples ({cfg['samples_per_prompt']} a prompt); SOPD's unselected weight w "
         f"{cfg.get('unselected_weight', 'at its default')}, SFT-term weight {cfg.get('sft_weight', 'at its default')}.",
@@ -415,34 +460,45 @@ def write_report(summary: dict, root: Path) -> Path:
     return root / "report.md"
 
 
-def _plot_curves(runs: Path, results: dict, png: Path) -> None:
+def _plot_curves(runs: Path, results: dict, png: Path, curve_n: int) -> None:
+    """Five panels: the students' validation accuracy (+-2 binomial standard errors over the
+    `curve_n` scenes); SFT-only's cross-entropy and SOPD's divergence, each on its own axis (they
+    are different losses); the tokens SOPD's mask selected on the student's own samples (its
+    steps on references keep every token, so they are left out); the teacher's SFT."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 4, figsize=(18, 3.8))
-    teacher = [(r["step"], r["task_accuracy"]) for r in stages.train_rows(runs / "teacher", "eval")
-               if r.get("task_accuracy") is not None]
-    if teacher:
-        axes[3].plot(*zip(*teacher), marker="o", color="black")
-    axes[3].set(title="teacher SFT: Action accuracy (validation)", xlabel="step", ylim=(0, 1))
-    for name, colour in (("sft", "tab:orange"), ("sopd", "tab:green")):
-        evals = stages.train_rows(runs / name, "eval")
-        pts = [(r["step"], r["task_accuracy"]) for r in evals if r.get("task_accuracy") is not None]
+    fig, axes = plt.subplots(1, 5, figsize=(23, 3.9))
+    colours = {"sft": "tab:orange", "sopd": "tab:green"}
+    for name in ("sft", "sopd"):
+        pts = [(r["step"], r["task_accuracy"]) for r in stages.train_rows(runs / name, "eval") if r.get("task_accuracy") is not None]
         if pts:
-            axes[0].plot(*zip(*pts), marker="o", color=colour, label=NAMES[name])
-        train = stages.train_rows(runs / name)
-        axes[1].plot([r["step"] for r in train], [r["loss"] for r in train], color=colour, label=name)
+            steps, acc = zip(*pts)
+            bars = [2 * math.sqrt(a * (1 - a) / curve_n) if curve_n else 0.0 for a in acc]
+            axes[0].errorbar(steps, acc, yerr=bars, marker="o", capsize=3, color=colours[name], label=NAMES[name])
     for name, style in (("teacher", "--"), ("warm", ":")):
         axes[0].axhline(results[name]["accuracy"], color="grey", linestyle=style, label=f"{NAMES[name]} (test)")
-    axes[0].set(title="students: Action accuracy (validation)", xlabel="step after the warm start", ylim=(0, 1))
+    axes[0].set(title=f"students: Action accuracy, {curve_n} validation scenes (+-2 SE)", xlabel="step after the warm start", ylim=(0, 1))
     axes[0].legend(fontsize=7)
-    axes[1].set(title="training loss", xlabel="step", yscale="log")
-    axes[1].legend(fontsize=8)
+    sft = stages.train_rows(runs / "sft")
+    axes[1].plot([r["step"] for r in sft], [r["loss"] for r in sft], color=colours["sft"])
+    axes[1].set(title="SFT-only: cross-entropy (training)", xlabel="step", yscale="log")
     sopd = stages.train_rows(runs / "sopd")
-    axes[2].plot([r["step"] for r in sopd], [r["selected_frac"] for r in sopd], color="tab:green")
-    axes[2].set(title="SOPD: tokens selected (entropy > tau)", xlabel="step", ylim=(0, 1))
+    for label, rows, marker in (("steps on references (forward KL)", [r for r in sopd if not r.get("sampled_frac")], "."),
+                                ("steps on its own samples (masked JSD)", [r for r in sopd if r.get("sampled_frac")], "x")):
+        axes[2].plot([r["step"] for r in rows], [r["loss"] for r in rows], marker, color=colours["sopd"], label=label,
+                     alpha=0.8 if marker == "x" else 0.5)
+    axes[2].set(title="SOPD: divergence (training)", xlabel="step", yscale="log")
+    axes[2].legend(fontsize=7)
+    own = [r for r in sopd if r.get("sampled_frac") and r.get("selected_frac") is not None]
+    axes[3].plot([r["step"] for r in own], [r["selected_frac"] for r in own], "x", color=colours["sopd"])
+    axes[3].set(title="SOPD: tokens selected on its own samples (H > tau)", xlabel="step", ylim=(0, 1))
+    teacher = [(r["step"], r["task_accuracy"]) for r in stages.train_rows(runs / "teacher", "eval") if r.get("task_accuracy") is not None]
+    if teacher:
+        axes[4].plot(*zip(*teacher), marker="o", color="black")
+    axes[4].set(title="teacher SFT: Action accuracy (validation)", xlabel="step", ylim=(0, 1))
     for ax in axes:
         ax.grid(alpha=0.3)
     fig.tight_layout()

@@ -58,6 +58,12 @@ def test_quick_demo_from_a_clean_folder(tmp_path, monkeypatch, capsys):
     command = json.loads((run / "runs" / "sopd" / "stage.json").read_text())["command"]
     assert [flag(command, "--unselected-weight"), flag(command, "--sft-weight")] == ["0.0", "0.0"]
     assert all(r["sft_loss"] is None for r in sopd)
+    # it read the teacher's replies to its answers from the store the labels stage wrote
+    from student_worker.teacher_store import TeacherStore
+
+    store = TeacherStore(flag(command, "--teacher-store"))
+    assert len(store) > 0 and store.root.parent == run / "data" / "sopd"
+    assert all(r["teacher_live"] + r["teacher_stored"] == QUICK.batch_size for r in sopd) and "scorings" in summary
     assert "highest tempered entropy" in out and f"report: {run / 'report.md'}" in out
     # what the README's journeys read after `make demo` is here (the full demo's checkpoint steps as --quick's)
     # (--quick has no warm-start stage: its initial student is the warm start, so no runs/warm)

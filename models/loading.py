@@ -7,7 +7,7 @@ preprocessor_config.json, tokenizer files, chat_template.jinja or chat_template.
 Why not `AutoProcessor`: the stock Qwen-VL processors insist on a video processor, which needs
 torchvision (broken beside the CPU torch here), and `AutoProcessor` on our folders returns only the
 tokenizer. The processors below are the stock ones minus the video part, with the PIL image
-processor.
+processor; they save in the hub's layout, so what sopd writes loads in vLLM and transformers too.
 """
 
 from __future__ import annotations
@@ -43,8 +43,32 @@ def _without_video(base: type) -> type:
         base.__init__(self, image_processor, tokenizer, None, chat_template=chat_template, **kwargs)
 
     name = f"{base.__name__}NoVideo"
-    return type(name, (base,), {"__init__": __init__, "__module__": __name__, "__qualname__": name,
+    return type(name, (base,), {"__init__": __init__, "save_pretrained": _save_like_the_hub(base),
+                                "__module__": __name__, "__qualname__": name,
                                 "__doc__": f"{base.__name__} without the video processor."})
+
+
+def _save_like_the_hub(base: type):
+    """`save_pretrained` writing a hub checkout's layout: tokenizer files, chat_template.jinja and
+    preprocessor_config.json naming the stock `base` processor, as `sopd models tiny` writes it.
+    ProcessorMixin's own writes processor_config.json naming this class (`...NoVideo`) with the
+    image processor alone: vLLM (`LLM(DIR)`, its OpenAI server) then fails on every checkpoint
+    training writes ("Can't load video processor"). From preprocessor_config.json it builds the
+    stock processor, video part included, as for a hub checkout; `load_processor` reads either."""
+
+    def save_pretrained(self, save_directory, push_to_hub: bool = False, **kwargs) -> list[str]:
+        if push_to_hub:
+            raise ValueError(f"{type(self).__name__}.save_pretrained writes a local folder only (push_to_hub=False)")
+        folder = Path(save_directory)
+        folder.mkdir(parents=True, exist_ok=True)
+        files = [*self.tokenizer.save_pretrained(folder), *self.image_processor.save_pretrained(folder)]
+        config = folder / "preprocessor_config.json"
+        data = json.loads(config.read_text())
+        data["processor_class"] = base.__name__
+        config.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
+        return [str(f) for f in files]
+
+    return save_pretrained
 
 
 Qwen3VLProcessorNoVideo = _without_video(Qwen3VLProcessor)

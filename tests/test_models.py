@@ -69,6 +69,26 @@ def test_reload_and_forward_with_image(request, fixture, processor_cls, model_cl
     assert out.shape[1] <= enc["input_ids"].shape[1] + 4
 
 
+
+@pytest.mark.parametrize(("fixture", "stock"), [("tiny_teacher", "Qwen3VLProcessor"), ("tiny_student", "Qwen2_5_VLProcessor")])
+def test_saved_processor_has_the_hub_layout(request, tmp_path, fixture, stock):
+    """A processor sopd saves (every training checkpoint's) is written as the hub checkouts are:
+    preprocessor_config.json naming the stock processor, which vLLM and AutoProcessor resolve,
+    and it loads back into the same prompts."""
+    path = request.getfixturevalue(fixture)
+    processor = loading.load_processor(path)
+    processor.save_pretrained(tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "chat_template.jinja", "preprocessor_config.json", "tokenizer.json", "tokenizer_config.json"]
+    assert json.loads((tmp_path / "preprocessor_config.json").read_text())["processor_class"] == stock
+    (tmp_path / "config.json").write_bytes((path / "config.json").read_bytes())
+    _, original = _encode(path)
+    again, enc = _encode(tmp_path)
+    assert type(again).__name__ == f"{stock}NoVideo"
+    assert torch.equal(enc["input_ids"], original["input_ids"]) and torch.equal(enc["pixel_values"], original["pixel_values"])
+    with pytest.raises(ValueError, match="local folder only"):
+        processor.save_pretrained(tmp_path, push_to_hub=True)
+
 def test_teacher_and_student_render_different_prompts(tiny_teacher, tiny_student):
     _, teacher = _encode(tiny_teacher)
     _, student = _encode(tiny_student)

@@ -55,6 +55,11 @@ def test_round_trip(state, tiny_student, tmp_path):
     for (name, a), b in zip(model.state_dict().items(), loaded.state_dict().values()):
         assert torch.equal(a, b), name
     assert load_processor(path / "model").image_processor.patch_size == 14
+    # in the hub's layout, which vLLM and AutoProcessor resolve: no processor_config.json naming
+    # sopd's own processor class
+    saved = json.loads((path / "model" / "preprocessor_config.json").read_text())
+    assert saved["processor_class"] == "Qwen2_5_VLProcessor" and saved["patch_size"] == 14
+    assert not (path / "model" / "processor_config.json").exists()
 
     # optimizer, scheduler and RNG into fresh objects
     opt2 = torch.optim.AdamW(loaded.parameters(), lr=1e-3)

@@ -61,6 +61,17 @@ class RowSampler(LogitsProcessor):
         return scores - noise.log()
 
 
+def processed_logprobs(logits: torch.Tensor, targets: torch.Tensor, suppress_ids: Sequence[int], temperature: float,
+                       top_p: float = 1.0) -> torch.Tensor:
+    """[N] log-probs of `targets` under the distribution `RowSampler` samples from (suppressed ids
+    removed, tempered, nucleus-filtered), from raw logits [N, V]: what vLLM's processed log-probs
+    report, so the two engines' numbers compare (the on-policy gap)."""
+    scores = RowSampler(suppress_ids)(None, logits.float()) / temperature
+    if top_p < 1.0:
+        scores = TopPLogitsWarper(top_p)(None, scores)
+    return torch.log_softmax(scores, dim=-1).gather(-1, targets[:, None])[:, 0]
+
+
 def eos_ids(model, tokenizer) -> tuple[int, ...]:
     """The generation config's EOS ids (Qwen: <|im_end|>, <|endoftext|>) with the tokenizer's
     first; () when neither names one."""

@@ -216,6 +216,17 @@ class TrainConfig:
                 raise ConfigError(f"{name}: must be in [0, 1], got {getattr(self, name)}")
         if self.async_rollouts not in (0, 1):
             raise ConfigError(f"async_rollouts: {self.async_rollouts} is not 0 (on-policy) or 1 (one step ahead)")
+        if self.rollout_engine == "vllm":
+            if self.method == "skd":
+                raise ConfigError("rollout_engine: vllm cannot draft skd's answers (the teacher vets them draft by draft, in the "
+                                  "trainer's own decode loop); use --rollout-engine hf")
+            if self.vllm_sync_every < 1 or self.vllm_max_model_len < 1 or self.vllm_max_num_seqs < 1:
+                raise ConfigError("vllm_sync_every, vllm_max_model_len and vllm_max_num_seqs: must be >= 1")
+            if not 0 < self.vllm_gpu_memory_utilization <= 1:
+                raise ConfigError(f"vllm_gpu_memory_utilization: must be in (0, 1], got {self.vllm_gpu_memory_utilization}")
+        if self.rollout_is_cap < 0 or (self.rollout_is_cap and self.rollout_engine != "vllm"):
+            raise ConfigError(f"rollout_is_cap: {self.rollout_is_cap} must be >= 0, and is for --rollout-engine vllm "
+                              "(the hf engine samples from the very weights and numerics the trainer computes with)")
         if len(self.adam_betas) != 2 or not all(0 <= b < 1 for b in self.adam_betas):
             raise ConfigError(f"adam_betas: two numbers in [0, 1), got {self.adam_betas}")
         if self.top_k == 0 and not self.full_logprobs and self.needs_teacher:

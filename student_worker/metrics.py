@@ -42,6 +42,9 @@ class StepTotals:
     skd_calls: float = 0.0
     n_stored: float = 0.0  # prompts whose teacher reply came from --teacher-store (n_requests: those asked live)
 
+    gap_sum: float = 0.0  # --rollout-engine vllm: |log q_engine - log q_trainer| summed over sampled tokens
+    gap_tokens: float = 0.0
+
     def as_list(self) -> list[float]:
         return list(vars(self).values())
 
@@ -62,6 +65,8 @@ class StepTotals:
             "teacher_stored": int(self.n_stored) if has_teacher else None,
             "teacher_wait_ms": self.wait_ms / world_size if self.n_requests else None,
             "rollout_ms": self.rollout_ms / world_size,
+            # the rollouts' on-policy check (an engine with weights of its own: vllm)
+            "rollout_logprob_gap": self.gap_sum / self.gap_tokens if self.gap_tokens else None,
             "step_ms": elapsed_s * 1e3,
             "cpu_ms": cpu_s * 1e3,
             "tokens_per_s": self.n_tokens / elapsed_s,

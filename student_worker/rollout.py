@@ -341,3 +341,6 @@ class MicroBatch:
     # the SFT anchor: labelled records' prompts and reference answers (extra rows of the forward)
     ref_prompts: list[StudentPrompt] = field(default_factory=list)
     refs: list[list[list[int]]] = field(default_factory=list)
+    # per prompt: the rollout engine's log-prob of each sampled token, per answer (vllm); None for
+    # a reference answer and under the hf engine, which samples from the trainer's own forward
+    engine_logprobs: list[list[list[float]] | None] = field(default_factory=list)

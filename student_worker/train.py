@@ -53,6 +53,7 @@ from student_worker.heldout import HeldOut
 from student_worker.loss import METHODS, Objective, sft_loss
 from student_worker.metrics import MetricsLogger, NullLogger, StepTotals, plot_curves
 from student_worker.pipeline import RolloutAhead
+from student_worker.rollout_engine import HFEngine, build_engine
 from student_worker.rollout import (
     MicroBatch,
     PromptPrefetch,
@@ -65,7 +66,7 @@ from student_worker.rollout import (
     rollout_seed,
     tokenizer_of,
 )
-from models.sampling import mix_seed
+from models.sampling import mix_seed, processed_logprobs
 from student_worker.speculative import speculative_generate
 from student_worker.student import build_optimizer, clip_grad_norm, eos_and_pad, load_student, lr_factor, no_sync, set_cpu_threads, unsharded, wrap_student
 from student_worker.teacher import AttachError, StepAborted, TeacherScorer
@@ -89,6 +90,7 @@ class Recipe:
         self.scorer: TeacherScorer | None = None  # None: a method without a teacher (sft)
         self.prompts: PromptPrefetch | None = None  # set with the processor (setup 3)
         self.ahead = RolloutAhead(pipeline=False)  # --pipeline, --async-rollouts: set with the student (setup 5)
+        self.engine = HFEngine()  # --rollout-engine: set with the student (setup 5)
         self.log = NullLogger()
         self._old_handlers: dict = {}
         self.threads_before: int | None = None  # torch's thread count before setup, given back at cleanup
@@ -221,6 +223,8 @@ class Recipe:
             max_new_tokens=cfg.max_new_tokens, eos_ids=self.eos_ids, pad_id=self.pad_id,
             suppress_ids=tuple(sorted(self.suppress | set(forbidden_answer_ids(self.tokenizer)))), synced_gpus=self.fsdp,
         )
+        if cfg.on_policy:  # vllm: built here, once the weights it starts from are loaded (a resume's, LoRA's)
+            self.engine = build_engine(cfg, hf=self.hf, processor=self.processor, sampling=self.sampling, device=self.device)
         if cfg.teacher == SELF_TEACHER:  # OPSD: the student, given the reference answer, is its own teacher
             self.scorer = teacher.SelfScorer(self.hf, self.processor, cfg, pad_id=self.pad_id, device=self.device, autocast=self.autocast)
 
@@ -376,10 +380,14 @@ class Recipe:
         self.optimizer.step()
         self.scheduler.step()
         self.optimizer.zero_grad(set_to_none=True)
+        # 6b. the new weights into the rollout engine (vllm), so the next rollouts are on-policy
+        sync_ms = self.engine.sync(self.hf, self.step + 1)
 
         stats = g.report(count=count, world_size=world, elapsed_s=time.perf_counter() - t0, has_teacher=self.scorer is not None,
                          cpu_s=time.process_time() - cpu0)
         stats["tau"] = tau
+        if self.engine.name != "hf":
+            stats["sync_ms"] = sync_ms
         # 7. the collapse guard, on the global rollout statistics (every rank decides alike)
         reasons, collapsed = self._watch(g)
         return {"epoch": epoch, **stats, "lr": lr, "grad_norm": grad_norm, "collapse": reasons,
@@ -398,6 +406,8 @@ class Recipe:
                 logits = answer_logits(self.model, batch)
             n_roll = sum(len(a) for answers in mb.answers for a in answers)
             n_answers = sum(len(answers) for answers in mb.answers)
+            if mb.engine_logprobs:
+                self._engine_gap(mb, logits, batch.targets, totals)
             # 4. join the teacher, then the summed per-token divergence
             try:
                 targets = self.scorer.join(mb, totals) if self.scorer is not None else None
@@ -431,6 +441,34 @@ class Recipe:
         totals.entropy_sum += (result.mean_teacher_entropy or 0.0) * result.n_tokens
         totals.n_answers += n_answers
 
+    def _engine_gap(self, mb: MicroBatch, logits: torch.Tensor, targets: torch.Tensor, totals: StepTotals) -> None:
+        """The on-policy check of an engine with its own weights (vllm): |log q_engine(y_i) - log
+        q_trainer(y_i)| of every sampled token, under the sampling distribution, summed into
+        `totals`; with --rollout-is-cap, each sampled token's gradient is weighted by the truncated
+        ratio min(q_trainer / q_engine, cap) (the reported loss is the unweighted one)."""
+        sampled, engine = [], []
+        start = 0
+        for answers, lps in zip(mb.answers, mb.engine_logprobs):
+            for j, a in enumerate(answers):
+                if lps is not None:
+                    sampled.append(torch.arange(start, start + len(a)))
+                    engine.extend(lps[j])
+                start += len(a)
+        if not sampled:
+            return
+        rows = torch.cat(sampled).to(logits.device)
+        with torch.no_grad():
+            mine = processed_logprobs(logits.detach()[rows], targets[rows], self.sampling.suppress_ids,
+                                      self.sampling.temperature, self.sampling.top_p)
+        theirs = torch.tensor(engine, dtype=mine.dtype, device=mine.device)
+        totals.gap_sum += float((mine - theirs).abs().sum())
+        totals.gap_tokens += int(rows.numel())
+        cap = self.cfg.rollout_is_cap
+        if cap and logits.requires_grad:
+            weight = torch.ones(logits.shape[0], 1, dtype=logits.dtype, device=logits.device)
+            weight[rows, 0] = torch.exp(mine - theirs).clamp(max=cap).to(logits.dtype)
+            logits.register_hook(lambda grad: grad * weight)
+
     def _watch(self, g: StepTotals) -> tuple[list[str], bool]:
         if self.guard is None or not g.n_sampled:
             return [], False
@@ -453,16 +491,20 @@ class Recipe:
         own = [p for p in prompts if self._samples_own(epoch, p.index, indices[0])] if self.cfg.on_policy else []
         if own:
             seeds = [rollout_seed(self.cfg.seed, epoch, p.index) for p in own]
-            with unsharded(self.hf) if self.fsdp else contextlib.nullcontext():
-                if self.cfg.method == "skd":
-                    vet = functools.partial(self.scorer.vet, self.records, own, k=self.cfg.skd_top_k)
-                    sampled, skd = speculative_generate(self.hf, own, self.sampling, seeds, vet,
-                                                        k=self.cfg.skd_top_k, draft=self.cfg.skd_draft)
-                    totals.skd_replaced += skd.replaced
-                    totals.skd_drafted += skd.drafted
-                    totals.skd_calls += skd.teacher_calls
-                else:
-                    sampled = generate(self.hf, own, self.sampling, seeds)
+            if self.engine.name != "hf":  # its own copy of the weights: nothing to gather under FSDP
+                rollouts = self.engine.generate(self.hf, own, self.sampling, seeds)
+                sampled, engine_logprobs = rollouts.answers, dict(zip((p.index for p in own), rollouts.logprobs))
+            else:
+                with unsharded(self.hf) if self.fsdp else contextlib.nullcontext():
+                    if self.cfg.method == "skd":
+                        vet = functools.partial(self.scorer.vet, self.records, own, k=self.cfg.skd_top_k)
+                        sampled, skd = speculative_generate(self.hf, own, self.sampling, seeds, vet,
+                                                            k=self.cfg.skd_top_k, draft=self.cfg.skd_draft)
+                        totals.skd_replaced += skd.replaced
+                        totals.skd_drafted += skd.drafted
+                        totals.skd_calls += skd.teacher_calls
+                    else:
+                        sampled = generate(self.hf, own, self.sampling, seeds)
             if self.suppress:
                 teacher.check_shared(sampled, self.suppress)
             flat = [a for prompt_answers in sampled for a in prompt_answers]
@@ -482,6 +524,8 @@ class Recipe:
         answers = [by_index.get(p.index) or [reference_answer(self.records[p.index], self.tokenizer, self.eos_ids[0])]
                    for p in prompts]
         mb = MicroBatch(prompts, answers, sampled=[p.index in by_index for p in prompts])
+        if own and self.engine.name != "hf":
+            mb.engine_logprobs = [engine_logprobs.get(p.index) for p in prompts]
         if self.objective.sft_weight > 0:
             for p in prompts:
                 if self.records[p.index].reference and not self.records[p.index].teacher_label:
@@ -531,6 +575,7 @@ class Recipe:
         for sig, old in self._old_handlers.items():
             signal.signal(sig, old)
         self.ahead.close()
+        self.engine.close()
         if self.prompts is not None:
             self.prompts.close()
         if self.scorer is not None:

@@ -13,11 +13,23 @@ loaded with `models.loading.load_model` / `load_processor`:
 
 from __future__ import annotations
 
+import importlib.util
 from pathlib import Path
 
 import pytest
 
 from models.tiny import build_tiny
+
+
+def pytest_collection_modifyitems(config, items):
+    """Tests marked `vllm` need the vLLM venv (`make test-vllm`, which CI runs): where vllm is not
+    installed they are deselected, never skipped and counted."""
+    if importlib.util.find_spec("vllm") is not None:
+        return
+    keep = [item for item in items if item.get_closest_marker("vllm") is None]
+    if len(keep) < len(items):
+        config.hook.pytest_deselected(items=[item for item in items if item.get_closest_marker("vllm") is not None])
+        items[:] = keep
 
 
 def _build(factory, role: str, size: str, vocab: str = "tiny") -> Path:

@@ -1,0 +1,156 @@
+"""The rollouts' generation engine (`--rollout-engine`): `hf`, the trainer's own model through
+models/decode.py, or `vllm`, a vLLM engine in the trainer's process (one per rank, on the rank's
+device: TRL's colocate mode) whose weights are the trainer's, pushed in after optimizer steps.
+
+With vllm the answers are exactly on-policy only when the engine holds the weights the trainer
+holds; `sync` pushes them after every `--vllm-sync-every` optimizer steps (and once at start, so a
+resumed run or a LoRA student samples from the weights it trains). What the trainer checks every
+step is the gap between vLLM's log-prob of each sampled token and its own recomputation from the
+training forward (`rollout_logprob_gap`): ~1e-6 in fp32 on the CPU right after a sync, and not
+zero in bf16 on a GPU, which `--rollout-is-cap` corrects for.
+
+Weights pushed: the unwrapped Hugging Face model's state dict under its own names. LoRA: the
+adapters merged into the base weights, pushed under the base names, unmerged again. FSDP: each
+tensor gathered in turn (every rank gathers, each pushes into its own engine). A frozen vision
+tower is pushed once, at start, and then left alone.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+
+import torch
+
+from models import vllm_engine
+from models.sampling import mix_seed
+from student_worker.rollout import SamplingConfig, StudentPrompt, generate, load_image
+
+@dataclass
+class Rollouts:
+    """Answers per prompt (token lists), and the engine's log-prob of each answer token (vllm only)."""
+
+    answers: list[list[list[int]]]
+    logprobs: list[list[list[float]]] | None = None
+
+
+class HFEngine:
+    """The trainer's model generates its own rollouts: nothing to sync, always on-policy."""
+
+    name = "hf"
+
+    def generate(self, hf, prompts: Sequence[StudentPrompt], sampling: SamplingConfig, seeds: Sequence[int]) -> Rollouts:
+        return Rollouts(generate(hf, prompts, sampling, seeds))
+
+    def sync(self, hf, step: int) -> float | None:
+        return None
+
+    def close(self) -> None:
+        pass
+
+
+def sample_seed(seed: int, j: int) -> int:
+    """The vLLM request seed of sample j of the prompt whose rollout seed is `seed`."""
+    return mix_seed(seed, j, 0x766C6C6D) % (2**63)
+
+
+def hf_weights(hf, *, skip_frozen_vision: bool = False) -> Iterator[tuple[str, torch.Tensor]]:
+    """The model's weights under the names of its Hugging Face checkpoint, one tensor at a time:
+    a PEFT model's adapters merged into the base weights (the caller merges), FSDP's shards
+    gathered (`full_tensor`). skip_frozen_vision: leave out the vision tower's (never changes)."""
+    peft = hasattr(hf, "peft_config")
+    for name, tensor in hf.state_dict().items():
+        if peft:
+            if "lora_" in name or ".modules_to_save." in name:
+                continue
+            name = name.removeprefix("base_model.model.").replace(".base_layer.", ".")
+        if skip_frozen_vision and ".visual." in f".{name}":
+            continue
+        if hasattr(tensor, "full_tensor"):  # an FSDP2 DTensor shard: every rank gathers it
+            tensor = tensor.full_tensor()
+        yield name, tensor.detach()
+
+
+class VllmEngine:
+    """A vLLM engine on the student's starting folder, its weights following the trainer's."""
+
+    name = "vllm"
+
+    def __init__(self, model_dir: str, settings: vllm_engine.VllmSettings, *, hf, processor, sampling: SamplingConfig,
+                 seed: int, device: torch.device, sync_every: int = 1, frozen_vision: bool = False):
+        tokenizer = getattr(processor, "tokenizer", processor)
+        self.image_token_id = tokenizer.convert_tokens_to_ids("<|image_pad|>") if hasattr(processor, "image_processor") else None
+        rows = hf.get_output_embeddings().weight.shape[0]
+        self.allowed = vllm_engine.allowed_ids(rows, sampling.suppress_ids)
+        self.sync_every, self.frozen_vision = sync_every, frozen_vision
+        self.llm = vllm_engine.load_llm(model_dir, settings, seed=seed, max_images=4 if self.image_token_id is not None else 0,
+                                        device=device)
+        self.synced_ms: float | None = None
+        self._push(hf, skip_frozen_vision=False)  # the weights it starts from: a checkpoint's on resume, LoRA's merged
+
+    def generate(self, hf, prompts: Sequence[StudentPrompt], sampling: SamplingConfig, seeds: Sequence[int]) -> Rollouts:
+        requests, params = [], []
+        for prompt, seed in zip(prompts, seeds):
+            images = [load_image(b) for b in prompt.image_bytes]
+            request = vllm_engine.vllm_prompt(prompt.input_ids.tolist(), images, self.image_token_id)
+            for j in range(sampling.n):
+                requests.append(request)
+                params.append(vllm_engine.sampling_params(
+                    seed=sample_seed(seed, j), temperature=sampling.temperature, top_p=sampling.top_p,
+                    max_tokens=sampling.max_new_tokens, eos_ids=sampling.eos_ids, allowed_ids=self.allowed))
+        samples = vllm_engine.generate(self.llm, requests, params)
+        answers, logprobs = [], []
+        for b, prompt in enumerate(prompts):
+            mine = samples[b * sampling.n : (b + 1) * sampling.n]
+            expected = prompt.input_ids.tolist()
+            for s in mine:
+                if s.prompt_ids != expected:
+                    raise vllm_engine.PromptMismatch(
+                        f"record {prompt.index}: vLLM expanded the prompt to {len(s.prompt_ids)} tokens, the student's "
+                        f"processor to {len(expected)}: the trainer would train on a prompt vLLM did not see")
+            answers.append([s.token_ids for s in mine])
+            logprobs.append([s.logprobs for s in mine])
+        return Rollouts(answers, logprobs)
+
+    def sync(self, hf, step: int) -> float | None:
+        """After optimizer step `step` (1-based): push the weights when it is a sync step; the
+        push's milliseconds, else None."""
+        if step % self.sync_every:
+            return None
+        return self._push(hf, skip_frozen_vision=self.frozen_vision)
+
+    def _push(self, hf, *, skip_frozen_vision: bool) -> float:
+        t0 = time.perf_counter()
+        peft = hasattr(hf, "merge_adapter")
+        with torch.no_grad():
+            if peft:
+                hf.merge_adapter()
+            try:
+                vllm_engine.sync_weights(self.llm, hf_weights(hf, skip_frozen_vision=skip_frozen_vision))
+            finally:
+                if peft:
+                    hf.unmerge_adapter()
+        self.synced_ms = (time.perf_counter() - t0) * 1e3
+        return self.synced_ms
+
+    def close(self) -> None:
+        """Free the engine now (its memory, its KV cache): vLLM's memory check counts this whole
+        process, so a second engine here would not fit beside it."""
+        import gc
+
+        self.llm = None
+        gc.collect()
+
+
+def build_engine(cfg, *, hf, processor, sampling: SamplingConfig, device: torch.device):
+    """The run's engine (`cfg.rollout_engine`), its vLLM settings from the config's `vllm_*` fields."""
+    if cfg.rollout_engine == "hf":
+        return HFEngine()
+    dtype = cfg.vllm_dtype
+    if dtype == "auto":  # the precision the trainer's forward computes in
+        dtype = "bfloat16" if device.type == "cuda" and cfg.autocast_bf16 else "float32"
+    settings = vllm_engine.VllmSettings(gpu_memory_utilization=cfg.vllm_gpu_memory_utilization,
+                                        max_model_len=cfg.vllm_max_model_len, max_num_seqs=cfg.vllm_max_num_seqs, dtype=dtype)
+    return VllmEngine(cfg.model, settings, hf=hf, processor=processor, sampling=sampling, seed=cfg.seed, device=device,
+                      sync_every=cfg.vllm_sync_every, frozen_vision=cfg.freeze_vision and not cfg.lora)

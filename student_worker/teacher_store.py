@@ -62,7 +62,9 @@ FORMAT = "sopd-teacher-store"
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
 SHARD_ENTRIES = 256  # entries a shard: ~25k answer positions at the demo's answer lengths, ~3 MB at k 20
-_LOADED_SHARDS = 8  # shards a reader keeps in memory (an epoch reads them in the data's order)
+# What a reader keeps in memory: an epoch draws its answers in a shuffled order, so every shard is
+# read again and again; within this budget (the demo's 3,000 answers are ~40 MB) each is read once.
+CACHE_BYTES = 1 << 30
 _TENSORS = ("keys", "lengths", "answers", "topk_ids", "topk_logprobs", "tail_logprob", "entropy", "sampled_logprob")
 
 
@@ -257,10 +259,11 @@ def _check_shapes(path: Path, t: dict[str, np.ndarray], entries: int, positions:
 
 class TeacherStore:
     """A store opened for reading: every shard checked (`StoreError` on the first bad one), the keys
-    indexed; the rows read back on demand, a few shards kept in memory."""
+    indexed; the rows read back on demand, the shards last read kept in memory up to `cache_bytes`
+    (a shard dropped from it is read and checked again when next needed)."""
 
-    def __init__(self, root: str | Path):
-        self.root = Path(root)
+    def __init__(self, root: str | Path, *, cache_bytes: int = CACHE_BYTES):
+        self.root, self.cache_bytes = Path(root), cache_bytes
         manifest = _read_manifest(self.root)
         self.header = StoreHeader.from_json(manifest["header"])
         self.shards = manifest["shards"]
@@ -285,7 +288,7 @@ class TeacherStore:
     def _remember(self, s: int, tensors: dict[str, np.ndarray]) -> None:
         self._cache[s] = tensors
         self._cache.move_to_end(s)
-        while len(self._cache) > _LOADED_SHARDS:
+        while len(self._cache) > 1 and sum(int(self.shards[i]["bytes"]) for i in self._cache) > self.cache_bytes:
             self._cache.popitem(last=False)
 
     def _shard(self, s: int) -> dict[str, np.ndarray]:

@@ -77,6 +77,10 @@ def test_entries_read_back_bit_for_bit_and_keys_name_their_inputs(tmp_path):
         for name in ("topk_ids", "topk_logprobs", "tail_logprob", "entropy", "sampled_logprob"):
             a, b = getattr(got, name), getattr(reply, name)
             assert a.dtype == b.dtype and a.tobytes() == b.tobytes(), name
+    small = TeacherStore(tmp_path / "s", cache_bytes=1)  # one shard in memory: the others read (and checked) again
+    for messages, answer, reply in items[::-1] + items:
+        assert small.reply(messages, [answer]).topk_logprobs.tobytes() == reply.topk_logprobs.tobytes()
+    assert len(small._cache) == 1
     messages, answer, _ = items[0]
     assert store.reply(messages, [answer + [1]]) is None  # another answer
     assert store.reply([{"role": "user", "content": "prompt 0 "}], [answer]) is None  # another prompt

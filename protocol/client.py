@@ -30,7 +30,10 @@
   `is_refusal` True. So a caller tells "fix the request" from "the teacher is gone" by class:
   `TeacherUnavailable` first, then any other `SopdError`.
 - Access: `token=` sends `Authorization: Bearer <token>` on HTTP (protocol/auth.py reads it from a
-  file or the environment); zenoh is guarded by the router's user/password instead.
+  file or the environment), never over plain http:// to another machine unless
+  `allow_insecure` (protocol/tls.py); `https://` replicas are verified against `ca_cert`,
+  $SSL_CERT_FILE or the system store. zenoh is guarded by the router's user/password and its
+  own TLS settings (the zenoh config file) instead.
 - Images: messages refer to images by sha256. The client remembers which replica holds which
   image and sends the bytes only the first time; on IMAGE_NOT_FOUND (evicted, or a restarted
   replica) it re-sends them once.
@@ -42,6 +45,7 @@ import asyncio
 import itertools
 import json as jsonlib
 import random
+import ssl
 import threading
 import time
 from collections import OrderedDict
@@ -69,6 +73,7 @@ from protocol.schema import (
     TokenizeReply,
     VocabReply,
 )
+from protocol.tls import check_token_transport, client_ssl_context
 
 INFO = "/v1/info"
 R = TypeVar("R", ScoreRequest, GenerateRequest)
@@ -452,6 +457,11 @@ def _model_decoder(model):
     return lambda resp: model.model_validate_json(resp.content)
 
 
+def _verify(addresses: Sequence[str], ca_cert: str | None) -> ssl.SSLContext | bool:
+    """What httpx verifies https:// replicas with (protocol/tls.py); plain True without any."""
+    return client_ssl_context(ca_cert) if any(a.startswith("https://") for a in addresses) else True
+
+
 def _headers(token: str | None, timeout: float) -> dict[str, str]:
     """Sent on every HTTP request: the bearer token, and how long this client waits for a reply."""
     return {codec.TIMEOUT_HEADER: f"{timeout:g}", **({"authorization": authorization(token)} if token else {})}
@@ -472,13 +482,19 @@ class TeacherClient:
     zenoh liveliness or a refused connection); `retry.deadline_s` bounds the whole call.
     `zenoh_config`: a zenoh JSON5 file for zenoh: addresses (default: $ZENOH_CONFIG).
     `token`: the teacher's bearer token, sent on HTTP (`protocol.auth.read_token()` finds one).
-    `on_try`: told of every try (replica, path, `try_outcome`, seconds), from the calling thread."""
+    `on_try`: told of every try (replica, path, `try_outcome`, seconds), from the calling thread.
+    `ca_cert`: the PEM file https:// replicas are verified with (default $SSL_CERT_FILE, else the
+    system store); with a token, a plain http:// address off this machine is refused
+    (`InsecureTransport`) unless `allow_insecure` (protocol/tls.py)."""
 
     def __init__(self, endpoints: str | Sequence[str], *, timeout: float = 120.0, retry: RetryPolicy | None = None,
-                 encoding: str = "binary", zenoh_config: str | None = None, token: str | None = None, on_try: OnTry | None = None):
+                 encoding: str = "binary", zenoh_config: str | None = None, token: str | None = None, on_try: OnTry | None = None,
+                 ca_cert: str | None = None, allow_insecure: bool = False):
+        check_token_transport(client_addresses(endpoints), token, allow_insecure)  # before any connection is made
+        verify = _verify(client_addresses(endpoints), ca_cert)
         self._b = _Balancer(endpoints, retry, encoding, zenoh_config)
         self._timeout, self._on_try = timeout, on_try
-        self._http = httpx.Client(timeout=timeout, headers=_headers(token, timeout))
+        self._http = httpx.Client(timeout=timeout, headers=_headers(token, timeout), verify=verify)
 
     @property
     def endpoints(self) -> list[str]:
@@ -575,10 +591,13 @@ class AsyncTeacherClient:
     """The asyncio twin of TeacherClient (same balancing, retries and image bookkeeping)."""
 
     def __init__(self, endpoints: str | Sequence[str], *, timeout: float = 120.0, retry: RetryPolicy | None = None,
-                 encoding: str = "binary", zenoh_config: str | None = None, token: str | None = None, on_try: OnTry | None = None):
+                 encoding: str = "binary", zenoh_config: str | None = None, token: str | None = None, on_try: OnTry | None = None,
+                 ca_cert: str | None = None, allow_insecure: bool = False):
+        check_token_transport(client_addresses(endpoints), token, allow_insecure)  # before any connection is made
+        verify = _verify(client_addresses(endpoints), ca_cert)
         self._b = _Balancer(endpoints, retry, encoding, zenoh_config)
         self._timeout, self._on_try = timeout, on_try
-        self._http = httpx.AsyncClient(timeout=timeout, headers=_headers(token, timeout))
+        self._http = httpx.AsyncClient(timeout=timeout, headers=_headers(token, timeout), verify=verify)
 
     @property
     def endpoints(self) -> list[str]:

@@ -44,3 +44,20 @@ TOKEN_FILE_HELP = f"file holding the teacher's bearer token (HTTP); default ${TO
 def add_token_file_flag(parser: argparse.ArgumentParser, help: str = TOKEN_FILE_HELP) -> None:
     """`--teacher-token-file FILE` (dest `teacher_token_file`): the trainer's config field of the same name makes its flag."""
     parser.add_argument(TOKEN_FILE_FLAG, dest="teacher_token_file", default=None, metavar="FILE", help=help)
+
+
+def add_tls_server_flags(parser: argparse.ArgumentParser) -> None:
+    """`--ssl-certfile/--ssl-keyfile` of every sopd server (teacher, student): HTTPS when both are given."""
+    g = parser.add_argument_group("TLS", "serve HTTPS instead of HTTP (clients: https:// and --ca-cert)")
+    g.add_argument("--ssl-certfile", default=None, metavar="PEM", help="the server's certificate (then its chain), PEM")
+    g.add_argument("--ssl-keyfile", default=None, metavar="PEM", help="its private key, PEM")
+
+
+CA_CERT_HELP = "PEM file of the CA (or self-signed certificate) that https:// teachers are verified with; default $SSL_CERT_FILE, else the system store"
+ALLOW_INSECURE_HELP = "send the bearer token over plain http:// to a host that is not loopback (a trusted network only; prefer https://)"
+
+
+def add_tls_client_flags(parser: argparse.ArgumentParser) -> None:
+    """`--ca-cert FILE` and `--allow-insecure` of every teacher client command (dest `ca_cert`, `allow_insecure`)."""
+    parser.add_argument("--ca-cert", default=None, metavar="PEM", help=CA_CERT_HELP)
+    parser.add_argument("--allow-insecure", action="store_true", help=ALLOW_INSECURE_HELP)

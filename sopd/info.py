@@ -12,12 +12,12 @@ import time
 
 from protocol.auth import read_token
 from protocol.client import RetryPolicy, TeacherClient
-from protocol.flags import add_token_file_flag
+from protocol.flags import add_tls_client_flags, add_token_file_flag
 
 
-def survey(teacher: str, timeout: float = 10.0, token: str | None = None) -> list[dict]:
-    """One JSON-ready row per replica (see `TeacherClient.survey`)."""
-    with TeacherClient(teacher, timeout=timeout, retry=RetryPolicy(deadline_s=timeout), token=token) as client:
+def survey(teacher: str, timeout: float = 10.0, token: str | None = None, **tls) -> list[dict]:
+    """One JSON-ready row per replica (see `TeacherClient.survey`); tls: `ca_cert`, `allow_insecure`."""
+    with TeacherClient(teacher, timeout=timeout, retry=RetryPolicy(deadline_s=timeout), token=token, **tls) as client:
         rows = client.survey()
     for r in rows:
         info = r.pop("info")
@@ -28,14 +28,14 @@ def survey(teacher: str, timeout: float = 10.0, token: str | None = None) -> lis
     return rows
 
 
-def wait_for(teacher: str, n: int, ready_timeout: float, timeout: float = 10.0, token: str | None = None) -> list[dict]:
+def wait_for(teacher: str, n: int, ready_timeout: float, timeout: float = 10.0, token: str | None = None, **tls) -> list[dict]:
     """`survey` every second until n replicas answer or ready_timeout seconds pass; the last survey.
     A zenoh router that does not accept the session yet (ConnectionError) counts as none found:
     it may be starting too."""
     deadline = time.monotonic() + ready_timeout
     while True:
         try:
-            rows = survey(teacher, timeout, token=token)
+            rows = survey(teacher, timeout, token=token, **tls)
         except ConnectionError:
             if time.monotonic() >= deadline:
                 raise
@@ -70,6 +70,7 @@ def add_cli(subparsers) -> None:
     p.add_argument("--wait-for", type=int, default=0, metavar="N", help="ask again every second until N replicas answer (0: ask once)")
     p.add_argument("--ready-timeout", type=float, default=600.0, help="seconds --wait-for waits at most (as `sopd cluster up`'s)")
     add_token_file_flag(p)
+    add_tls_client_flags(p)
     p.set_defaults(func=_main)
 
 
@@ -78,9 +79,9 @@ def _main(args: argparse.Namespace) -> int:
         print("error: --wait-for must be >= 0", file=sys.stderr)
         return 2
     try:
-        token = read_token(args.teacher_token_file)
-        rows = (wait_for(args.teacher, args.wait_for, args.ready_timeout, args.timeout, token) if args.wait_for
-                else survey(args.teacher, args.timeout, token=token))
+        token, tls = read_token(args.teacher_token_file), {"ca_cert": args.ca_cert, "allow_insecure": args.allow_insecure}
+        rows = (wait_for(args.teacher, args.wait_for, args.ready_timeout, args.timeout, token, **tls) if args.wait_for
+                else survey(args.teacher, args.timeout, token=token, **tls))
     except (OSError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

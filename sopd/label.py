@@ -39,7 +39,7 @@ from pathlib import Path
 from protocol.auth import read_token
 from protocol.client import RetryPolicy, TeacherClient, TeacherUnavailable
 from protocol.errors import SopdError
-from protocol.flags import add_token_file_flag
+from protocol.flags import add_tls_client_flags, add_token_file_flag
 from protocol.schema import GeneratedAnswer
 from sopd import score_store
 from sopd.label_journal import LabelJournal, record_key, verify_output
@@ -83,13 +83,15 @@ def labelled_record(obj: dict, record: Record, answer: GeneratedAnswer, model: s
 
 
 def label(teacher: str, data: Path, out: Path, *, max_new_tokens: int | None = None, min_confidence: float | None = None,
-          require_parse: str | None = None, workers: int = 16, timeout: float = 300.0, token: str | None = None) -> Summary:
+          require_parse: str | None = None, workers: int = 16, timeout: float = 300.0, token: str | None = None,
+          ca_cert: str | None = None, allow_insecure: bool = False) -> Summary:
     """Label every record of `data` with the teacher's greedy answer into `out` (written atomically).
 
     Resumable: the answers go to a journal beside `out` as they come (sopd/label_journal.py), and a
     rerun with the same arguments asks only for the prompts it lacks."""
     records = read_records(data)
-    with TeacherClient(teacher, timeout=timeout, retry=RetryPolicy(deadline_s=timeout), token=token) as client:
+    with TeacherClient(teacher, timeout=timeout, retry=RetryPolicy(deadline_s=timeout), token=token, ca_cert=ca_cert,
+                       allow_insecure=allow_insecure) as client:
         model = client.info().model
         with open_journal(out, records, {"model": model, "max_new_tokens": max_new_tokens}) as journal:
 
@@ -173,13 +175,15 @@ def add_cli(subparsers) -> None:
                         "--teacher-store DIR` trains on without asking the teacher again (sopd/score_store.py; resumable too)")
     score_store.add_store_flags(p)
     add_token_file_flag(p)
+    add_tls_client_flags(p)
     p.set_defaults(func=_main)
 
 
 def _main(args: argparse.Namespace) -> int:
     try:
         summary = label(args.teacher, args.data, args.out, max_new_tokens=args.max_new_tokens, min_confidence=args.min_confidence,
-                        require_parse=args.require_parse, workers=args.workers, timeout=args.timeout, token=read_token(args.teacher_token_file))
+                        require_parse=args.require_parse, workers=args.workers, timeout=args.timeout, token=read_token(args.teacher_token_file),
+                        ca_cert=args.ca_cert, allow_insecure=args.allow_insecure)
     except TeacherUnavailable as e:
         print(f"error: {e.message}", file=sys.stderr)
         return 3

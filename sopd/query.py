@@ -15,14 +15,15 @@ from pathlib import Path
 from protocol.auth import read_token
 from protocol.client import RetryPolicy, TeacherClient
 from protocol.errors import ErrorCode, SopdError
-from protocol.flags import add_token_file_flag
+from protocol.flags import add_tls_client_flags, add_token_file_flag
 from protocol.schema import ImagePart, Message, TextPart, sha256_hex
 
 
 def query(teacher: str, prompt: str, answer: str, *, image: Path | None = None, top_k: int = 5, temperature: float = 2.0, system: str | None = None, timeout: float = 10.0,
-          token: str | None = None) -> dict:
+          token: str | None = None, ca_cert: str | None = None, allow_insecure: bool = False) -> dict:
     """The JSON object `--json` prints (see the README for its fields)."""
-    with TeacherClient(teacher, timeout=timeout, retry=RetryPolicy(deadline_s=timeout), token=token) as client:
+    with TeacherClient(teacher, timeout=timeout, retry=RetryPolicy(deadline_s=timeout), token=token, ca_cert=ca_cert,
+                       allow_insecure=allow_insecure) as client:
         model = client.info().model
         ids = client.tokenize(answer).ids
         if not ids:
@@ -76,13 +77,14 @@ def add_cli(subparsers) -> None:
     p.add_argument("--json", action="store_true", help="print exactly one JSON object")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the teacher, retries included")
     add_token_file_flag(p)
+    add_tls_client_flags(p)
     p.set_defaults(func=_main)
 
 
 def _main(args: argparse.Namespace) -> int:
     try:
         result = query(args.teacher, args.prompt, args.answer, image=args.image, top_k=args.top_k, temperature=args.temperature, system=args.system, timeout=args.timeout,
-                       token=read_token(args.teacher_token_file))
+                       token=read_token(args.teacher_token_file), ca_cert=args.ca_cert, allow_insecure=args.allow_insecure)
     except SopdError as e:
         print(f"error: {e.message}" + (f" (param: {e.param})" if e.param else ""), file=sys.stderr)
         return 2

@@ -42,13 +42,15 @@ from pydantic import ValidationError
 from models.loading import resolve_device
 from protocol import auth
 from protocol.admission import AdmissionLimit, Gate
+from protocol.flags import add_tls_server_flags
+from protocol.tls import is_loopback
 from protocol.act import ActReply, ActRequest
 from protocol.errors import ErrorCode, ErrorReply, SopdError, from_validation_error
 from student_worker.policy import PolicyConfig, StudentPolicy
 from teacher_server.batcher import Batcher
 from teacher_server.http import BearerAuth, add_error_handlers
 from teacher_server.images import decode_image
-from teacher_server.serve import bind, uvicorn_server, write_port_file
+from teacher_server.serve import bind, check_tls_files, scheme, uvicorn_server, write_port_file
 from teacher_server.service import load_off_loop, read_body
 
 log = logging.getLogger("sopd.student")
@@ -63,6 +65,8 @@ class StudentServeConfig:
     host: str = "127.0.0.1"
     port: int = 8100
     token: str | None = field(default=None, repr=False)  # never logged
+    ssl_certfile: str | None = None  # HTTPS with this PEM certificate and ...
+    ssl_keyfile: str | None = None  # ... its key
     max_batch: int = 8  # requests per `generate` call
     max_wait_ms: float = 20.0  # longest the first request of a batch waits for batch-mates
     max_queue: int = 256  # requests queued or generating before OVERLOADED (503)
@@ -255,6 +259,7 @@ def add_cli(subparsers) -> None:
     p.add_argument("--student-token-file", default=None, metavar="FILE",
                    help=f"require this bearer token (all but /healthz, /readyz); default ${auth.STUDENT_TOKEN_FILE_ENV}, "
                         f"else the token in ${auth.STUDENT_TOKEN_ENV}")
+    add_tls_server_flags(p)
     p.add_argument("--log-level", default="info")
     p.set_defaults(func=serve_main)
 
@@ -272,19 +277,24 @@ def serve_main(args: argparse.Namespace) -> int:
     policy = PolicyConfig(model=args.model, device=resolve_device(args.device), dtype=args.dtype, max_new_tokens=args.max_new_tokens)
     config = StudentServeConfig(policy, host=args.host, port=args.port, token=token, max_batch=args.max_batch, max_wait_ms=args.max_wait_ms,
                                 max_queue=args.max_queue, max_image_bytes=int(args.max_image_mb * 2**20), max_image_pixels=args.max_image_pixels, threads=args.threads)
-    if not token and args.host not in ("127.0.0.1", "localhost", "::1"):
+    if (why := check_tls_files(args.ssl_certfile, args.ssl_keyfile)) is not None:
+        log.error("%s", why)
+        return 2
+    config.ssl_certfile, config.ssl_keyfile = args.ssl_certfile, args.ssl_keyfile
+    if not token and not is_loopback(args.host):
         log.warning("serving on %s without a bearer token: anyone who reaches the port can drive the robot's policy", args.host)
     sock = bind(config.host, config.port)
     if args.port_file:
         write_port_file(args.port_file, sock.getsockname()[1])
-    log.info("listening on http://%s:%d (model loads in the background; /readyz says when)", config.host, sock.getsockname()[1])
+    log.info("listening on %s://%s:%d (model loads in the background; /readyz says when)", scheme(config.ssl_certfile), config.host,
+             sock.getsockname()[1])
     signal.signal(signal.SIGTERM, lambda signum, frame: None)  # a drained shutdown is a clean one (see teacher_server/serve.py)
 
     def load_failed(error: str) -> None:  # fail fast: the supervisor should see a replica that cannot load
         server.should_exit = True
 
     service = StudentService(config, on_load_error=load_failed)
-    server = uvicorn_server(create_app(service, token), args.log_level)
+    server = uvicorn_server(create_app(service, token), args.log_level, ssl_certfile=config.ssl_certfile, ssl_keyfile=config.ssl_keyfile)
     server.run(sockets=[sock])
     if service.load_error:
         log.error("model %s failed to load: %s", args.model, service.load_error)

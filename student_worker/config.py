@@ -154,6 +154,8 @@ class TrainConfig:
     teacher_deadline: float = _f(300.0, "seconds to keep retrying an unreachable/overloaded teacher before stopping with a checkpoint")
     strict_tokenizer: bool = _f(False, "refuse a teacher tokenizer that is a superset of the student's (by default it is accepted, and the teacher-only ids are never sampled)")
     teacher_token_file: str | None = _f(None, "file holding the teacher's bearer token (HTTP); default $SOPD_TEACHER_TOKEN_FILE, else the token in $SOPD_TEACHER_TOKEN (the file's path is saved in the config, never the token)", metavar="FILE")
+    ca_cert: str | None = _f(None, "PEM file of the CA (or self-signed certificate) that an https:// teacher is verified with; default $SSL_CERT_FILE, else the system store", metavar="PEM")
+    allow_insecure: bool = _f(False, "send the teacher's bearer token over plain http:// to a host that is not loopback (a trusted network only; prefer https://)")
     teacher_workers: int = _f(8, "concurrent teacher requests per rank (one request per prompt)")
     teacher_store: str | None = _f(None, "a store of the teacher's replies to reference answers (sopd teacher score-store, or sopd teacher label --store-distributions) at this run's temperature and top_k: a reference it holds is trained on without asking the teacher, the live teacher scores the rest (the student's own samples); without --teacher, a method that trains on references only (kd, or --on-policy-fraction 0 on labelled data) needs no teacher at all. A store of another teacher, tokenizer, temperature or k is refused", metavar="DIR")
 

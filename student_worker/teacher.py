@@ -106,7 +106,11 @@ def connect_teacher(cfg: TrainConfig, device: torch.device):
         token = read_token(cfg.teacher_token_file)
     except TokenError as e:
         raise ConfigError(f"teacher_token_file: {e}") from None
-    return TeacherClient(where, timeout=cfg.teacher_timeout, retry=RetryPolicy(deadline_s=cfg.teacher_deadline), token=token)
+    try:
+        return TeacherClient(where, timeout=cfg.teacher_timeout, retry=RetryPolicy(deadline_s=cfg.teacher_deadline), token=token,
+                             ca_cert=cfg.ca_cert, allow_insecure=cfg.allow_insecure)
+    except ValueError as e:  # a token bound for plain HTTP off this machine, an unreadable --ca-cert
+        raise ConfigError(str(e)) from None
 
 
 # ---------------------------------------------------------------------------------------------

@@ -43,6 +43,8 @@ class ServeConfig(ServiceConfig):
     host: str = "127.0.0.1"
     port: int = 8000
     token: str | None = field(default=None, repr=False)  # bearer token for HTTP (protocol/auth.py); repr=False: never logged
+    ssl_certfile: str | None = None  # serve HTTPS with this PEM certificate (chain) ...
+    ssl_keyfile: str | None = None  # ... and its private key
 
 
 # async, so FastAPI calls it on the event loop rather than in its thread pool

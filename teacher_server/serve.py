@@ -28,7 +28,8 @@ import httpx
 import uvicorn
 
 from protocol.auth import TOKEN_ENV, TOKEN_FILE_ENV, TokenError, read_token
-from protocol.flags import TOKEN_FILE_FLAG, DeprecatedAlias, add_token_file_flag
+from protocol.flags import TOKEN_FILE_FLAG, DeprecatedAlias, add_tls_server_flags, add_token_file_flag
+from protocol.tls import is_loopback
 from models.loading import cpu_threads, resolve_device
 from teacher_server.engine import EngineConfig
 from teacher_server.http import ServeConfig, create_app
@@ -54,13 +55,34 @@ def bind(host: str, port: int) -> socket.socket:
 KEEP_ALIVE_S = 65
 
 
-def uvicorn_server(app, log_level: str = "info") -> uvicorn.Server:
+def uvicorn_server(app, log_level: str = "info", *, ssl_certfile: str | None = None, ssl_keyfile: str | None = None) -> uvicorn.Server:
     """uvicorn around `app` as every sopd server runs it: its lifespan on (the model loads there),
-    30 s to drain on SIGTERM, idle connections kept `KEEP_ALIVE_S`, no access log."""
+    30 s to drain on SIGTERM, idle connections kept `KEEP_ALIVE_S`, no access log; HTTPS with
+    `ssl_certfile` (PEM, the chain after the server's certificate) and `ssl_keyfile`."""
     return uvicorn.Server(
         uvicorn.Config(app, log_level=log_level, timeout_graceful_shutdown=30, timeout_keep_alive=KEEP_ALIVE_S, access_log=False,
-                       lifespan="on")
+                       lifespan="on", ssl_certfile=ssl_certfile, ssl_keyfile=ssl_keyfile)
     )
+
+
+def check_tls_files(certfile: str | None, keyfile: str | None) -> str | None:
+    """Why --ssl-certfile/--ssl-keyfile cannot serve (one line), or None: both or neither, readable,
+    a certificate and its key (loaded once here so a bad pair fails at start-up, not per handshake)."""
+    if (certfile is None) != (keyfile is None):
+        return "--ssl-certfile and --ssl-keyfile go together: give both, or neither for plain HTTP"
+    if certfile is None:
+        return None
+    import ssl
+
+    try:
+        ssl.create_default_context(ssl.Purpose.CLIENT_AUTH).load_cert_chain(certfile, keyfile)
+    except (OSError, ssl.SSLError) as e:
+        return f"--ssl-certfile {certfile} / --ssl-keyfile {keyfile}: {getattr(e, 'strerror', None) or e}"
+    return None
+
+
+def scheme(certfile: str | None) -> str:
+    return "https" if certfile else "http"
 
 
 def write_port_file(path: Path, port: int) -> None:
@@ -79,9 +101,10 @@ class BackgroundServer:
     def __init__(self, config: ServeConfig, *, ready_timeout: float = 120.0, log_level: str = "warning", app=None):
         self.sock = bind(config.host, config.port)
         self.port = self.sock.getsockname()[1]
-        self.url = f"http://{config.host}:{self.port}"
+        certfile, keyfile = getattr(config, "ssl_certfile", None), getattr(config, "ssl_keyfile", None)
+        self.url = f"{scheme(certfile)}://{config.host}:{self.port}"
         self.service = TeacherService(config) if app is None else None
-        self.server = uvicorn_server(app or create_app(self.service, config.token), log_level)
+        self.server = uvicorn_server(app or create_app(self.service, config.token), log_level, ssl_certfile=certfile, ssl_keyfile=keyfile)
         self.server.install_signal_handlers = lambda: None  # not the main thread
         self.loop: asyncio.AbstractEventLoop | None = None  # the serving loop (another frontend of `service` runs on it)
 
@@ -97,7 +120,7 @@ class BackgroundServer:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             try:
-                r = httpx.get(self.url + "/readyz", timeout=2.0)
+                r = httpx.get(self.url + "/readyz", timeout=2.0, verify=False)  # our own server on loopback: readiness, not trust
                 if r.status_code == 200:
                     return
                 if r.json().get("status") == "failed":
@@ -154,9 +177,9 @@ def teacher_process(
                 if time.monotonic() > deadline:
                     raise TimeoutError(f"sopd teacher serve not ready after {timeout:.0f}s")
                 if port_file.exists():
-                    url = f"http://127.0.0.1:{port_file.read_text().strip()}"
-                    try:
-                        if httpx.get(url + "/readyz", timeout=2.0).status_code == 200:
+                    url = f"{'https' if '--ssl-certfile' in args else 'http'}://127.0.0.1:{port_file.read_text().strip()}"
+                    try:  # (readiness of the child we started on loopback, not trust: its certificate is not checked here)
+                        if httpx.get(url + "/readyz", timeout=2.0, verify=False).status_code == 200:
                             break
                     except httpx.TransportError:
                         pass
@@ -223,6 +246,7 @@ def add_cli(subparsers) -> None:
                    help="compute a prompt once for its n answers (KV cache); auto = when it saves >20%% of tokens")
     add_token_file_flag(p, help=f"require the bearer token in FILE on HTTP (all but /healthz, /readyz); default ${TOKEN_FILE_ENV}, else the token in ${TOKEN_ENV}")
     p.add_argument("--token-file", dest="teacher_token_file", action=DeprecatedAlias, new=TOKEN_FILE_FLAG, metavar="FILE")
+    add_tls_server_flags(p)
     p.add_argument("--log-level", default="info", type=str.lower, choices=LOG_LEVELS)
     z = p.add_argument_group("zenoh", "serve over zenoh too (protocol/zenoh_transport.py has the keys); any of these turns it on")
     z.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/0.0.0.0:7447 (repeatable)")
@@ -298,8 +322,12 @@ def serve_main(args: argparse.Namespace) -> int:
                          max_group_wait_ms=args.max_group_wait_ms, max_queue=args.max_queue, max_queue_tokens=args.max_queue_tokens, token=token)
     if token:
         log.info("HTTP requires a bearer token (all but /healthz and /readyz)")  # never the token itself
-    elif not args.no_http and args.host not in ("127.0.0.1", "localhost", "::1"):
+    elif not args.no_http and not is_loopback(args.host):
         log.warning("serving on %s without a bearer token: anyone who reaches the port can use it (%s or $%s)", args.host, TOKEN_FILE_FLAG, TOKEN_ENV)
+    if (why := check_tls_files(args.ssl_certfile, args.ssl_keyfile)) is not None:
+        log.error("%s", why)
+        return 2
+    config.ssl_certfile, config.ssl_keyfile = args.ssl_certfile, args.ssl_keyfile
     zenoh_on = bool(args.zenoh_listen or args.zenoh_connect or args.zenoh_config)
     if args.no_http and not zenoh_on:
         log.error("--no-http needs zenoh: give --zenoh-listen, --zenoh-connect or --zenoh-config")
@@ -315,7 +343,7 @@ def serve_main(args: argparse.Namespace) -> int:
     port = sock.getsockname()[1]
     if args.port_file:
         write_port_file(args.port_file, port)
-    log.info("listening on http://%s:%d (model loads in the background; /readyz says when)", config.host, port)
+    log.info("listening on %s://%s:%d (model loads in the background; /readyz says when)", scheme(config.ssl_certfile), config.host, port)
     # uvicorn drains on SIGTERM, restores the previous handler and re-raises the signal; with the
     # default handler that is exit -15. A drained shutdown is a clean one: make the re-raise a no-op.
     signal.signal(signal.SIGTERM, lambda signum, frame: None)
@@ -326,7 +354,7 @@ def serve_main(args: argparse.Namespace) -> int:
         server.should_exit = True
 
     service = TeacherService(config, on_load_error=load_failed)
-    server = uvicorn_server(create_app(service, config.token), args.log_level)
+    server = uvicorn_server(create_app(service, config.token), args.log_level, ssl_certfile=config.ssl_certfile, ssl_keyfile=config.ssl_keyfile)
     if zenoh_on:
         return _serve_zenoh(args, service, (server, sock))
     server.run(sockets=[sock])

@@ -77,6 +77,9 @@ class EngineConfig:
     feature_cache_entries: int = 256  # vision-tower outputs kept on device, by sha256
     share_prompt: str = "auto"  # auto | always | never: one prompt pass + KV cache for n answers
     max_new_tokens: int = 512  # longest /v1/generate answer
+    # batch-invariant replies: each request computed alone, in a shape that depends on it only, so
+    # which requests shared its batch changes no bit of its reply (reproducible runs; costs the batching)
+    deterministic: bool = False
 
 
 @dataclass
@@ -367,7 +370,16 @@ class TeacherEngine:
 
     def run(self, batch: list[Prepared | PreparedGeneration]) -> list[ScoreReply | GenerateReply]:
         """The batcher's one call on the device thread: the batch's score requests in one forward,
-        then its generations (`generate`), so the two never run at once on the model."""
+        then its generations (`generate`), so the two never run at once on the model. With
+        `deterministic`, one request at a time: a matmul's rounding may depend on how many rows
+        it multiplies (the kernel a library picks by shape), so a reply computed among
+        batch-mates can differ in its last bits from the same request alone, and a run through a
+        shared teacher would drift from its rerun; alone, a request's shapes are its own."""
+        if self.config.deterministic and len(batch) > 1:
+            return [reply for p in batch for reply in self._run([p])]
+        return self._run(batch)
+
+    def _run(self, batch: list[Prepared | PreparedGeneration]) -> list[ScoreReply | GenerateReply]:
         to_score = [p for p in batch if isinstance(p, Prepared)]
         to_generate = [p for p in batch if isinstance(p, PreparedGeneration)]
         scored = iter(self.score(to_score) if to_score else [])
@@ -511,13 +523,14 @@ class TeacherEngine:
         """Vision-tower outputs per distinct image, computed once per image and cached by sha256,
         then laid out in prompt order; the model gets them as `mm_encoder_outputs`."""
         missing = [im for im in dict((im.sha256, im) for im in row_images).values() if im.sha256 not in self._features]
-        if missing:
-            pixels = torch.cat([im.pixel_values for im in missing]).to(self.device, self.dtype)
-            grids = torch.tensor([im.grid_thw for im in missing], device=self.device)
+        # deterministic: an image's features from a tower pass of its own, whatever it arrived with
+        for together in ([[im] for im in missing] if self.config.deterministic else [missing] if missing else []):
+            pixels = torch.cat([im.pixel_values for im in together]).to(self.device, self.dtype)
+            grids = torch.tensor([im.grid_thw for im in together], device=self.device)
             out = self.model.model.get_image_features(pixels, grids, return_dict=True)
             self._feature_type = type(out)
             deep = getattr(out, "deepstack_features", None)
-            for j, im in enumerate(missing):
+            for j, im in enumerate(together):
                 self._features[im.sha256] = (out.pooler_output[j], [layer[j] for layer in deep] if deep else None)
         for im in row_images:
             self._features.move_to_end(im.sha256)

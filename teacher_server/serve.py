@@ -242,6 +242,10 @@ def add_cli(subparsers) -> None:
     p.add_argument("--image-cache-mb", type=float, default=2048.0)
     p.add_argument("--feature-cache-entries", type=int, default=256, metavar="IMAGES",
                    help="vision-tower outputs kept on the device, by image hash (0: recompute every image; docs/DEPLOY.md sizes it)")
+    p.add_argument("--deterministic", action="store_true",
+                   help="batch-invariant replies: each request (and image) computed alone, so a reply does not depend on which requests "
+                        "shared its batch and two identical training runs through this teacher log identical losses; costs the batching "
+                        "(benchmarks/reliability.py measures it)")
     p.add_argument("--share-prompt", default="auto", choices=["auto", "always", "never"],
                    help="compute a prompt once for its n answers (KV cache); auto = when it saves >20%% of tokens")
     add_token_file_flag(p, help=f"require the bearer token in FILE on HTTP (all but /healthz, /readyz); default ${TOKEN_FILE_ENV}, else the token in ${TOKEN_ENV}")
@@ -306,6 +310,7 @@ def serve_main(args: argparse.Namespace) -> int:
         share_prompt=args.share_prompt,
         max_new_tokens=args.max_new_tokens,
         served_model_name=args.served_model_name,
+        deterministic=args.deterministic,
     )
     try:
         token = read_token(args.teacher_token_file)

@@ -56,7 +56,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from sopd import stages  # noqa: E402
-from sopd.demo import QUICK, DemoConfig, label_stage, prepare_models, train_stage  # noqa: E402
+from sopd.demo import QUICK, STUDY, DemoConfig, label_stage, prepare_models, train_stage  # noqa: E402
 from student_worker.loss import METHODS  # noqa: E402
 
 ROWS = [
@@ -281,7 +281,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="the demo's --quick sizes (teacher, data, 2 updates): checks rows' commands run")
     args = ap.parse_args(argv)
     os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
-    demo = QUICK if args.quick else DemoConfig()
+    demo = dataclasses.replace(QUICK, more_prompts=0) if args.quick else STUDY  # the tables' budget: 375 updates, the 1,000 prompts
     cfg = dataclasses.replace(demo, steps=args.steps or demo.steps, eval_records=args.eval_records or demo.eval_records)
     seeds = [int(s) for s in args.seeds.split(",")]
     t0 = time.monotonic()
@@ -305,7 +305,7 @@ def main(argv: list[str] | None = None) -> int:
     with (teacher_process(models["teacher"], log=work / "compare" / "teacher-serve.log", timeout=300)
           if todo else contextlib.nullcontext()) as url:
         if todo:  # SOPD's data in the demo (cached when the demo ran): the teacher's answers beside the labels
-            files["sopd"] = label_stage(demo, work / "data" / "sopd", files, url, models["teacher"])
+            files["sopd"] = label_stage(demo, work / "data" / "sopd", files, url, models["teacher"], store=False)
         with ThreadPoolExecutor(max_workers=args.jobs) as pool:
             jobs = {(f, s): pool.submit(run_row, cfg, work, files, models, f, s, url, evaluator, fresh)
                     for f in todo for s in seeds}

@@ -43,7 +43,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from sopd import stages  # noqa: E402
-from sopd.demo import QUICK, DemoConfig, prepare_models, train_stage  # noqa: E402
+from sopd.demo import QUICK, STUDY, DemoConfig, prepare_models, train_stage  # noqa: E402
 from compare_methods import write_section  # noqa: E402
 
 BEGIN, END = "<!-- diagnose_transfer:begin -->", "<!-- diagnose_transfer:end -->"
@@ -77,7 +77,8 @@ class Bench:
 
     def __init__(self, work: Path, eval_records: int, steps: int, lr: float, *, quick: bool = False):
         self.work = work.resolve()
-        demo = QUICK if quick else DemoConfig()  # QUICK: `sopd demo --quick`'s sizes, a smoke run
+        # STUDY: the 1,000 prompts its tables were measured on; QUICK: `sopd demo --quick`'s sizes, a smoke run
+        demo = dataclasses.replace(QUICK, more_prompts=0) if quick else STUDY
         self.cfg = dataclasses.replace(demo, steps=steps, lr=lr)
         self.files, self.models = prepare_models(demo, self.work, quiet=True)
         self.root = self.work / "diagnose"

@@ -88,6 +88,9 @@ class DemoConfig:
 
 # The smoke test pays for process starts (~10 s of imports each), not for steps: no evaluation
 # during training, and no warm-start stage (its command is the SFT-only stage's with other numbers).
+# The budget the benchmarks' tables at 375 updates were measured at (compare_methods.py,
+# diagnose_transfer.py): the teacher's answers to the 1,000 unlabelled prompts, asked live.
+STUDY = DemoConfig(steps=375, more_prompts=0, eval_every=125, curve_records=48)
 QUICK = DemoConfig(scenes=60, validation=8, student_labelled=16, unlabelled=8, more_prompts=4, labelled_repeat=1, image_size=64,
                    teacher_steps=4, warm_steps=0, steps=2, batch_size=4, max_new_tokens=24, eval_records=8,
                    curve_records=0)
@@ -123,12 +126,16 @@ def prepare_data(cfg: DemoConfig, root: Path) -> dict[str, Path]:
     unlabelled = [_rebase(line, synth, distil) for line in files["unlabelled"].read_text().splitlines()]
     (distil / "unlabelled.jsonl").write_text("".join(line + "\n" for line in unlabelled))
     files["distil"] = distil
+    files["prompts"] = distil / "unlabelled.jsonl"
+    if not cfg.more_prompts:
+        return files
     # What the teacher answers: the unlabelled prompts and as many more from another seed (their
-    # scenes differ from every split's), side by side in one folder.
-    more = data / f"more-seed{cfg.more_seed}"
-    stages.run(more, ["data", "synth", "--out", str(more), "--n", "1", "--unlabelled", str(cfg.more_prompts),
-                      "--size", str(cfg.image_size), "--balance", cfg.balance, "--seed", str(cfg.more_seed)], quiet=True)
-    prompts = data / "prompts"
+    # scenes differ from every split's), side by side in one folder. The very command (and so the
+    # cached stage) of transfer_remedies.py's 2,000 more prompts.
+    more = data / f"extra-seed{cfg.more_seed}"
+    stages.run(more, ["data", "synth", "--out", str(more), "--n", "10", "--unlabelled", str(cfg.more_prompts),
+                      "--seed", str(cfg.more_seed), "--balance", cfg.balance, "--size", str(cfg.image_size)], quiet=True)
+    prompts = data / f"prompts-{cfg.unlabelled + cfg.more_prompts}"
     prompts.mkdir(exist_ok=True)
     (prompts / "a-unlabelled.jsonl").write_text("".join(_rebase(line, synth, prompts) + "\n" for line in files["unlabelled"].read_text().splitlines()))
     (prompts / "b-more.jsonl").write_text("".join(_rebase(line, more, prompts, prefix="more-") + "\n"
@@ -197,7 +204,7 @@ def _data(cfg: DemoConfig, root: Path, *, quiet: bool) -> tuple[dict[str, Path],
         cached_tiny(role, size)  # built here, before two lanes that share the cache start
     files = prepare_data(cfg, root)
     n = {k: sum(1 for _ in open(v)) for k, v in files.items() if v.is_file()}
-    n["prompts"] = sum(1 for f in files["prompts"].glob("*.jsonl") for _ in open(f))
+    n["prompts"] = sum(1 for f in _jsonl(files["prompts"]) for _ in open(f))
     if not quiet:
         _say("data: " + ", ".join(f"{k} {c}" for k, c in n.items()) + f" records ({cfg.balance} actions, "
              f"{cfg.image_size}px) in {files['teacher'].parent}")
@@ -236,7 +243,12 @@ def prepare_models(cfg: DemoConfig, root: Path, *, quiet: bool = False) -> tuple
         return files, {"teacher": teacher, "warm": warm.result()}
 
 
-def label_stage(cfg: DemoConfig, folder: Path, files: dict[str, Path], url: str, teacher_model: Path) -> tuple[Path, Path]:
+def _jsonl(path: Path) -> list[Path]:
+    return sorted(path.glob("*.jsonl")) if path.is_dir() else [path]
+
+
+def label_stage(cfg: DemoConfig, folder: Path, files: dict[str, Path], url: str, teacher_model: Path, *,
+                store: bool = True) -> Path:
     """SOPD's data and the teacher's store: the teacher's greedy answers to the unlabelled prompts
     (`sopd teacher label`, marked as the teacher's, so they get no SFT term) beside the student's
     labelled scenes, once, and with `--store-distributions` the teacher's tempered top-k over each
@@ -245,17 +257,23 @@ def label_stage(cfg: DemoConfig, folder: Path, files: dict[str, Path], url: str,
     Every prompt has a reference; `--on-policy-fraction` decides, per batch and epoch, whether
     the student trains on it or on its own samples. One replica: the labels are then the same
     bytes on every run (two replicas form different batches, and the greedy answers of a few
-    prompts change). Returns (the data folder, the store)."""
+    prompts change). Returns the data folder (its store: `store_of`). store=False: the labels
+    alone, as the benchmarks' tables at 375 updates were measured."""
     args = ["teacher", "label", "--data", str(files["prompts"]), "--out", str(folder / "teacher.jsonl"),
-            "--max-new-tokens", str(cfg.max_new_tokens), "--store-distributions"]
-    n = sum(1 for f in files["prompts"].glob("*.jsonl") for _ in open(f))
+            "--max-new-tokens", str(cfg.max_new_tokens)] + (["--store-distributions"] if store else [])
+    n = sum(1 for f in _jsonl(files["prompts"]) for _ in open(f))
     _say(f"4/5 the teacher answers the {n} unlabelled prompts, and its distributions over its answers are stored with them:\n"
          f"       {shlex.join(['sopd', *args[:2], '--teacher', url, *args[2:]])}")
     stages.run(folder, [*args[:2], "--teacher", url, *args[2:]], key=args, quiet=True,
                inputs={"SERVED-TEACHER": teacher_model})
     labelled = files["student"].read_text().splitlines()
     (folder / "student.jsonl").write_text("".join(_rebase(line, files["student"].parent, folder) + "\n" for line in labelled))
-    return folder, folder / "teacher.store"
+    return folder
+
+
+def store_of(data: Path) -> Path:
+    """The teacher store `label_stage` writes beside its labels."""
+    return data / "teacher.store"
 
 
 def _query(url: str, files: dict[str, Path]) -> None:
@@ -324,7 +342,8 @@ def run_demo(cfg: DemoConfig, root: Path) -> dict:
         with teacher_process(models["teacher"], log=root / "teacher-serve.log", timeout=300) as url:
             _say(f"teacher ready at {url}")
             _query(url, files)
-            data, store = label_stage(cfg, root / "data" / "sopd", files, url, models["teacher"])
+            # its own folder: benchmarks/compare_methods.py keeps data/sopd (STUDY's 1,000 answers, no store)
+            data = label_stage(cfg, root / "data" / f"sopd-{n['prompts']}", files, url, models["teacher"])
             while not warm_ready.wait(5):
                 if side.done():  # the student's lane failed before its warm start: raise its error
                     side.result()
@@ -333,7 +352,7 @@ def run_demo(cfg: DemoConfig, root: Path) -> dict:
                 ["--method", "sopd", "--lr", str(cfg.lr), "--max-steps", str(cfg.steps),
                  "--on-policy-fraction", str(cfg.on_policy_fraction), "--on-policy-draw", cfg.on_policy_draw,
                  "--unselected-weight", str(cfg.unselected_weight), "--sft-weight", str(cfg.sft_weight),
-                 "--teacher-store", str(store)],
+                 "--teacher-store", str(store_of(data))],
                 f"4/5 SOPD student: {cfg.steps} steps from the warm start, on {n['student']} labelled + "
                 f"{n['prompts']} teacher-labelled prompts (their teacher replies read from its store; the live "
                 f"teacher scores the student's own samples), "

@@ -62,7 +62,7 @@ def test_quick_demo_from_a_clean_folder(tmp_path, monkeypatch, capsys):
     from student_worker.teacher_store import TeacherStore
 
     store = TeacherStore(flag(command, "--teacher-store"))
-    assert len(store) > 0 and store.root.parent == run / "data" / "sopd"
+    assert len(store) > 0 and store.root.parent == run / "data" / f"sopd-{QUICK.unlabelled + QUICK.more_prompts}"
     assert all(r["teacher_live"] + r["teacher_stored"] == QUICK.batch_size for r in sopd) and "scorings" in summary
     assert "highest tempered entropy" in out and f"report: {run / 'report.md'}" in out
     # what the README's journeys read after `make demo` is here (the full demo's checkpoint steps as --quick's)

@@ -106,10 +106,11 @@ def _parse(argv=None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def write_data(folder: Path, n: int) -> Path:
+def write_data(folder: Path, n: int, first: int = 0) -> Path:
+    """n synthetic records, scenes first .. first + n - 1 (another `first`: other scenes, e.g. held out)."""
     (folder / "images").mkdir(parents=True, exist_ok=True)
     lines = []
-    for i in range(n):
+    for i in range(first, first + n):
         (folder / "images" / f"scene{i}.png").write_bytes(png_bytes(scene_at(i, ACTIONS[i % len(ACTIONS)], seed=0), size=224))
         lines.append(json.dumps({
             "messages": [

@@ -25,6 +25,15 @@ import torch.distributed as dist
 from transformers import DynamicCache
 
 
+def cache_kwarg() -> str:
+    """The keyword a model's forward takes its KV cache by in this transformers: `cache` (recent
+    5.x) or `past_key_values` (earlier 5.x, e.g. the 5.19 that vLLM 0.32 pins). The wrong one is
+    swallowed by the forward's **kwargs, and every step then decodes without its context."""
+    from transformers import LlamaModel
+
+    return "cache" if "cache" in inspect.signature(LlamaModel.forward).parameters else "past_key_values"
+
+
 def _any_unfinished(unfinished: torch.Tensor, synced: bool) -> bool:
     """Whether any row, on any rank when `synced` (FSDP: every rank runs forward until all are done,
     since each forward gathers the sharded weights collectively), still decodes."""
@@ -69,7 +78,7 @@ def decode(model, inputs: dict[str, torch.Tensor], sampler, *, max_new_tokens: i
     ids, mask = inputs["input_ids"], inputs["attention_mask"]
     rows = ids.shape[0]
     position_ids = prompt_positions(model, inputs)  # each new token's: the last ones + 1
-    cache = DynamicCache(config=model.config.get_text_config(decoder=True))
+    cache = {cache_kwarg(): DynamicCache(config=model.config.get_text_config(decoder=True))}
     # only the last position's logits: the prompts' full [rows, P, V] is never needed
     keep = {"logits_to_keep": 1} if "logits_to_keep" in inspect.signature(model.forward).parameters else {}
     eos = torch.tensor(list(eos_ids), dtype=torch.long, device=ids.device)
@@ -80,7 +89,7 @@ def decode(model, inputs: dict[str, torch.Tensor], sampler, *, max_new_tokens: i
     # Not under FSDP (synced_gpus): its forward all-gathers the weights into buffers it keeps for
     # the training forward, and buffers made in inference mode can never be written again.
     with torch.inference_mode(not synced_gpus):
-        out = model(**inputs, position_ids=position_ids, cache=cache, use_cache=True, **keep)
+        out = model(**inputs, position_ids=position_ids, **cache, use_cache=True, **keep)
         for step in range(max_new_tokens):
             logits = out.logits[:, -1].to(copy=True, dtype=torch.float32)
             del out  # the prefill's logits are not kept alive through the loop
@@ -94,6 +103,6 @@ def decode(model, inputs: dict[str, torch.Tensor], sampler, *, max_new_tokens: i
                 break
             position_ids = position_ids[..., -1:] + 1
             mask = torch.cat([mask, mask.new_ones((rows, 1))], dim=-1)
-            out = model(input_ids=new[:, None], attention_mask=mask, position_ids=position_ids, cache=cache,
+            out = model(input_ids=new[:, None], attention_mask=mask, position_ids=position_ids, **cache,
                         use_cache=True, **keep)
     return torch.stack(tokens, dim=1), logits_out

@@ -49,7 +49,7 @@ from models import distributions
 from models.chat import template_chat
 from models.distributions import tempered_logprobs
 from models.loading import load_model, load_processor, resolve_device
-from models.decode import decode
+from models.decode import cache_kwarg, decode
 from models.sampling import RowSampler, cut_at_eos, eos_ids, left_padded, row_generators
 from models.special_tokens import forbidden_answer_ids
 from teacher_server.images import ImageCache, ProcessedImage, decode_image
@@ -490,7 +490,7 @@ class TeacherEngine:
         cache = DynamicCache(config=self.model.config)
         if hasattr(body, "rope_deltas"):
             body.rope_deltas = None  # model state left by an earlier call; never read a stale one
-        out = body(**inputs, cache=cache, use_cache=True)
+        out = body(**inputs, **{cache_kwarg(): cache}, use_cache=True)
         last = out.last_hidden_state[torch.arange(len(batch)), prompt_lens - 1]  # [R, H]
         # Without images the model keeps no offsets: text positions are plain 0..len-1.
         deltas = body.rope_deltas if images and getattr(body, "rope_deltas", None) is not None else None
@@ -508,7 +508,7 @@ class TeacherEngine:
             input_ids=a_ids.to(self.device),
             attention_mask=torch.cat([mask[row_req], a_mask], 1).to(self.device),
             position_ids=pos.to(self.device),
-            cache=cache,
+            **{cache_kwarg(): cache},
             use_cache=True,
         ).last_hidden_state
         # Row b's token 0 comes from `last`, token j >= 1 from h2[b, j - 1].

@@ -43,7 +43,7 @@ EVAL_ANSWERS = ("auto", "reference", "sampled")
 ANSWER_FORMATS = ("none", "navigation")
 COLLAPSE_GUARD = ("warn", "stop", "off")
 REPORT_TO = ("none", "tensorboard", "wandb", "trackio")  # student_worker/tracking.py
-ROLLOUT_ENGINES = ("hf", "vllm")  # student_worker/rollout_engine.py
+ROLLOUT_ENGINES = ("hf", "vllm", "auto")  # student_worker/rollout_engine.py
 
 PRESETS: dict[str, dict] = {
     # The paper's setting exactly: fixed tau on the tempered teacher entropy, only selected
@@ -112,7 +112,7 @@ class TrainConfig:
     skd_top_k: int = _f(25, "skd: K; a drafted token outside the teacher's top-K at its prefix is replaced by a sample from that top-K (1 = the teacher's greedy answer, vocabulary size = plain on-policy)")
     skd_draft: int = _f(5, "skd: tokens the student drafts between two teacher checks")
     async_rollouts: int = _f(0, "0 | 1: steps the rollouts may run ahead of the weights. 1: the next step's rollouts are generated during this step, with its weights (before its update): one step off-policy, as verl's async mode; a step then costs about max(rollouts, the rest) instead of their sum (in line under FSDP, dropout and skd)")
-    rollout_engine: str = _f("hf", "what generates the rollouts: hf (the trainer's model, sopd's decode loop) | vllm (a vLLM engine in this process, one per rank on its device, the trainer's weights pushed into it after optimizer steps; needs vllm: pip install 'sopd[vllm]')", choices=ROLLOUT_ENGINES)
+    rollout_engine: str = _f("hf", "what generates the rollouts: hf (the trainer's model, sopd's decode loop) | vllm (a vLLM engine in this process, one per rank on its device, the trainer's weights pushed into it after optimizer steps; needs vllm: pip install 'sopd[vllm]') | auto (vllm on a CUDA device when vllm is installed and the method is not skd, else hf). The default stays hf until the vllm engine has been measured on a GPU: see docs/DECISIONS.md", choices=ROLLOUT_ENGINES)
     vllm_sync_every: int = _f(1, "vllm: push the trainer's weights into the engine every N optimizer steps (1 = exactly on-policy; N > 1 samples from weights up to N-1 steps old)")
     vllm_gpu_memory_utilization: float = _f(0.3, "vllm: the share of the device's memory the engine takes for its weights and KV cache (on the CPU: of RAM); the trainer needs the rest")
     vllm_max_model_len: int = _f(4096, "vllm: the longest prompt + answer in tokens the engine accepts (sizes its KV cache)")
@@ -216,8 +216,6 @@ class TrainConfig:
         for name in ("beta", "warmup", "min_lr_ratio", "on_policy_fraction"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ConfigError(f"{name}: must be in [0, 1], got {getattr(self, name)}")
-        if self.async_rollouts not in (0, 1):
-            raise ConfigError(f"async_rollouts: {self.async_rollouts} is not 0 (on-policy) or 1 (one step ahead)")
         if self.rollout_engine == "vllm":
             if self.method == "skd":
                 raise ConfigError("rollout_engine: vllm cannot draft skd's answers (the teacher vets them draft by draft, in the "
@@ -226,9 +224,11 @@ class TrainConfig:
                 raise ConfigError("vllm_sync_every, vllm_max_model_len and vllm_max_num_seqs: must be >= 1")
             if not 0 < self.vllm_gpu_memory_utilization <= 1:
                 raise ConfigError(f"vllm_gpu_memory_utilization: must be in (0, 1], got {self.vllm_gpu_memory_utilization}")
-        if self.rollout_is_cap < 0 or (self.rollout_is_cap and self.rollout_engine != "vllm"):
+        if self.rollout_is_cap < 0 or (self.rollout_is_cap and self.rollout_engine == "hf"):
             raise ConfigError(f"rollout_is_cap: {self.rollout_is_cap} must be >= 0, and is for --rollout-engine vllm "
                               "(the hf engine samples from the very weights and numerics the trainer computes with)")
+        if self.async_rollouts not in (0, 1):
+            raise ConfigError(f"async_rollouts: {self.async_rollouts} is not 0 (on-policy) or 1 (one step ahead)")
         if len(self.adam_betas) != 2 or not all(0 <= b < 1 for b in self.adam_betas):
             raise ConfigError(f"adam_betas: two numbers in [0, 1), got {self.adam_betas}")
         if self.top_k == 0 and not self.full_logprobs and self.needs_teacher:

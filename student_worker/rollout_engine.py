@@ -9,8 +9,9 @@ step is the gap between vLLM's log-prob of each sampled token and its own recomp
 training forward (`rollout_logprob_gap`): ~1e-6 in fp32 on the CPU right after a sync, and not
 zero in bf16 on a GPU, which `--rollout-is-cap` corrects for.
 
-Weights pushed: the unwrapped Hugging Face model's state dict under its own names. LoRA: the
-adapters merged into the base weights, pushed under the base names, unmerged again. FSDP: each
+Weights pushed: the unwrapped Hugging Face model's state dict under its own names. LoRA: each
+base weight plus its adapter's update (B A scaled), under the base names; the trainer's own
+weights are never merged and unmerged (that would leave float drift in frozen weights). FSDP: each
 tensor gathered in turn (every rank gathers, each pushes into its own engine). A frozen vision
 tower is pushed once, at start, and then left alone.
 """
@@ -55,15 +56,31 @@ def sample_seed(seed: int, j: int) -> int:
     return mix_seed(seed, j, 0x766C6C6D) % (2**63)
 
 
+def _lora_deltas(hf) -> dict[str, torch.Tensor]:
+    """A PEFT model's adapter updates (B A * scale, every active adapter), by the state-dict name
+    of the base weight each one adds to. Computed beside the base weights, never merged into them:
+    a merge and unmerge per sync would leave float drift in weights that must stay frozen."""
+    deltas = {}
+    for name, module in hf.named_modules():
+        if hasattr(module, "get_delta_weight") and hasattr(module, "base_layer"):
+            active = [a for a in module.active_adapters if a in getattr(module, "lora_A", {})]
+            if active:
+                deltas[f"{name}.base_layer.weight"] = sum(module.get_delta_weight(a) for a in active)
+    return deltas
+
+
 def hf_weights(hf, *, skip_frozen_vision: bool = False) -> Iterator[tuple[str, torch.Tensor]]:
     """The model's weights under the names of its Hugging Face checkpoint, one tensor at a time:
-    a PEFT model's adapters merged into the base weights (the caller merges), FSDP's shards
-    gathered (`full_tensor`). skip_frozen_vision: leave out the vision tower's (never changes)."""
+    a PEFT model's base weights with its adapters' updates added, FSDP's shards gathered
+    (`full_tensor`). skip_frozen_vision: leave out the vision tower's (they never change)."""
     peft = hasattr(hf, "peft_config")
+    deltas = _lora_deltas(hf) if peft else {}
     for name, tensor in hf.state_dict().items():
         if peft:
             if "lora_" in name or ".modules_to_save." in name:
                 continue
+            if name in deltas:
+                tensor = tensor + deltas[name]
             name = name.removeprefix("base_model.model.").replace(".base_layer.", ".")
         if skip_frozen_vision and ".visual." in f".{name}":
             continue
@@ -122,15 +139,8 @@ class VllmEngine:
 
     def _push(self, hf, *, skip_frozen_vision: bool) -> float:
         t0 = time.perf_counter()
-        peft = hasattr(hf, "merge_adapter")
         with torch.no_grad():
-            if peft:
-                hf.merge_adapter()
-            try:
-                vllm_engine.sync_weights(self.llm, hf_weights(hf, skip_frozen_vision=skip_frozen_vision))
-            finally:
-                if peft:
-                    hf.unmerge_adapter()
+            vllm_engine.sync_weights(self.llm, hf_weights(hf, skip_frozen_vision=skip_frozen_vision))
         self.synced_ms = (time.perf_counter() - t0) * 1e3
         return self.synced_ms
 
@@ -143,9 +153,18 @@ class VllmEngine:
         gc.collect()
 
 
+def engine_choice(cfg, device: torch.device) -> str:
+    """`--rollout-engine` resolved: auto is vllm on a CUDA device with vllm installed (the method
+    not skd, whose drafts the teacher vets in the trainer's own loop), else hf. Not vllm on the
+    CPU: at the tiny presets sopd's loop is the faster one, and vLLM's start-up takes 40-80 s."""
+    if cfg.rollout_engine != "auto":
+        return cfg.rollout_engine
+    return "vllm" if device.type == "cuda" and cfg.method != "skd" and vllm_engine.available() else "hf"
+
+
 def build_engine(cfg, *, hf, processor, sampling: SamplingConfig, device: torch.device):
     """The run's engine (`cfg.rollout_engine`), its vLLM settings from the config's `vllm_*` fields."""
-    if cfg.rollout_engine == "hf":
+    if engine_choice(cfg, device) == "hf":
         return HFEngine()
     dtype = cfg.vllm_dtype
     if dtype == "auto":  # the precision the trainer's forward computes in

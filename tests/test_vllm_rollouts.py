@@ -10,6 +10,10 @@ tests that drive an engine directly are in test_vllm_engine.py.
 
 from __future__ import annotations
 
+import re
+import signal
+import time
+
 import pytest
 
 from student_fixtures import make_config, run_trainer, train_records, write_dataset
@@ -73,15 +77,31 @@ def test_ddp_ranks_each_sync_their_own_engine(tiny_student_s, tiny_teacher, data
     assert len(rows) == 3 and max(r["rollout_logprob_gap"] for r in rows) <= 1e-3
 
 
-def test_resume_with_the_vllm_engine_continues_on_policy(tiny_student_s, tiny_teacher, data, tmp_path):
-    """A run stopped at a checkpoint and resumed: the new engine starts from the base folder, gets
-    the checkpoint's weights pushed before its first rollout, and the run goes on where it was."""
+def test_killed_run_resumes_with_the_vllm_engine(tiny_student_s, tiny_teacher, data, tmp_path):
+    """A run SIGKILLed after its step-2 checkpoint and started again with --resume auto: the new
+    engine starts from the base folder, gets the checkpoint's weights pushed before its first
+    rollout, and the run goes on from its checkpoint, on-policy."""
     out = tmp_path / "run"
-    common = dict(lr=3e-3, teacher=f"local:{tiny_teacher}", save_every=2, **VLLM)
-    assert train(make_config(tiny_student_s, None, data, out, max_steps=2, **common)) == 0
-    assert train(make_config(tiny_student_s, None, data, out, max_steps=4, resume="auto", **common)) == 0
+    args = ["--model", str(tiny_student_s), "--teacher", f"local:{tiny_teacher}", "--data", str(data / "train.jsonl"),
+            "--out", str(out), "--max-steps", "6", "--save-every", "2", "--batch-size", "2", "--samples-per-prompt", "2",
+            "--max-new-tokens", "10", "--full-logprobs", "--lr", "3e-3", "--no-progress", "--rollout-engine", "vllm",
+            "--vllm-gpu-memory-utilization", "0.1", "--vllm-max-model-len", "1024"]
+    proc = run_trainer(args)
+    deadline = time.monotonic() + 600
+    while time.monotonic() < deadline and proc.poll() is None:
+        if (out / "step_000002").is_dir() and (out / "metrics.jsonl").exists() and len(train_records(out)) >= 3:
+            break
+        time.sleep(0.2)
+    assert proc.poll() is None, "the run ended before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=60)
+    resumed = run_trainer(args + ["--resume", "auto"])
+    output, _ = resumed.communicate(timeout=600)
+    assert resumed.returncode == 0, output[-3000:]
+    start = int(re.search(r"resumed from \S+ at step (\d+)", output).group(1))
+    assert start in (2, 4)
     rows = train_records(out)
-    assert [r["step"] for r in rows] == [1, 2, 3, 4]
+    steps = [r["step"] for r in rows]
+    assert steps[-(6 - start):] == list(range(start + 1, 7))  # the resumed run's steps, after the killed run's
     assert max(r["rollout_logprob_gap"] for r in rows) <= 1e-3
-    config = out / "step_000004" / "config.yaml"
-    assert "rollout_engine: vllm" in config.read_text()
+    assert "rollout_engine: vllm" in (out / "step_000006" / "config.yaml").read_text()

@@ -64,12 +64,14 @@ def test_lora_and_frozen_vision_runs_sync(tiny_student_s, tiny_teacher, data, tm
     assert rows[-1]["loss"] != rows[0]["loss"]  # it trained: a sync of unchanged weights would pass trivially
 
 
-def test_ddp_ranks_each_sync_their_own_engine(tiny_student_s, tiny_teacher, data, tmp_path):
-    out = tmp_path / "ddp"
+@pytest.mark.parametrize("parallel", ["ddp", "fsdp"])
+def test_each_rank_syncs_its_own_engine(tiny_student_s, tiny_teacher, data, tmp_path, parallel):
+    """torchrun, 2 ranks: each its own engine; under FSDP every rank gathers each tensor in turn."""
+    out = tmp_path / parallel
     args = ["--model", str(tiny_student_s), "--teacher", f"local:{tiny_teacher}", "--data", str(data / "train.jsonl"),
             "--out", str(out), "--max-steps", "3", "--batch-size", "2", "--samples-per-prompt", "2", "--max-new-tokens", "10",
             "--full-logprobs", "--lr", "3e-3", "--no-progress", "--rollout-engine", "vllm",
-            "--vllm-gpu-memory-utilization", "0.1", "--vllm-max-model-len", "1024"]
+            "--vllm-gpu-memory-utilization", "0.1", "--vllm-max-model-len", "1024", "--parallel", parallel]
     proc = run_trainer(args, torchrun=2)
     output, _ = proc.communicate(timeout=600)
     assert proc.returncode == 0, output[-3000:]

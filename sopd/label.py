@@ -17,6 +17,11 @@ killed halfway (SIGKILL, a lost teacher, Ctrl-C) and run again with the same arg
 teacher only for the prompts that have no answer yet; the output is written once every prompt
 has one, checked against the prompt list (count and ids), and the journal is then deleted.
 
+`--engine vllm`: the same answers without a teacher service. `--teacher` names the teacher's model
+folder, which vLLM loads in this process (sopd/label_vllm.py: the service's rendering, decoding
+rule and confidence), and the prompts go to it in chunks of `--workers`, continuously batched
+within each; the journal, the output and the filters are the ones above.
+
 `--store-distributions [DIR]`: once the output is whole, the teacher scores each answer it wrote,
 as the trainer will send it, at the training `--temperature` and `--top-k`, into a teacher store
 (`sopd teacher score-store` on the output: sopd/score_store.py), so that training on these
@@ -41,13 +46,14 @@ from protocol.client import RetryPolicy, TeacherClient, TeacherUnavailable
 from protocol.errors import SopdError
 from protocol.flags import add_tls_client_flags, add_token_file_flag
 from protocol.schema import GeneratedAnswer
-from sopd import score_store
+from sopd import score_store, vllm_flags
 from sopd.label_journal import LabelJournal, record_key, verify_output
 from student_worker.data import DataError, Record, parse_record, read_objects
 from student_worker.rollout import teacher_messages
 from student_worker.teacher_store import default_path
 from task.answer import parse_answer
 
+ENGINES = ("server", "vllm")
 EXIT_CODES = {0: "labelled (some records may have been dropped by the filters: the summary says how many)",
               2: "a wrong argument or data file, or the teacher refused a request (the message says which)",
               3: "the teacher was unreachable past --timeout"}
@@ -101,6 +107,24 @@ def label(teacher: str, data: Path, out: Path, *, max_new_tokens: int | None = N
 
             answer_missing(journal, records, answer, workers)
     return write_output(journal, records, out, model, min_confidence=min_confidence, require_parse=require_parse)
+
+
+def label_with_vllm(teacher, data: Path, out: Path, *, max_new_tokens: int | None = None, min_confidence: float | None = None,
+                    require_parse: str | None = None, chunk: int = 256) -> Summary:
+    """`label` with the teacher's checkpoint in vLLM in this process (`teacher`: a
+    sopd.label_vllm.VllmTeacher): the same greedy answers, output and journal, the prompts a
+    chunk per `generate` call, each chunk's answers kept before the next starts (a kill loses at
+    most the chunk in flight). The journal names the engine: a rerun resumes only its own."""
+    from sopd.label_vllm import DEFAULT_MAX_NEW_TOKENS
+
+    records = read_records(data)
+    with open_journal(out, records, {"model": teacher.name, "max_new_tokens": max_new_tokens, "engine": "vllm"}) as journal:
+        todo = journal.missing()
+        for start in range(0, len(todo), max(1, chunk)):
+            indices = todo[start : start + max(1, chunk)]
+            for i, answer in zip(indices, teacher.answer([records[i][1] for i in indices], max_new_tokens or DEFAULT_MAX_NEW_TOKENS)):
+                journal.add(i, answer.model_dump())
+    return write_output(journal, records, out, teacher.name, min_confidence=min_confidence, require_parse=require_parse)
 
 
 def open_journal(out: Path, records: list[tuple[dict, Record]], settings: dict) -> LabelJournal:
@@ -159,7 +183,11 @@ def add_cli(subparsers) -> None:
     epilog = "exit codes:\n" + "\n".join(f"  {code}  {why}" for code, why in EXIT_CODES.items())
     p = subparsers.add_parser("label", help="write the teacher's answers to prompts as chat JSONL (sequence-level KD data)",
                               description=__doc__, epilog=epilog, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--teacher", required=True, help="teacher address: http://127.0.0.1:8000 or zenoh:tcp/127.0.0.1:7447 (comma-separated for several)")
+    p.add_argument("--teacher", required=True, help="teacher address: http://127.0.0.1:8000 or zenoh:tcp/127.0.0.1:7447 (comma-separated for "
+                                                   "several); with --engine vllm the teacher's model folder (DIR or local:DIR)")
+    p.add_argument("--engine", default="server", choices=ENGINES,
+                   help="server (the default): ask the teacher service at --teacher; vllm: load the teacher's checkpoint into vLLM in "
+                        "this process and generate the same greedy answers in bulk (needs vllm: pip install 'sopd[vllm]')")
     p.add_argument("--data", type=Path, required=True, help="chat JSONL (a file or a folder of *.jsonl): the prompts")
     p.add_argument("--out", type=Path, required=True, help="the labelled chat JSONL to write (answers are kept in OUT.partial until it is whole: rerun to continue)")
     p.add_argument("--max-new-tokens", type=int, default=None, help="longest answer (default: the teacher's --max-new-tokens)")
@@ -167,7 +195,9 @@ def add_cli(subparsers) -> None:
                    help="drop answers whose mean token log-prob (the teacher's, untempered) is below this, e.g. -0.5")
     p.add_argument("--require-parse", choices=["navigation"], default=None,
                    help="drop answers the task's parser reads no action from (task/answer.py)")
-    p.add_argument("--workers", type=int, default=16, help="requests in flight at once: the teacher decodes the concurrent ones together, so enough to fill its batches")
+    p.add_argument("--workers", type=int, default=None, help="requests in flight at once: the teacher decodes the concurrent ones together, so "
+                                                              "enough to fill its batches (default 16); with --engine vllm the prompts per "
+                                                              "generate call, each call's answers kept before the next (default --vllm-max-num-seqs)")
     p.add_argument("--timeout", type=float, default=300.0, help="seconds to wait for the teacher per request, retries included")
     p.add_argument("--store-distributions", nargs="?", const="beside", default=None, type=str, metavar="DIR",
                    help="also store the teacher's reply to each answer it wrote, at the training --temperature and --top-k, in "
@@ -176,13 +206,44 @@ def add_cli(subparsers) -> None:
     score_store.add_store_flags(p)
     add_token_file_flag(p)
     add_tls_client_flags(p)
+    vllm_flags.add_flags(p)
     p.set_defaults(func=_main)
 
 
+def _vllm_main(args: argparse.Namespace) -> int:
+    """--engine vllm: the teacher's folder into vLLM here, then `label_with_vllm`."""
+    folder = Path(args.teacher.removeprefix("local:"))
+    if "://" in args.teacher or args.teacher.startswith("zenoh:") or not (folder / "config.json").is_file():
+        print(f"error: --teacher {args.teacher!r}: --engine vllm runs the teacher's checkpoint in this process, so --teacher names its "
+              "model folder (DIR or local:DIR, holding config.json), not a service address", file=sys.stderr)
+        return 2
+    if args.store_distributions is not None:
+        print("error: --store-distributions asks a served teacher to score the answers: label with --engine vllm first, then run "
+              "`sopd teacher score-store` against the teacher service", file=sys.stderr)
+        return 2
+    try:
+        from models.vllm_engine import require
+        from sopd.label_vllm import VllmTeacher
+
+        require()
+        settings = vllm_flags.settings_from(args)
+        records = read_records(args.data)
+        teacher = VllmTeacher(folder, settings, max_images=max(1, max(len(r.images) for _, r in records)))
+        summary = label_with_vllm(teacher, args.data, args.out, max_new_tokens=args.max_new_tokens, min_confidence=args.min_confidence,
+                                  require_parse=args.require_parse, chunk=args.workers or settings.max_num_seqs)
+    except (OSError, ValueError, RuntimeError) as e:  # DataError, JournalError are ValueErrors; RuntimeError: no vllm
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(summary.line(args.out))
+    return 0
+
+
 def _main(args: argparse.Namespace) -> int:
+    if args.engine == "vllm":
+        return _vllm_main(args)
     try:
         summary = label(args.teacher, args.data, args.out, max_new_tokens=args.max_new_tokens, min_confidence=args.min_confidence,
-                        require_parse=args.require_parse, workers=args.workers, timeout=args.timeout, token=read_token(args.teacher_token_file),
+                        require_parse=args.require_parse, workers=args.workers or 16, timeout=args.timeout, token=read_token(args.teacher_token_file),
                         ca_cert=args.ca_cert, allow_insecure=args.allow_insecure)
     except TeacherUnavailable as e:
         print(f"error: {e.message}", file=sys.stderr)
@@ -199,6 +260,6 @@ def _main(args: argparse.Namespace) -> int:
     store = default_path(args.out) if args.store_distributions == "beside" else Path(args.store_distributions)
     return score_store.run_and_report(
         lambda: score_store.score_store(args.teacher, args.out, store, temperature=args.temperature, top_k=args.top_k,
-                                        student=args.student, workers=args.workers, timeout=args.timeout,
+                                        student=args.student, workers=args.workers or 16, timeout=args.timeout,
                                         token=read_token(args.teacher_token_file), shard_entries=args.shard_entries),
         lambda result: result[1].line(result[0]))

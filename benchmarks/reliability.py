@@ -24,6 +24,13 @@ Scenarios (every process on loopback; the tiny xs teacher and student, one torch
    plus the checkpoint's step minus the last step logged. `tests/test_reliability.py` runs this
    with 2 kills.
 4. *Hostile input*: benchmarks/hostile_input.py's generator over HTTP and zenoh, counts by kind.
+5. *A replica that hangs*: the training run of 3 against two replicas, one SIGSTOPped for
+   `--hang-seconds` and then SIGCONTed (steps lost, the longest step); then one HTTP teacher
+   SIGSTOPped for good (the trainer's exit code, its checkpoint). `tests/test_reliability.py`
+   runs both.
+6. *`--deterministic`'s cost*: `--det-clients` closed-loop clients for `--det-seconds` against
+   `sopd teacher serve`, then the same against `sopd teacher serve --deterministic` (each request
+   computed alone): requests answered by each, side by side from one run.
 
 Every wait is bounded (process start-up, liveliness, steps, exits), so a fault that hangs the run
 fails the scenario with a message instead of hanging the script.
@@ -320,6 +327,24 @@ def load_scenarios(teacher: Path, logs: Path, *, clients: list[int], seconds: fl
     return out
 
 
+def determinism_cost(teacher: Path, logs: Path, *, clients: int, seconds: float, say: Callable[[str], None] = lambda _: None) -> list[LoadResult]:
+    """The same closed-loop load against `sopd teacher serve` and `sopd teacher serve --deterministic`
+    (each request computed alone: no batching), one after the other in this run, a queue large
+    enough to refuse nothing: what batch-invariant replies cost in answered requests."""
+    from teacher_server.serve import teacher_process
+
+    out = []
+    for target, extra in (("HTTP, default", ()), ("HTTP, --deterministic", ("--deterministic",))):
+        with teacher_process(teacher, args=("--device", "cpu", "--max-queue", str(4 * clients), *extra), env=ENV,
+                             log=logs / f"{target.split()[-1].strip('-')}.log") as url:
+            tally = Tally()
+            r = run_load(http_clients(url, clients, tally), tally, target, seconds=seconds, warmup=min(2.0, seconds / 2),
+                         max_queue=4 * clients, pid=None)
+        say(f"{target}, {clients} clients: {r.outcomes.get('200', 0)} answered, p50 {_ms(r.p50_ms)} ms")
+        out.append(r)
+    return out
+
+
 # ---- faults over zenoh -----------------------------------------------------------------------
 
 
@@ -410,6 +435,129 @@ def fault_run(teacher: Path, student: Path, data: Path, work: Path, *, kills: in
     return result
 
 
+# ---- a replica that hangs ----------------------------------------------------------------------
+
+
+@dataclass
+class HangResult:
+    steps: list[int] = field(default_factory=list)  # the train steps in metrics.jsonl, in order
+    checkpoint_step: int | None = None
+    exit_code: int | None = None
+    stopped_after_step: int | None = None  # SIGSTOP
+    resumed_after_step: int | None = None  # SIGCONT
+    hung_s: float = 0.0
+    served_while_hung: int = 0  # score requests the other replica answered while this one hung
+    longest_step_ms: float | None = None
+    log_tail: str = ""
+
+    @property
+    def lost(self) -> int:
+        return FaultResult(steps=self.steps, checkpoint_step=self.checkpoint_step).lost
+
+
+def _trainer(teacher_address: str, student: Path, data: Path, out: Path, log_path: Path, *extra: str) -> subprocess.Popen:
+    cmd = [*SOPD, "student", "train", "--teacher", teacher_address, "--model", str(student), "--data", str(data), "--out", str(out),
+           "--max-steps", "100000", "--batch-size", "1", "--samples-per-prompt", "2", "--max-new-tokens", "8", "--lr", "1e-3",
+           "--no-progress", *extra]
+    with open(log_path, "w") as log:
+        return subprocess.Popen(cmd, env=ENV, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+
+
+def hang_run(teacher: Path, student: Path, data: Path, work: Path, *, hung_s: float = 20.0, steps_between: int = 2,
+             teacher_timeout: float = 5.0, step_timeout: float = 120.0, say: Callable[[str], None] = lambda _: None) -> HangResult:
+    """Train against two `--no-http` replicas behind a router; SIGSTOP one (alive to the OS and,
+    until its zenoh lease runs out, to liveliness; silent to requests) for `hung_s` seconds while
+    the run goes on, then SIGCONT it and wait until it serves again; then SIGTERM the run. Each try
+    waits `teacher_timeout` s (the per-request deadline), then goes to the other replica."""
+    out, result = work / "run", HangResult()
+    (work / "logs").mkdir(parents=True, exist_ok=True)
+    with Replicas(teacher, work / "logs") as pool:
+        pool.start("r0", "r1")
+        log_path = work / "logs" / "trainer.log"
+        trainer = _trainer(pool.address, student, data, out, log_path, "--teacher-timeout", f"{teacher_timeout:g}", "--teacher-deadline", "120")
+        exited = lambda: None if trainer.poll() is None else f"the trainer exited with {trainer.returncode}"  # noqa: E731
+        hung = pool.procs["r0"]
+        try:
+            def reach(n: int, timeout: float) -> int:
+                wait_for(lambda: len(_train_steps(out)) >= n, timeout, f"step {n} logged", exited)
+                return len(_train_steps(out))
+
+            done = reach(1, 240.0)
+            done = reach(done + steps_between, step_timeout)
+            before = {name: requests_ok(pool, name) for name in ("r0", "r1")}  # (asked while both answer)
+            hung.send_signal(signal.SIGSTOP)
+            t_stop, result.stopped_after_step = time.monotonic(), done
+            say(f"step {done}: SIGSTOP r0")
+            done = reach(done + steps_between, step_timeout)  # the run goes on while r0 hangs
+            wait_for(lambda: time.monotonic() - t_stop >= hung_s, hung_s + 1, "the hang's length", exited)
+            result.served_while_hung = requests_ok(pool, "r1") - before["r1"]
+            hung.send_signal(signal.SIGCONT)
+            result.hung_s, result.resumed_after_step = time.monotonic() - t_stop, len(_train_steps(out))
+            say(f"step {result.resumed_after_step}: SIGCONT r0 after {result.hung_s:.0f} s; r1 served {result.served_while_hung} meanwhile")
+            wait_for(lambda: pool.live("r0") and requests_ok(pool, "r0") > before["r0"], step_timeout + 60,
+                     "a request served by r0 after SIGCONT", exited)
+            reach(len(_train_steps(out)) + steps_between, step_timeout)
+            trainer.send_signal(signal.SIGTERM)
+            result.exit_code = trainer.wait(timeout=120)
+        finally:
+            if hung.poll() is None:
+                hung.send_signal(signal.SIGCONT)  # (a stopped process cannot act on the SIGTERM that closes the pool)
+            if trainer.poll() is None:
+                trainer.kill()
+                trainer.wait(timeout=30)
+            result.log_tail = log_path.read_text(errors="replace")[-3000:]
+    records = _train_steps(out)
+    result.steps = [r["step"] for r in records]
+    result.longest_step_ms = max((r.get("step_ms") or 0.0 for r in records), default=None)
+    from student_worker import checkpoint
+
+    with contextlib.suppress(checkpoint.CheckpointError):
+        result.checkpoint_step = checkpoint.read_trainer_state(checkpoint.resolve(out))["step"]
+    return result
+
+
+@dataclass
+class HungAloneResult:
+    exit_code: int | None = None
+    waited_s: float = 0.0  # from SIGSTOP to the trainer's exit
+    last_step: int = 0
+    checkpoint_step: int | None = None
+    log_tail: str = ""
+
+
+def hang_alone_run(teacher: Path, student: Path, data: Path, work: Path, *, teacher_timeout: float = 3.0, deadline: float = 15.0,
+                   say: Callable[[str], None] = lambda _: None) -> HungAloneResult:
+    """Train against one HTTP teacher and SIGSTOP it for good: the trainer retries within
+    `deadline`, then exits with the teacher-unavailable code, a checkpoint of its last step kept."""
+    from teacher_server.serve import teacher_process
+
+    out, result, procs = work / "run", HungAloneResult(), []
+    (work / "logs").mkdir(parents=True, exist_ok=True)
+    log_path = work / "logs" / "trainer.log"
+    with teacher_process(teacher, args=("--device", "cpu"), env=ENV, log=work / "logs" / "teacher.log", on_spawn=procs.append) as url:
+        trainer = _trainer(url, student, data, out, log_path, "--teacher-timeout", f"{teacher_timeout:g}", "--teacher-deadline", f"{deadline:g}")
+        exited = lambda: None if trainer.poll() is None else f"the trainer exited with {trainer.returncode}"  # noqa: E731
+        try:
+            wait_for(lambda: len(_train_steps(out)) >= 2, 240.0, "step 2 logged", exited)
+            procs[0].send_signal(signal.SIGSTOP)
+            t_stop = time.monotonic()
+            say(f"step {len(_train_steps(out))}: SIGSTOP the only teacher")
+            result.exit_code = trainer.wait(timeout=deadline + 4 * teacher_timeout + 120)
+            result.waited_s = time.monotonic() - t_stop
+        finally:
+            procs[0].send_signal(signal.SIGCONT)
+            if trainer.poll() is None:
+                trainer.kill()
+                trainer.wait(timeout=30)
+            result.log_tail = log_path.read_text(errors="replace")[-3000:]
+    result.last_step = max((r["step"] for r in _train_steps(out)), default=0)
+    from student_worker import checkpoint
+
+    with contextlib.suppress(checkpoint.CheckpointError):
+        result.checkpoint_step = checkpoint.read_trainer_state(checkpoint.resolve(out))["step"]
+    return result
+
+
 # ---- hostile input ---------------------------------------------------------------------------
 
 
@@ -461,7 +609,7 @@ def hostile_table(hist: dict[str, Counter]) -> list[str]:
     return out
 
 
-def verdicts(loads: list[LoadResult], fault: FaultResult, hostile: dict) -> list[tuple[str, bool]]:
+def verdicts(loads: list[LoadResult], fault: FaultResult, hostile: dict, hang: HangResult, alone: HungAloneResult) -> list[tuple[str, bool]]:
     """The must-hold statements and whether this run met them."""
     one = [r for r in loads if r.target.endswith("1 replica")]
     z1 = next(r for r in loads if r.target == "zenoh, 1 replica")
@@ -481,11 +629,21 @@ def verdicts(loads: list[LoadResult], fault: FaultResult, hostile: dict) -> list
         ("the refusals fall with two replicas behind zenoh", z2.refused_share < z1.refused_share),
         ("the queue bound was reached (some 503s at the largest load)", max(http, key=lambda r: r.clients).outcomes.get("503", 0) > 0),
         ("every fault survived, no step lost", fault.lost == 0 and len(fault.kills) > 0 and fault.exit_code == 143),
+        ("a replica hung (SIGSTOP) under a zenoh training run: no step lost, the run went on, the replica used again after SIGCONT",
+         hang.lost == 0 and hang.exit_code == 143 and hang.served_while_hung > 0),
+        ("the only HTTP teacher hung: the trainer exits with the teacher-unavailable code (3), its last step checkpointed",
+         alone.exit_code == 3 and alone.checkpoint_step == alone.last_step >= 2),
         ("hostile input: no 5xx, no dropped connection, a valid request answered afterwards", not hostile["bad"] and hostile["after"] == "200"),
     ]
 
 
-def report(args: argparse.Namespace, loads: list[LoadResult], fault: FaultResult, hostile: dict, took: float, load_avg: tuple[float, float]) -> str:
+def deterministic_share(det: list[LoadResult]) -> float:
+    """Requests `--deterministic` answered per request the default answered, same load, same run."""
+    return det[1].outcomes.get("200", 0) / max(1, det[0].outcomes.get("200", 0))
+
+
+def report(args: argparse.Namespace, loads: list[LoadResult], fault: FaultResult, hostile: dict, took: float, load_avg: tuple[float, float],
+           det: list[LoadResult], hang: HangResult, alone: HungAloneResult) -> str:
     import torch
 
     n_http, n_zenoh = (sum(sum(c.values()) for c in hostile[k].values()) for k in ("http", "zenoh"))
@@ -501,7 +659,7 @@ def report(args: argparse.Namespace, loads: list[LoadResult], fault: FaultResult
         "",
         "### Must hold",
         "",
-        *[f"- [{'x' if ok else ' '}] {what}" for what, ok in verdicts(loads, fault, hostile)],
+        *[f"- [{'x' if ok else ' '}] {what}" for what, ok in verdicts(loads, fault, hostile, hang, alone)],
         "",
         f"### Load: closed-loop clients against `sopd teacher serve --max-queue {args.max_queue}`",
         "",
@@ -530,6 +688,30 @@ def report(args: argparse.Namespace, loads: list[LoadResult], fault: FaultResult
         f"- **steps lost: {fault.lost}**; the longest wait for the teacher in one step: {_ms(fault.max_teacher_wait_ms)} ms; "
         f"{fault.seconds:.0f} s in all",
         "",
+        "### A replica that hangs: SIGSTOP under a training run",
+        "",
+        f"`sopd student train --teacher zenoh:ROUTER --teacher-timeout 5` against two `--no-http` replicas; one is SIGSTOPped "
+        f"(alive to the OS and, until its lease runs out, to zenoh liveliness; silent to requests) for {hang.hung_s:.0f} s, then "
+        "SIGCONTed; the run is stopped with SIGTERM once the replica has served again.",
+        "",
+        f"- stopped after step {hang.stopped_after_step}, resumed after step {hang.resumed_after_step}; the other replica answered "
+        f"{hang.served_while_hung} score requests meanwhile",
+        f"- **steps lost: {hang.lost}**; {len(hang.steps)} steps logged; the longest step {_ms(hang.longest_step_ms)} ms; exit code {hang.exit_code}",
+        f"- one HTTP teacher SIGSTOPped for good (`--teacher-timeout 3 --teacher-deadline 15`): the trainer exited with "
+        f"**{alone.exit_code}** after {alone.waited_s:.0f} s, its last step {alone.last_step} checkpointed (checkpoint at step "
+        f"{alone.checkpoint_step})",
+        "",
+        f"### `--deterministic`: what batch-invariant replies cost ({args.det_clients} closed-loop clients x {args.det_seconds:g} s each)",
+        "",
+        "The same load against `sopd teacher serve` and then `sopd teacher serve --deterministic` (each request computed alone, "
+        "in shapes of its own: a reply does not depend on its batch-mates), a queue that refuses nothing.",
+        "",
+        "| teacher | answered | per second | p50 (ms) | p99 (ms) |",
+        "|---|---:|---:|---:|---:|",
+        *[f"| {r.target} | {r.outcomes.get('200', 0):,} | {r.outcomes.get('200', 0) / r.seconds:.1f} | {_ms(r.p50_ms)} | {_ms(r.p99_ms)} |" for r in det],
+        "",
+        f"`--deterministic` answered **{deterministic_share(det):.2f}x** the default's requests.",
+        "",
         f"### Hostile input: {n_http:,} inputs over HTTP, {n_zenoh:,} over zenoh (`benchmarks/hostile_input.py`'s generator)",
         "",
         "Only 4xx, or 200 where a mutation stays valid; never a 5xx or a dropped connection. "
@@ -546,8 +728,8 @@ def report(args: argparse.Namespace, loads: list[LoadResult], fault: FaultResult
     return "\n".join(lines)
 
 
-QUICK = dict(clients=[4, 16], seconds=5.0, warmup=2.0, kills=1, hostile=130, hostile_zenoh=52)
-FULL = dict(clients=[32, 128], seconds=60.0, warmup=10.0, kills=2, hostile=2600, hostile_zenoh=390)
+QUICK = dict(clients=[4, 16], seconds=5.0, warmup=2.0, kills=1, hostile=130, hostile_zenoh=52, det_clients=8, det_seconds=5.0, hang_seconds=10.0)
+FULL = dict(clients=[32, 128], seconds=60.0, warmup=10.0, kills=2, hostile=2600, hostile_zenoh=390, det_clients=16, det_seconds=30.0, hang_seconds=30.0)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -560,6 +742,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--kills", type=int, default=None, help=f"replicas SIGKILLed under the training run (default {FULL['kills']})")
     p.add_argument("--hostile", type=int, default=None, help=f"hostile inputs over HTTP (default {FULL['hostile']})")
     p.add_argument("--hostile-zenoh", type=int, default=None, help=f"... and over zenoh (default {FULL['hostile_zenoh']})")
+    p.add_argument("--hang-seconds", type=float, default=None, help=f"how long a replica stays SIGSTOPped (default {FULL['hang_seconds']:g})")
+    p.add_argument("--det-clients", type=int, default=None, help=f"clients of the --deterministic cost run (default {FULL['det_clients']})")
+    p.add_argument("--det-seconds", type=float, default=None, help=f"seconds of each side of it (default {FULL['det_seconds']:g})")
     p.add_argument("--cache-dir", default=None, help="tiny models' cache (models.tiny.cached_tiny; 'tmp' = a fresh folder)")
     p.add_argument("--write", type=Path, default=None, help="write the report between the markers of this file (docs/RELIABILITY.md)")
     args = p.parse_args(argv)
@@ -583,14 +768,22 @@ def main(argv: list[str] | None = None) -> int:
     synthesize(work / "data", n=16, seed=0, size=112)
     fault = fault_run(teacher, student, work / "data" / "train.jsonl", work / "fault", kills=args.kills, say=say)
     say(f"faults: {len(fault.kills)} survived, {fault.lost} steps lost, exit {fault.exit_code}")
+    say(f"hang: SIGSTOP one of two replicas for {args.hang_seconds:g} s under a training run, then one HTTP teacher for good")
+    hang = hang_run(teacher, student, work / "data" / "train.jsonl", work / "hang", hung_s=args.hang_seconds, say=say)
+    alone = hang_alone_run(teacher, student, work / "data" / "train.jsonl", work / "hang-alone", say=say)
+    say(f"hang: {hang.lost} steps lost, longest step {_ms(hang.longest_step_ms)} ms; alone: exit {alone.exit_code} after {alone.waited_s:.0f} s")
     say(f"hostile input: {args.hostile} over HTTP, {args.hostile_zenoh} over zenoh")
     hostile = hostile_run(teacher, args.hostile, args.hostile_zenoh)
-    text = report(args, loads, fault, hostile, time.monotonic() - t0, (load_avg, os.getloadavg()[0]))
+    say(f"--deterministic's cost: {args.det_clients} clients x {args.det_seconds:g} s, default then --deterministic")
+    (work / "determinism").mkdir(parents=True, exist_ok=True)
+    det = determinism_cost(teacher, work / "determinism", clients=args.det_clients, seconds=args.det_seconds, say=say)
+    text = report(args, loads, fault, hostile, time.monotonic() - t0, (load_avg, os.getloadavg()[0]), det, hang, alone)
     print(text)
-    held = verdicts(loads, fault, hostile)
+    held = verdicts(loads, fault, hostile, hang, alone)
     print("SUMMARY reliability " + "; ".join(f"{r.target} x{r.clients}: {r.outcomes.get('200', 0)} ok, {r.outcomes.get('503', 0)} refused, "
                                              f"{r.other} other" for r in loads)
-          + f"; faults {len(fault.kills)}, steps lost {fault.lost}; hostile bad {len(hostile['bad'])}; must-hold {sum(ok for _, ok in held)}/{len(held)}")
+          + f"; faults {len(fault.kills)}, steps lost {fault.lost}; hostile bad {len(hostile['bad'])}; --deterministic answers "
+            f"{deterministic_share(det):.2f}x the default's; must-hold {sum(ok for _, ok in held)}/{len(held)}")
     if args.write:
         from compare_methods import write_section
 

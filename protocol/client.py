@@ -5,7 +5,8 @@
   their liveliness tokens, picked up when they start and dropped when they vanish
   (protocol/zenoh_transport.py); over HTTP the list is fixed.
 - Load balancing: each call goes to the replica with the fewest requests outstanding from this
-  client (ties: round robin); a replica that fails is benched for a short back-off. The requests
+  client (ties: round robin); a replica that fails is benched for a short back-off, doubled each
+  time in a row it answers nothing (a hung replica: up to 30 s), until it answers. The requests
   of one `ScoreGroup` (a trainer's micro-batch) go to the replica the first one went to, which
   batches them together; a replica from before groups gets them without the field.
 - Backpressure: a busy replica (503 `overloaded`) is benched for the `retry_after_s` it answered
@@ -76,6 +77,7 @@ from protocol.schema import (
 from protocol.tls import check_token_transport, client_ssl_context
 
 INFO = "/v1/info"
+MAX_BENCH_S = 30.0  # the longest a replica that keeps answering nothing is left alone
 R = TypeVar("R", ScoreRequest, GenerateRequest)
 
 
@@ -134,6 +136,7 @@ class _Endpoint:
     benched_until: float = 0.0
     images: set[str] = field(default_factory=set)  # hashes this replica has received from us
     served: int = 0  # replies received from it
+    silent: int = 0  # tries in a row that got no reply from it (see `_Balancer.release`)
     admitted: bool = False  # its info matched the pool's
     groups: bool = False  # it batches request groups (its info has limits.max_group_wait_ms); else `group` is left out
     refused: str | None = None  # why it was refused
@@ -271,11 +274,16 @@ class _Balancer:
             return "every replica was refused: " + "; ".join(refused)
         return f"no replica has announced itself on {', '.join(self.addresses)}"
 
-    def release(self, ep: _Endpoint, failed: bool, counted: bool = True, bench_s: float = 1.0) -> None:
+    def release(self, ep: _Endpoint, failed: bool, counted: bool = True, bench_s: float = 1.0, silent: bool = False) -> None:
+        """One try on `ep` is over. `silent`: it got no reply at all (a timeout, a refused or lost
+        connection): a replica silent several times in a row is benched twice as long each time, up
+        to `MAX_BENCH_S`, so a hung one (alive, answering nothing) is left alone until it answers
+        again instead of costing a timeout every second; any reply ends the count."""
         with self._lock:
             ep.outstanding -= 1
+            ep.silent = ep.silent + 1 if silent else 0
             if failed:
-                ep.benched_until = time.monotonic() + bench_s
+                ep.benched_until = time.monotonic() + (min(MAX_BENCH_S, bench_s * 2 ** (ep.silent - 1)) if silent else bench_s)
             elif counted:
                 ep.served += 1
 
@@ -389,7 +397,7 @@ class _Attempts:
         return ep, self.method, self.path, body, json
 
     def done(self, resp: _Reply | None, error: Exception | None):
-        ep, failed, bench_s = self.ep, False, 1.0
+        ep, failed, bench_s, silent = self.ep, False, 1.0, False
         self.busy = False
         try:
             if resp is not None:
@@ -417,12 +425,12 @@ class _Attempts:
                 self.busy = e.code == ErrorCode.OVERLOADED
                 bench_s = e.retry_after if self.busy else max(bench_s, e.retry_after)
         except _TRANSPORT as e:
-            failed, self.last = True, e
+            failed, silent, self.last = True, True, e
             if ep is not None:
                 ep.images.clear()  # a replica that went away may come back empty
         finally:
             if ep is not None:
-                self.b.release(ep, failed, counted=not self.probing, bench_s=bench_s)
+                self.b.release(ep, failed, counted=not self.probing, bench_s=bench_s, silent=silent)
         policy, where = self.b.retry, ", ".join(self.b.addresses)
         if time.monotonic() - self.start > policy.deadline_s:
             raise TeacherUnavailable(f"no teacher answered {self.path} within {policy.deadline_s:.0f}s ({where}); last error: {self.last}",

@@ -47,6 +47,7 @@ def _load(url: str, stop: threading.Event) -> None:
             i += 1
 
 
+@pytest.mark.slow
 def test_two_runs_against_a_deterministic_teacher_under_unrelated_load_log_the_same_losses(tiny_teacher, tiny_student, data_dir, tmp_path):  # noqa: F811
     from student_worker.train import train
 

@@ -60,3 +60,23 @@ def test_replicas_killed_in_turn_under_a_zenoh_training_run_lose_no_step(tiny_te
     assert result.lost == 0
     assert result.served["r0"] > 0 and result.served["r1"] > 0, result.served  # the restarted replicas are used again
     assert "Traceback" not in result.log_tail and "ERROR" not in result.log_tail, result.log_tail
+
+
+@pytest.mark.slow
+def test_a_replica_that_hangs_under_a_zenoh_training_run_is_avoided_until_it_answers_and_no_step_is_lost(tiny_teacher, tiny_student, data_dir, tmp_path):  # noqa: F811
+    r = reliability.hang_run(tiny_teacher, tiny_student, data_dir / "train.jsonl", tmp_path, hung_s=15.0)
+    assert r.exit_code == 143, r.log_tail  # stopped by our SIGTERM, not by an error
+    assert r.steps == list(range(1, len(r.steps) + 1)) and r.lost == 0, r.steps  # every step once, none skipped
+    assert r.resumed_after_step > r.stopped_after_step and r.served_while_hung > 0  # the run went on through the other replica
+    assert r.steps[-1] > r.resumed_after_step and r.checkpoint_step == r.steps[-1]
+
+
+@pytest.mark.slow
+def test_a_trainer_whose_only_teacher_hangs_retries_within_its_deadline_then_exits_unavailable_with_a_checkpoint(tiny_teacher, tiny_student, data_dir, tmp_path):  # noqa: F811
+    from student_worker.exits import EXIT_TEACHER
+
+    r = reliability.hang_alone_run(tiny_teacher, tiny_student, data_dir / "train.jsonl", tmp_path, teacher_timeout=3.0, deadline=15.0)
+    assert r.exit_code == EXIT_TEACHER, r.log_tail
+    assert 15.0 <= r.waited_s <= 15.0 + 2 * 3.0 + 60, r.waited_s  # it waited its deadline, not forever (slack: a step in flight, start-up)
+    assert r.checkpoint_step == r.last_step >= 2, (r.checkpoint_step, r.last_step)  # the last completed step kept
+    assert "teacher" in r.log_tail.lower()

@@ -24,6 +24,7 @@ Contracts (tests/test_vllm_engine.py holds vLLM to them):
 
 from __future__ import annotations
 
+import logging
 import os
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -83,6 +84,25 @@ def load_llm(model_dir: str | Path, settings: VllmSettings, *, seed: int = 0, ma
     if max_images:
         kwargs["limit_mm_per_prompt"] = {"image": max_images}
     return LLM(**kwargs)
+
+
+def load_async_llm(model_dir: str | Path, settings: VllmSettings, *, seed: int = 0, max_images: int = 1):
+    """vLLM's async engine (`AsyncLLM`, what its OpenAI server runs) on `model_dir`, for a server:
+    each request joins the running batch when it arrives and leaves it when it ends (continuous
+    batching). Its front end runs in this process, the engine core in a child process of its own
+    (AsyncLLM has no in-process core), so no weights are synced into it: it serves a checkpoint."""
+    require()
+    from vllm import AsyncEngineArgs
+    from vllm.v1.engine.async_llm import AsyncLLM
+
+    kwargs = dict(
+        model=str(model_dir), dtype=settings.dtype, seed=seed, max_model_len=settings.max_model_len,
+        gpu_memory_utilization=settings.gpu_memory_utilization, max_num_seqs=settings.max_num_seqs,
+        enforce_eager=settings.enforce_eager or not torch.cuda.is_available(), disable_log_stats=True,
+    )
+    if max_images:
+        kwargs["limit_mm_per_prompt"] = {"image": max_images}
+    return AsyncLLM.from_engine_args(AsyncEngineArgs(**kwargs))
 
 
 def collapse_placeholders(input_ids: Sequence[int], image_token_id: int | None) -> list[int]:
@@ -162,9 +182,25 @@ def generate(llm, prompts: Sequence[dict], params: Sequence) -> list[Sample]:
     return samples
 
 
+class _WeightlessLayers(logging.Filter):
+    """Drops the reload's per-sync warning about layers whose tensors are buffers no checkpoint
+    holds (rotary tables, the image normaliser's mean and std): the reload puts the engine's own
+    back, as it should, and says so 3 times per sync per rank. A trained weight that failed to
+    load would show in `rollout_logprob_gap` (tests hold it <= 1e-3)."""
+
+    QUIET = ("RotaryEmbedding", "MRotaryEmbedding", "FusedMMInputNorm")
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        message = record.getMessage()
+        return not (message.endswith("Failed to load weights") and message.split(":")[0] in self.QUIET)
+
+
 def sync_weights(llm, named_tensors: Iterable[tuple[str, torch.Tensor]]) -> None:
     """Load `named_tensors` (Hugging Face names, as the checkpoint has them) into the engine's model
     in place, then reset the caches that depend on the weights."""
+    reload_log = logging.getLogger("vllm.model_executor.model_loader.reload.layerwise")
+    if not any(isinstance(f, _WeightlessLayers) for f in reload_log.filters):
+        reload_log.addFilter(_WeightlessLayers())
     llm.collective_rpc("reload_weights", kwargs=dict(weights_iterator=iter(named_tensors), is_checkpoint_format=True))
     llm.reset_prefix_cache()
     llm.reset_mm_cache()  # the worker's reload cleared its side of the multi-modal cache: clear the sender's too

@@ -281,7 +281,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="the demo's --quick sizes (teacher, data, 2 updates): checks rows' commands run")
     args = ap.parse_args(argv)
     os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
-    demo = dataclasses.replace(QUICK, more_prompts=0) if args.quick else STUDY  # the tables' budget: 375 updates, the 1,000 prompts
+    demo = QUICK if args.quick else STUDY  # the tables' budget: 375 updates, the 1,000 prompts
     cfg = dataclasses.replace(demo, steps=args.steps or demo.steps, eval_records=args.eval_records or demo.eval_records)
     seeds = [int(s) for s in args.seeds.split(",")]
     t0 = time.monotonic()

@@ -78,7 +78,7 @@ class Bench:
     def __init__(self, work: Path, eval_records: int, steps: int, lr: float, *, quick: bool = False):
         self.work = work.resolve()
         # STUDY: the 1,000 prompts its tables were measured on; QUICK: `sopd demo --quick`'s sizes, a smoke run
-        demo = dataclasses.replace(QUICK, more_prompts=0) if quick else STUDY
+        demo = QUICK if quick else STUDY
         self.cfg = dataclasses.replace(demo, steps=steps, lr=lr)
         self.files, self.models = prepare_models(demo, self.work, quiet=True)
         self.root = self.work / "diagnose"

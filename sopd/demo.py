@@ -87,11 +87,12 @@ class DemoConfig:
 
 
 # The smoke test pays for process starts (~10 s of imports each), not for steps: no evaluation
-# during training, and no warm-start stage (its command is the SFT-only stage's with other numbers).
+# during training, no warm-start stage (its command is the SFT-only stage's with other numbers),
+# and no second synth stage for more prompts.
 # The budget the benchmarks' tables at 375 updates were measured at (compare_methods.py,
 # diagnose_transfer.py): the teacher's answers to the 1,000 unlabelled prompts, asked live.
 STUDY = DemoConfig(steps=375, more_prompts=0, eval_every=125, curve_records=48)
-QUICK = DemoConfig(scenes=60, validation=8, student_labelled=16, unlabelled=8, more_prompts=4, labelled_repeat=1, image_size=64,
+QUICK = DemoConfig(scenes=60, validation=8, student_labelled=16, unlabelled=8, more_prompts=0, labelled_repeat=1, image_size=64,
                    teacher_steps=4, warm_steps=0, steps=2, batch_size=4, max_new_tokens=24, eval_records=8,
                    curve_records=0)
 

@@ -34,7 +34,7 @@ DEFAULT_MAX_NEW_TOKENS = 512  # the served teacher's default --max-new-tokens, t
 MAX_IMAGE_PIXELS = 16_777_216  # the served teacher's default bomb guard (`sopd teacher serve --max-image-pixels`)
 
 
-def _generation_eos(model_dir: Path, tokenizer) -> tuple[int, ...]:
+def generation_eos(model_dir: Path, tokenizer) -> tuple[int, ...]:
     """The EOS ids the served teacher stops at (`models.sampling.eos_ids`), read without loading the weights."""
     from transformers import AutoConfig, GenerationConfig
 
@@ -55,7 +55,7 @@ class VllmTeacher:
         self.is_vision, self.image_token_id = info["is_vl"], info["image_token_id"]
         self.processor = load_processor(self.model_dir)
         self.tokenizer = getattr(self.processor, "tokenizer", self.processor)
-        self.eos_ids = _generation_eos(self.model_dir, self.tokenizer)
+        self.eos_ids = generation_eos(self.model_dir, self.tokenizer)
         self.allowed_ids = vllm_engine.allowed_ids(info["vocab_size"], forbidden_answer_ids(self.tokenizer))
         self.llm = vllm_engine.load_llm(self.model_dir, settings, seed=seed, max_images=max_images if self.is_vision else 0,
                                         logprobs_mode="raw_logprobs")

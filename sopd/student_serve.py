@@ -46,6 +46,7 @@ from protocol.flags import add_tls_server_flags
 from protocol.tls import is_loopback
 from protocol.act import ActReply, ActRequest
 from protocol.errors import ErrorCode, ErrorReply, SopdError, from_validation_error
+from sopd import vllm_flags
 from student_worker.policy import PolicyConfig, StudentPolicy
 from teacher_server.batcher import Batcher
 from teacher_server.http import BearerAuth, add_error_handlers
@@ -74,6 +75,8 @@ class StudentServeConfig:
     max_image_bytes: int = 16 << 20  # the image file
     max_image_pixels: int = 16_777_216  # decoded pixels (bomb guard, read from the header)
     threads: int | None = None  # torch intra-op threads of the device thread (None: torch's default)
+    engine: str = "hf"  # hf: batches of one `generate` call (max_batch, max_wait_ms); vllm: vLLM's async engine (sopd/student_vllm.py)
+    vllm: object = None  # models.vllm_engine.VllmSettings of the vllm engine (None: its defaults)
 
 
 class Metrics:
@@ -104,9 +107,14 @@ class StudentService:
                          on_refuse=lambda: self.metrics.requests.labels(code=ErrorCode.OVERLOADED.value).inc(), what="this student server")
 
     async def load(self) -> None:
-        """Load the policy off the event loop (health answers meanwhile), then start the batcher."""
-        policy, self.load_error = await load_off_loop(self.policy_factory, self.config.policy, self.on_load_error)
-        if policy is None:
+        """Load the policy off the event loop (health answers meanwhile), then start the batcher
+        (the vllm engine batches continuously itself: no batcher)."""
+        factory = self.policy_factory if self.config.engine == "hf" else self._vllm_policy
+        policy, self.load_error = await load_off_loop(factory, self.config.policy, self.on_load_error)
+        if policy is None or self.config.engine == "vllm":
+            self.policy = policy
+            if policy is not None:
+                log.info("ready: %s (vLLM)", policy.name)
             return
         # torch.set_num_threads sets the calling thread's count: run it on the device thread itself
         threads = self.config.threads
@@ -120,10 +128,18 @@ class StudentService:
         self.policy = policy
         log.info("ready: %s", policy.name)
 
+    def _vllm_policy(self, config: PolicyConfig):
+        from models.vllm_engine import VllmSettings
+        from sopd.student_vllm import VllmStudentPolicy
+
+        return VllmStudentPolicy(config, self.config.vllm or VllmSettings(), max_image_pixels=self.config.max_image_pixels)
+
     async def stop(self) -> None:
         """Let what is queued finish, then stop (SIGTERM drains through this)."""
         if self.batcher is not None:
             await self.batcher.stop()
+        if self.config.engine == "vllm" and self.policy is not None:
+            self.policy.shutdown()  # the server has answered what was inside: the engine core's process goes
         self.policy = self.batcher = None
 
     def ready_policy(self) -> StudentPolicy:
@@ -150,7 +166,7 @@ class StudentService:
             await asyncio.to_thread(decode_image, req.image, max_pixels=self.config.max_image_pixels, param="image")
             prompt = await asyncio.to_thread(policy.prepare, req.image, req.text)
             queued = time.perf_counter()
-            decision = await batcher.submit(prompt)
+            decision = await (batcher.submit(prompt) if batcher is not None else policy.act(prompt))
         except SopdError as e:
             self.metrics.requests.labels(code=e.code.value).inc()
             raise
@@ -249,6 +265,10 @@ def add_cli(subparsers) -> None:
     p.add_argument("--device", default="auto", help="auto (cuda when available, else cpu), cpu, cuda, cuda:1, ...")
     p.add_argument("--dtype", default="auto", choices=["auto", "float32", "bfloat16", "float16"])
     p.add_argument("--max-new-tokens", type=int, default=256, help="answer budget; above the five-part answer's length (default 256)")
+    p.add_argument("--engine", default="hf", choices=("hf", "vllm"),
+                   help="hf (the default): the requests that arrive together share one generate call (--max-batch, --max-wait-ms); "
+                        "vllm: vLLM's async engine, each request joining the running batch as it arrives (continuous batching; "
+                        "needs vllm: pip install 'sopd[vllm]'; the --vllm-* flags)")
     p.add_argument("--max-batch", type=int, default=8, help="requests per generate call (default 8)")
     p.add_argument("--max-wait-ms", type=float, default=20.0, help="longest a request waits for batch-mates (default 20)")
     p.add_argument("--max-queue", type=int, default=256, metavar="REQUESTS",
@@ -260,6 +280,7 @@ def add_cli(subparsers) -> None:
                    help=f"require this bearer token (all but /healthz, /readyz); default ${auth.STUDENT_TOKEN_FILE_ENV}, "
                         f"else the token in ${auth.STUDENT_TOKEN_ENV}")
     add_tls_server_flags(p)
+    vllm_flags.add_flags(p)
     p.add_argument("--log-level", default="info")
     p.set_defaults(func=serve_main)
 
@@ -281,6 +302,17 @@ def serve_main(args: argparse.Namespace) -> int:
         log.error("%s", why)
         return 2
     config.ssl_certfile, config.ssl_keyfile = args.ssl_certfile, args.ssl_keyfile
+    if args.engine == "vllm":
+        from models.vllm_engine import available
+
+        if not available():
+            log.error("--engine vllm needs vllm: pip install 'sopd[vllm]' (GPU machines), or `make vllm-env` for a CPU venv")
+            return 2
+        try:
+            config.engine, config.vllm = "vllm", vllm_flags.settings_from(args)
+        except ValueError as e:
+            log.error("%s", e)
+            return 2
     if not token and not is_loopback(args.host):
         log.warning("serving on %s without a bearer token: anyone who reaches the port can drive the robot's policy", args.host)
     sock = bind(config.host, config.port)

@@ -17,13 +17,17 @@ Runs in the venv of `make vllm-env` (both engines are there). For each student p
    the on-policy gap right after a push: mean |log q_vllm - log q_trainer| of the sampled tokens.
 3. **SOPD step** (--step-sizes): the real trainer (`student_worker.train.train`, method sopd, a
    local `s` teacher, the same data, seed and batch) once per engine: the medians of its own
-   per-step `rollout_ms`, `sync_ms` and `step_ms` after --warmup steps.
-4. **learning** (--learn-seeds): does SOPD learn alike with either engine? The demo's recipe
-   shortened (sopd, tau auto, the SFT anchor, --learn-steps updates at lr 3e-4) on the `s` student
-   (vLLM's CPU attention refuses the demo's xs student, head_dim 16) and a local `s` teacher,
-   one run per seed and engine; the held-out loss (the divergence on the reference answers of
+   per-step `rollout_ms`, `sync_ms` and `step_ms` after --warmup steps. The engines draw
+   different samples from the same seeds (each its own generator), so their answers differ in
+   length: the step time per answer token is printed beside the step time.
+4. **learning** (--learn-seeds): does SOPD learn alike with either engine? The demo's SOPD
+   settings (sopd, tau auto, the default w, no SFT term, 2 samples a prompt, lr 3e-4) shortened
+   to --learn-steps updates, with every step on the student's own samples (the demo samples on a
+   quarter of them) so that the engine is used at every step; the `s` student (vLLM's CPU
+   attention refuses the demo's xs student, head_dim 16) and a local `s` teacher; one run per
+   seed and engine. Compared: the held-out loss (the divergence on the reference answers of
    held-out scenes, `eval_loss`) after the last update, mean and standard error over the seeds,
-   and the difference in standard errors of the difference.
+   and the paired difference in its standard errors.
 
 Threads: one process, torch's threads are both engines' (vLLM's CPU backend binds them once).
 Prints a markdown table per part and ratio lines `vllm/hf` measured in this run.
@@ -64,14 +68,15 @@ from student_worker.train import train  # noqa: E402
 
 def _parse(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--sizes", nargs="+", default=["s", "wide"], help="student presets for generation and sync")
+    p.add_argument("--sizes", nargs="*", default=["s", "wide"], help="student presets for generation and sync (none: skip)")
     p.add_argument("--prompts", nargs="+", type=int, default=[8, 32, 128], help="prompts per generation call")
     p.add_argument("--new-tokens", type=int, default=160, help="tokens generated per answer")
     p.add_argument("--step-sizes", nargs="*", default=["wide"], help="student presets for the SOPD step part (none: skip)")
     p.add_argument("--steps", type=int, default=3, help="measured SOPD steps per engine")
     p.add_argument("--warmup", type=int, default=1, help="SOPD steps before measuring")
-    p.add_argument("--step-batch", type=int, default=4, help="prompts per SOPD step")
-    p.add_argument("--step-new-tokens", type=int, default=64, help="longest sampled answer in the SOPD step")
+    p.add_argument("--step-batch", type=int, default=2, help="prompts per SOPD step")
+    p.add_argument("--step-samples", type=int, default=4, help="answers sampled per prompt in the SOPD step")
+    p.add_argument("--step-new-tokens", type=int, default=160, help="longest sampled answer in the SOPD step")
     p.add_argument("--learn-seeds", type=int, default=3, help="seeds per engine of the learning part (0: skip)")
     p.add_argument("--learn-steps", type=int, default=30, help="updates per learning run")
     p.add_argument("--memory", type=float, default=0.4, help="--vllm-gpu-memory-utilization (on the CPU: the share of RAM)")
@@ -134,7 +139,8 @@ def generation(args, size: str, data: Path) -> tuple[list[dict], dict]:
 def sopd_step(args, size: str, data: Path, engine: str, out: Path) -> dict:
     cfg = TrainConfig(
         model=str(tiny.cached_tiny("student", size)), teacher=f"local:{tiny.cached_tiny('teacher', 's')}", data=str(data),
-        out=str(out), method="sopd", max_steps=args.warmup + args.steps, batch_size=args.step_batch, samples_per_prompt=1,
+        out=str(out), method="sopd", max_steps=args.warmup + args.steps, batch_size=args.step_batch,
+        samples_per_prompt=args.step_samples,
         max_new_tokens=args.step_new_tokens, lr=1e-5, seed=0, progress=False, keep_last=1, rollout_engine=engine,
         vllm_gpu_memory_utilization=args.memory, vllm_max_model_len=2048,
     )
@@ -154,7 +160,7 @@ def learning_run(args, data: Path, heldout: Path, engine: str, seed: int, out: P
     cfg = TrainConfig(
         model=str(tiny.cached_tiny("student", "s")), teacher=f"local:{tiny.cached_tiny('teacher', 's')}", data=str(data),
         eval_data=str(heldout), eval_answers="reference", out=str(out), method="sopd", max_steps=args.learn_steps,
-        batch_size=4, samples_per_prompt=1, max_new_tokens=32, lr=3e-4, seed=seed, progress=False, keep_last=1,
+        batch_size=4, samples_per_prompt=2, max_new_tokens=32, lr=3e-4, sft_weight=0.0, seed=seed, progress=False, keep_last=1,
         rollout_engine=engine, vllm_gpu_memory_utilization=args.memory, vllm_max_model_len=2048,
     )
     sink = io.StringIO()
@@ -180,29 +186,31 @@ def main(argv=None) -> int:
             rows, info = generation(args, size, data)
             table += rows
             infos.append(info)
-        print(f"\n### Generation: tokens/s, {args.new_tokens} new tokens per answer, {args.dtype}\n")
-        print("| student | prompts | hf (sopd decode loop) | vllm | vllm / hf |")
-        print("|---|---:|---:|---:|---:|")
-        for r in table:
-            print(f"| {r['size']} | {r['prompts']} | {r['hf']:,.1f} | {r['vllm']:,.1f} | {r['vllm'] / r['hf']:.2f}x |")
-        print("\n### Weight sync into vLLM, and the on-policy gap right after it\n")
-        print("| student | parameters | vLLM start-up | sync (median of 3) | gap, mean abs log-prob |")
-        print("|---|---:|---:|---:|---:|")
-        for i in infos:
-            print(f"| {i['size']} | {i['params'] / 1e6:.1f}M | {i['startup_s']:.1f} s | {i['sync_ms']:.0f} ms | {i['gap']:.2e} |")
+        if table:
+            print(f"\n### Generation: tokens/s, {args.new_tokens} new tokens per answer, {args.dtype}\n")
+            print("| student | prompts | hf (sopd decode loop) | vllm | vllm / hf |")
+            print("|---|---:|---:|---:|---:|")
+            for r in table:
+                print(f"| {r['size']} | {r['prompts']} | {r['hf']:,.1f} | {r['vllm']:,.1f} | {r['vllm'] / r['hf']:.2f}x |")
+            print("\n### Weight sync into vLLM, and the on-policy gap right after it\n")
+            print("| student | parameters | vLLM start-up | sync (median of 3) | gap, mean abs log-prob |")
+            print("|---|---:|---:|---:|---:|")
+            for i in infos:
+                print(f"| {i['size']} | {i['params'] / 1e6:.1f}M | {i['startup_s']:.1f} s | {i['sync_ms']:.0f} ms | {i['gap']:.2e} |")
         steps = []
         for size in args.step_sizes:
             for engine in ("hf", "vllm"):
                 steps.append((size, engine, sopd_step(args, size, data, engine, Path(tmp) / f"run-{size}-{engine}")))
         if steps:
-            print(f"\n### SOPD step ({args.step_batch} prompts x 1 sample, <= {args.step_new_tokens} new tokens, "
-                  f"medians of {args.steps} steps after {args.warmup})\n")
-            print("| student | engine | rollout | sync | step | gap (max) |")
-            print("|---|---|---:|---:|---:|---:|")
+            print(f"\n### SOPD step ({args.step_batch} prompts x {args.step_samples} samples, <= {args.step_new_tokens} new "
+                  f"tokens, medians of {args.steps} steps after {args.warmup})\n")
+            print("| student | engine | answer tokens / step | rollout | sync | step | step per answer token | gap (max) |")
+            print("|---|---|---:|---:|---:|---:|---:|---:|")
             for size, engine, m in steps:
                 sync = f"{m['sync_ms']:.0f} ms" if m["sync_ms"] is not None else "-"
                 gap = f"{m['gap']:.1e}" if m["gap"] is not None else "-"
-                print(f"| {size} | {engine} | {m['rollout_ms']:.0f} ms | {sync} | {m['step_ms']:.0f} ms | {gap} |")
+                print(f"| {size} | {engine} | {m['n_tokens']:.0f} | {m['rollout_ms']:.0f} ms | {sync} | {m['step_ms']:.0f} ms | "
+                      f"{m['step_ms'] / m['n_tokens']:.0f} ms | {gap} |")
         learned = {}
         if args.learn_seeds:
             heldout = write_data(Path(tmp) / "heldout", 24, first=1000)
@@ -223,7 +231,10 @@ def main(argv=None) -> int:
         for size in args.step_sizes:
             hf_ms = next(m["step_ms"] for s, e, m in steps if s == size and e == "hf")
             vl_ms = next(m["step_ms"] for s, e, m in steps if s == size and e == "vllm")
-            print(f"RATIO SOPD step {size}: hf/vllm {hf_ms / vl_ms:.2f}x faster with vllm")
+            hf_tok = next(m["n_tokens"] for s, e, m in steps if s == size and e == "hf")
+            vl_tok = next(m["n_tokens"] for s, e, m in steps if s == size and e == "vllm")
+            print(f"RATIO SOPD step {size}: hf/vllm {hf_ms / vl_ms:.2f}x faster with vllm "
+                  f"({(hf_ms / hf_tok) / (vl_ms / vl_tok):.2f}x per answer token: the engines sample different answers)")
     if learned:
         diffs = [a - b for a, b in zip(learned["vllm"], learned["hf"])]
         m, se = mean_se(diffs)

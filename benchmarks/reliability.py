@@ -262,15 +262,14 @@ def zenoh_clients(address: str, clients: int, tally: Tally) -> list[TeacherClien
     return [shared] * clients
 
 
-def run_load(clients: list[TeacherClient], tally: Tally, target: str, *, seconds: float, warmup: float, max_queue: int,
-             pid: int | None) -> LoadResult:
-    """One thread per entry of `clients`, each scoring one request after another for `seconds`
-    through its client; `pid`: the server whose VmRSS is read after `warmup` seconds and at the end."""
-    stop = threading.Event()
+def closed_loop(clients: list[TeacherClient], tally: Tally, stop: threading.Event, first: int = 0) -> tuple[Counter, list[threading.Thread]]:
+    """One thread per entry of `clients`, each scoring one request after another through its
+    client until `stop`; -> (calls answered / given up, the threads). `first`: the first client's
+    number (each client's request is its own)."""
     done = Counter()
 
     def client(i: int) -> None:
-        req = score_request(i)
+        req = score_request(first + i)
         while not stop.is_set():
             try:
                 clients[i].score_request(req)
@@ -283,11 +282,10 @@ def run_load(clients: list[TeacherClient], tally: Tally, target: str, *, seconds
     threads = [threading.Thread(target=client, args=(i,), daemon=True) for i in range(len(clients))]
     for t in threads:
         t.start()
-    time.sleep(min(warmup, seconds))
-    warm = rss_mb(pid) if pid else None
-    time.sleep(max(0.0, seconds - warmup))
-    end = rss_mb(pid) if pid else None
-    stop.set()
+    return done, threads
+
+
+def _joined(threads: list[threading.Thread], clients: list[TeacherClient], target: str) -> None:
     for t in threads:
         t.join(timeout=90)  # a call in flight ends within its deadline
     if any(t.is_alive() for t in threads):
@@ -295,11 +293,78 @@ def run_load(clients: list[TeacherClient], tally: Tally, target: str, *, seconds
     for c in {id(c): c for c in clients}.values():
         c.close()
 
-    def pct(xs: list[float], q: float) -> float | None:
-        return 1e3 * statistics.quantiles(xs, n=100, method="inclusive")[q - 1] if len(xs) >= 2 else (1e3 * xs[0] if xs else None)
 
-    return LoadResult(target, len(clients), seconds, max_queue, dict(tally.outcomes), pct(tally.answered, 50), pct(tally.answered, 99),
-                      pct(tally.refused, 99), done["requests"], done["gave_up"], warm, end)
+def _pct(xs: list[float], q: int) -> float | None:
+    return 1e3 * statistics.quantiles(xs, n=100, method="inclusive")[q - 1] if len(xs) >= 2 else (1e3 * xs[0] if xs else None)
+
+
+def run_load(clients: list[TeacherClient], tally: Tally, target: str, *, seconds: float, warmup: float, max_queue: int,
+             pid: int | None) -> LoadResult:
+    """`closed_loop` in this process for `seconds`; `pid`: the server whose VmRSS is read after
+    `warmup` seconds and at the end."""
+    stop = threading.Event()
+    done, threads = closed_loop(clients, tally, stop)
+    time.sleep(min(warmup, seconds))
+    warm = rss_mb(pid) if pid else None
+    time.sleep(max(0.0, seconds - warmup))
+    end = rss_mb(pid) if pid else None
+    stop.set()
+    _joined(threads, clients, target)
+    return LoadResult(target, len(clients), seconds, max_queue, dict(tally.outcomes), _pct(tally.answered, 50), _pct(tally.answered, 99),
+                      _pct(tally.refused, 99), done["requests"], done["gave_up"], warm, end)
+
+
+MAKERS = {"http": lambda where, n, tally: http_clients(where, n, tally), "zenoh": lambda where, n, tally: zenoh_clients(where, n, tally)}
+CLIENTS_PER_PROCESS = 16  # 128 client threads in one Python process tripled the latencies they measured (the GIL), not the server's
+
+
+def _load_worker(kind: str, where: str, n: int, first: int, go, results) -> None:
+    """A load process: `n` clients (numbered from `first`) that run from `go` until `go` clears."""
+    tally = Tally()
+    clients = MAKERS[kind](where, n, tally)
+    results.put("ready")
+    go.wait()
+    stop = threading.Event()
+    done, threads = closed_loop(clients, tally, stop, first)
+    while go.is_set():
+        time.sleep(0.05)
+    stop.set()
+    _joined(threads, clients, "a load process")
+    results.put((dict(tally.outcomes), tally.answered, tally.refused, dict(done)))
+
+
+def run_load_spread(kind: str, where: str, n: int, target: str, *, seconds: float, warmup: float, max_queue: int,
+                    pid: int | None) -> LoadResult:
+    """`n` closed-loop clients spread over processes of `CLIENTS_PER_PROCESS` (as separate students
+    are), `kind` "http" (a client each) or "zenoh" (a client per process), for `seconds`."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    go, results = ctx.Event(), ctx.Queue()
+    sizes = [min(CLIENTS_PER_PROCESS, n - i) for i in range(0, n, CLIENTS_PER_PROCESS)]
+    procs = [ctx.Process(target=_load_worker, args=(kind, where, k, sum(sizes[:j]), go, results), daemon=True) for j, k in enumerate(sizes)]
+    for p in procs:
+        p.start()
+    for _ in procs:
+        if results.get(timeout=120) != "ready":
+            raise RuntimeError(f"{target}: a load process failed to start")
+    go.set()
+    time.sleep(min(warmup, seconds))
+    warm = rss_mb(pid) if pid else None
+    time.sleep(max(0.0, seconds - warmup))
+    end = rss_mb(pid) if pid else None
+    go.clear()
+    outcomes, answered, refused, done = Counter(), [], [], Counter()
+    for _ in procs:
+        o, a, r, d = results.get(timeout=180)
+        outcomes.update(o)
+        answered += a
+        refused += r
+        done.update(d)
+    for p in procs:
+        p.join(timeout=30)
+    return LoadResult(target, n, seconds, max_queue, dict(outcomes), _pct(answered, 50), _pct(answered, 99), _pct(refused, 99),
+                      done["requests"], done["gave_up"], warm, end)
 
 
 def load_scenarios(teacher: Path, logs: Path, *, clients: list[int], seconds: float, warmup: float, max_queue: int,
@@ -310,19 +375,18 @@ def load_scenarios(teacher: Path, logs: Path, *, clients: list[int], seconds: fl
     with Replicas(teacher, logs, args=("--max-queue", str(max_queue))) as pool:
         pool.start("r0", http=True)
 
-        def measure(make, where: str, target: str, n: int) -> None:
-            tally = Tally()
-            r = run_load(make(where, n, tally), tally, target, seconds=seconds, warmup=warmup, max_queue=max_queue, pid=pool.procs["r0"].pid)
+        def measure(kind: str, where: str, target: str, n: int) -> None:
+            r = run_load_spread(kind, where, n, target, seconds=seconds, warmup=warmup, max_queue=max_queue, pid=pool.procs["r0"].pid)
             say(f"{target}, {n} clients: {r.outcomes}, p50 {_ms(r.p50_ms)} ms, p99 {_ms(r.p99_ms)} ms, refusal p99 {_ms(r.refusal_p99_ms)} ms, "
                 f"drain {_ms(r.drain_ms)} ms, RSS {r.rss_warm_mb:.0f} -> {r.rss_end_mb:.0f} MiB")
             out.append(r)
 
         for n in clients:
-            measure(http_clients, pool.urls["r0"], "HTTP, 1 replica", n)
+            measure("http", pool.urls["r0"], "HTTP, 1 replica", n)
         # the zenoh runs see only r0 at first: the second replica starts after
-        measure(zenoh_clients, pool.address, "zenoh, 1 replica", max(clients))
+        measure("zenoh", pool.address, "zenoh, 1 replica", max(clients))
         pool.start("r1")
-        measure(zenoh_clients, pool.address, "zenoh, 2 replicas", max(clients))
+        measure("zenoh", pool.address, "zenoh, 2 replicas", max(clients))
         say(f"replicas stopped: exit codes {pool.close()}")
     return out
 
@@ -337,9 +401,7 @@ def determinism_cost(teacher: Path, logs: Path, *, clients: int, seconds: float,
     for target, extra in (("HTTP, default", ()), ("HTTP, --deterministic", ("--deterministic",))):
         with teacher_process(teacher, args=("--device", "cpu", "--max-queue", str(4 * clients), *extra), env=ENV,
                              log=logs / f"{target.split()[-1].strip('-')}.log") as url:
-            tally = Tally()
-            r = run_load(http_clients(url, clients, tally), tally, target, seconds=seconds, warmup=min(2.0, seconds / 2),
-                         max_queue=4 * clients, pid=None)
+            r = run_load_spread("http", url, clients, target, seconds=seconds, warmup=min(2.0, seconds / 2), max_queue=4 * clients, pid=None)
         say(f"{target}, {clients} clients: {r.outcomes.get('200', 0)} answered, p50 {_ms(r.p50_ms)} ms")
         out.append(r)
     return out
@@ -665,8 +727,9 @@ def report(args: argparse.Namespace, loads: list[LoadResult], fault: FaultResult
         "",
         "Each client scores one request after another through a `TeacherClient` with the client's own retry policy "
         "(jittered exponential back-off that honours `retry_after_s`, retries spread over replicas, a 60 s deadline per "
-        "call); every try is counted through its `on_try` hook. Over HTTP each client has its own connection; over zenoh "
-        "they share one client (one session), which sends each try to the replica with the fewest outstanding requests. "
+        f"call); every try is counted through its `on_try` hook. The clients run {CLIENTS_PER_PROCESS} to a process, as "
+        "separate students would. Over HTTP each client has its own connection; over zenoh those of a process share one "
+        "client (one session), which sends each try to the replica with the fewest outstanding requests. "
         "\"Anything else\" is another status, a 503 without Retry-After or a try that got no reply: it must be 0. "
         "p50/p99: answered tries, client side; queue drain: the time the replica takes to work off a full queue at the "
         f"rate it answered in that run ({args.max_queue} requests). RSS: the first replica's VmRSS after {args.warmup:g} s "

@@ -60,6 +60,9 @@ def _parse() -> argparse.Namespace:
     p.add_argument("--ks", type=int, nargs="+", default=[20, 64], help="top-k of the stores whose size is measured; the first is trained with")
     p.add_argument("--size", default="xs", choices=["xs", "s", "m"], help="tiny model sizes (xs: the demo's)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--demo", type=Path, default=None, metavar="DIR",
+                   help="a finished `sopd demo` folder: its teacher (served), warm start, SOPD data and teacher store instead of the "
+                        "tiny synthetic set, and only the SOPD pair (the demo's SOPD stage, side by side with and without the store)")
     p.add_argument("--cache-dir", type=Path, default=None, help="where the tiny models are built and reused (default ~/.cache/sopd/bench-models; 'tmp' = a fresh temp dir)")
     return p.parse_args()
 
@@ -69,7 +72,7 @@ if ARGS is not None:  # before torch is imported: one OpenMP thread for the trai
     os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from models.tiny import cached_tiny  # noqa: E402
-from sopd.score_store import score_store  # noqa: E402
+from sopd.score_store import FillSummary, score_store  # noqa: E402
 from step_time import teacher_counters  # noqa: E402
 from student_worker.config import TrainConfig  # noqa: E402
 from student_worker.metrics import read_jsonl  # noqa: E402
@@ -116,33 +119,52 @@ def merge(rounds: list[dict]) -> dict:
 
 def main(args: argparse.Namespace) -> int:
     load0 = os.getloadavg()[0]
-    teacher_dir = cached_tiny("teacher", args.size, "tiny", 0, args.cache_dir)
-    student_dir = cached_tiny("student", args.size, "tiny", 0, args.cache_dir)
+    if args.demo is not None:
+        from sopd.stages import model_of
+
+        teacher_dir, student_dir = model_of(args.demo / "runs" / "teacher"), model_of(args.demo / "runs" / "warm")
+        (demo_store,) = sorted(args.demo.glob("data/sopd*/teacher.store"))[-1:]  # the demo's SOPD data holds it
+    else:
+        teacher_dir = cached_tiny("teacher", args.size, "tiny", 0, args.cache_dir)
+        student_dir = cached_tiny("student", args.size, "tiny", 0, args.cache_dir)
     env = {"OMP_NUM_THREADS": "1"}
     with tempfile.TemporaryDirectory(prefix="sopd-store-bench-") as tmp, teacher_process(teacher_dir, env=env) as url:
         work = Path(tmp)
-        synthesize(work / "data", n=max(2, math.ceil(args.records / 0.8)), size=112, seed=args.seed, balance="uniform")
-        lines = (work / "data" / "train.jsonl").read_text().splitlines()[: args.records]
-        data = work / "data" / "labelled.jsonl"
-        data.write_text("\n".join(lines) + "\n")
         stores = {}
-        for k in args.ks:
-            cpu0, t0 = teacher_counters(url)[0], time.perf_counter()
-            path, summary = score_store(url, data, work / f"store-k{k}", top_k=k, workers=8)
-            stores[k] = (path, summary, time.perf_counter() - t0, teacher_counters(url)[0] - cpu0)
-        store = stores[args.ks[0]][0]
+        if args.demo is not None:  # the demo's own store, filled when its labels were written
+            from student_worker.teacher_store import TeacherStore
+
+            held = TeacherStore(demo_store)
+            data = demo_store.parent
+            stores[held.header.top_k] = (demo_store, FillSummary(scored=len(held), positions=held.positions, bytes=held.bytes),
+                                         float("nan"), float("nan"))
+        else:
+            synthesize(work / "data", n=max(2, math.ceil(args.records / 0.8)), size=112, seed=args.seed, balance="uniform")
+            lines = (work / "data" / "train.jsonl").read_text().splitlines()[: args.records]
+            data = work / "data" / "labelled.jsonl"
+            data.write_text("\n".join(lines) + "\n")
+            for k in args.ks:
+                cpu0, t0 = teacher_counters(url)[0], time.perf_counter()
+                path, summary = score_store(url, data, work / f"store-k{k}", top_k=k, workers=8)
+                stores[k] = (path, summary, time.perf_counter() - t0, teacher_counters(url)[0] - cpu0)
+        store = next(iter(stores.values()))[0]
         plans = [("kd, live teacher", dict(teacher=True, store=None, sopd=False)),
                  ("kd, from the store (no teacher)", dict(teacher=False, store=store, sopd=False)),
                  ("SOPD (demo recipe), live teacher", dict(teacher=True, store=None, sopd=True)),
                  ("SOPD (demo recipe), store + live teacher", dict(teacher=True, store=store, sopd=True))]
+        if args.demo is not None:  # its SOPD stage's recipe only (kd is not what the demo runs)
+            plans = plans[2:]
         done: dict[str, list[dict]] = {name: [] for name, _ in plans}
         for _ in range(args.rounds):  # interleaved, so a change in the machine's load falls on both sides
             for name, kw in plans:
                 done[name].append(run(args, name, student_dir, data, work, url, **kw))
         runs = [merge(done[name]) for name, _ in plans]
+    pairs = list(zip(runs[::2], runs[1::2]))  # (live, stored) of each recipe
     agree = all(len(a["losses"]) == len(b["losses"]) and all(math.isclose(x, y, rel_tol=1e-3) for x, y in zip(a["losses"], b["losses"]))
-                for a, b in ((runs[0], runs[1]), (runs[2], runs[3])))
-    print(f"The teacher store: {args.records} labelled navigation scenes (112x112), tiny teacher and student {args.size}, "
+                for a, b in pairs)
+    where = (f"the demo in {args.demo} (its teacher, warm start, SOPD data and store)" if args.demo is not None else
+             f"{args.records} labelled navigation scenes (112x112), tiny teacher and student {args.size}")
+    print(f"The teacher store: {where}, "
           f"batch {args.batch_size}, {args.warmup} + {args.steps} steps a run, {args.rounds} rounds, SOPD {args.samples} samples a prompt, "
           f"max_new_tokens {args.max_new_tokens}; trainer and teacher one torch thread each; load average {load0:.1f} at start\n")
     print("| store | answers | answer tokens | bytes | bytes per answer token | fill s | teacher CPU s to fill |")
@@ -154,14 +176,15 @@ def main(args: argparse.Namespace) -> int:
     for r in runs:
         own = f"{r['own_ms']:.0f} ({r['n_own']})" if r["n_own"] else "-"
         print(f"| {r['name']} | {r['ref_ms']:.0f} ({r['n_ref']}) | {own} | {r['live']} | {r['stored']} | {r['teacher_cpu_s']:.1f} | {r['wall_s']:.1f} |")
-    k0 = stores[args.ks[0]][1]
-    print(f"\nSUMMARY teacher_store: reference steps {runs[0]['ref_ms']:.0f} -> {runs[1]['ref_ms']:.0f} ms (kd, "
-          f"{runs[1]['ref_ms'] / runs[0]['ref_ms']:.2f}x), {runs[2]['ref_ms']:.0f} -> {runs[3]['ref_ms']:.0f} ms (SOPD, "
-          f"{runs[3]['ref_ms'] / runs[2]['ref_ms']:.2f}x); teacher CPU per run {runs[0]['teacher_cpu_s']:.1f} -> "
-          f"{runs[1]['teacher_cpu_s']:.1f} s (kd), {runs[2]['teacher_cpu_s']:.1f} -> {runs[3]['teacher_cpu_s']:.1f} s (SOPD), "
-          f"against {stores[args.ks[0]][3]:.1f} s to fill the store once; "
+    k0, (_, s0, _, fill_cpu) = next(iter(stores.items()))
+    recipes = ("kd", "SOPD") if args.demo is None else ("SOPD",)
+    print(f"\nSUMMARY teacher_store: reference steps "
+          + ", ".join(f"{a['ref_ms']:.0f} -> {b['ref_ms']:.0f} ms ({r}, {b['ref_ms'] / a['ref_ms']:.2f}x)" for r, (a, b) in zip(recipes, pairs))
+          + "; run wall " + ", ".join(f"{a['wall_s']:.0f} -> {b['wall_s']:.0f} s ({r})" for r, (a, b) in zip(recipes, pairs))
+          + "; teacher CPU per run " + ", ".join(f"{a['teacher_cpu_s']:.1f} -> {b['teacher_cpu_s']:.1f} s ({r})" for r, (a, b) in zip(recipes, pairs))
+          + f", against {fill_cpu:.1f} s to fill the store once; "
           + ", ".join(f"k {k}: {s.bytes / s.positions:.0f} bytes per answer token" for k, (_, s, _, _) in stores.items())
-          + f" (k {args.ks[0]}: {k0.positions} tokens); losses agree: {agree}")
+          + f" (k {k0}: {s0.positions} tokens); losses agree: {agree}")
     return 0 if agree else 1
 
 

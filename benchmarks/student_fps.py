@@ -23,7 +23,12 @@ What is measured
   token at least one read of the language model's weights at the measured bandwidth, with the
   answer's length in the real Qwen vocabulary. A bound, not a measurement: real kernels do worse.
 
-Run: `.venv/bin/python benchmarks/student_fps.py [--size s] [--requests 16] [--concurrency 1 4 8] [--write docs/RESULTS.md]`
+- Engines (`--engines hf vllm`): the same frames through `sopd student serve --engine hf` (whole
+  batches of one `generate` call) and then `--engine vllm` (vLLM's async engine, continuous
+  batching), each server started, warmed up and measured in turn, in one run.
+
+Run: `.venv/bin/python benchmarks/student_fps.py [--size s] [--requests 16] [--concurrency 1 4 8] [--write docs/RESULTS.md]`;
+both engines: `.venv-vllm/bin/python benchmarks/student_fps.py --engines hf vllm` (the venv of `make vllm-env`)
 """
 
 from __future__ import annotations
@@ -146,7 +151,12 @@ def bound_3b(prompt_tokens: int, image_tokens: int, answer_tokens: int, flops: f
 
 def _parse(argv) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--size", default="s", choices=["xs", "s", "m"], help="tiny student size (s = ~4M parameters)")
+    ap.add_argument("--size", default="s", choices=["xs", "s", "m", "wide"],
+                    help="tiny student size (s = ~4M parameters; wide = Qwen2.5-VL-3B's text widths, 4 layers, 312M)")
+    ap.add_argument("--engines", nargs="+", default=["hf"], choices=["hf", "vllm"],
+                    help="serving engines, measured one after the other on the same frames: hf (batches of one generate call) "
+                         "and/or vllm (vLLM's async engine, continuous batching; needs vllm, and a size other than xs)")
+    ap.add_argument("--vllm-memory", type=float, default=0.15, help="vllm: the engine's share of RAM on the CPU (GPU memory on a GPU)")
     ap.add_argument("--image-size", type=int, default=448, help="side of the square frame (448: 256 image tokens for Qwen2.5-VL)")
     ap.add_argument("--requests", type=int, default=16, help="frames per load level")
     ap.add_argument("--concurrency", type=int, nargs="+", default=[1, 4, 8], help="clients in flight; the first is the batch-1 row")
@@ -186,26 +196,47 @@ def main(argv: list[str] | None = None) -> int:
     qwen_answer_tokens = len(build_tokenizer("student", "qwen")(reference, add_special_tokens=False)["input_ids"]) + 1
 
     token = "bench-token"
-    config = StudentServeConfig(PolicyConfig(str(model), dtype="float32", max_new_tokens=answer_tokens), port=0, token=token,
-                                max_batch=args.max_batch, max_wait_ms=args.max_wait_ms, threads=args.threads)
-    loads = []
-    with background_server(config) as server:
-        measure(server.url, token, image, requests=2, concurrency=1)  # warm-up
-        for c in args.concurrency:
-            loads.append(measure(server.url, token, image, requests=max(args.requests, c), concurrency=c))
-            load = loads[-1]
-            print(f"concurrency {c}: {load.fps:.2f} FPS, median {statistics.median(load.latencies):.3f} s", file=sys.stderr)
+    by_engine: dict[str, list[Load]] = {}
+    for engine in args.engines:
+        vllm = None
+        if engine == "vllm":
+            from models.vllm_engine import VllmSettings
+
+            vllm = VllmSettings(gpu_memory_utilization=args.vllm_memory, max_model_len=prompt.length + answer_tokens + 64, dtype="float32")
+        config = StudentServeConfig(PolicyConfig(str(model), dtype="float32", max_new_tokens=answer_tokens), port=0, token=token,
+                                    max_batch=args.max_batch, max_wait_ms=args.max_wait_ms, threads=args.threads, engine=engine, vllm=vllm)
+        loads = by_engine[engine] = []
+        with background_server(config, ready_timeout=600) as server:
+            measure(server.url, token, image, requests=2, concurrency=1)  # warm-up
+            for c in args.concurrency:
+                loads.append(measure(server.url, token, image, requests=max(args.requests, c), concurrency=c))
+                load = loads[-1]
+                print(f"{engine} concurrency {c}: {load.fps:.2f} FPS, median {statistics.median(load.latencies):.3f} s", file=sys.stderr)
+    loads = by_engine.get("hf") or by_engine[args.engines[0]]  # the narrative's rows
+    narrated = "hf" if "hf" in by_engine else args.engines[0]
     flops, bandwidth = cpu_roofline(args.threads)
     load_avg = os.getloadavg()[0]  # the cores are shared: a busy machine slows every row
     prefill, decode = bound_3b(prompt.length, image_tokens, qwen_answer_tokens, flops, bandwidth)
     lm_bytes = (QWEN25_VL_3B["params"] - QWEN25_VL_3B["vision_params"]) * QWEN25_VL_3B["bytes_per_param"]
     implied_bandwidth = qwen_answer_tokens * lm_bytes / PAPER_LATENCY_S  # ignoring prefill: a lower bound too
 
-    rows = ["| load | FPS | latency median (s) | p90 (s) | mean batch | generate per batch (s) |", "|---|---:|---:|---:|---:|---:|"]
-    for load in loads:
-        rows.append(f"| {load.concurrency} client{'s' if load.concurrency > 1 else ''} | {load.fps:.2f} | {statistics.median(load.latencies):.3f} "
-                    f"| {load.percentile(0.9):.3f} | {statistics.mean(load.batch_sizes):.1f} | {statistics.median(load.compute_ms) / 1e3:.3f} |")
-    rows.append(f"| paper: 3B student on the Scout Mini | {PAPER_FPS} | {PAPER_LATENCY_S} | | | |")
+    rows = ["| engine | load | FPS | latency median (s) | p90 (s) | mean batch | generation per request (s) |",
+            "|---|---|---:|---:|---:|---:|---:|"]
+    for engine, engine_loads in by_engine.items():
+        for load in engine_loads:
+            rows.append(f"| {engine} | {load.concurrency} client{'s' if load.concurrency > 1 else ''} | {load.fps:.2f} "
+                        f"| {statistics.median(load.latencies):.3f} | {load.percentile(0.9):.3f} | {statistics.mean(load.batch_sizes):.1f} "
+                        f"| {statistics.median(load.compute_ms) / 1e3:.3f} |")
+    rows.append(f"| paper: 3B student on the Scout Mini | | {PAPER_FPS} | {PAPER_LATENCY_S} | | | |")
+    side = []
+    if len(by_engine) == 2:
+        hf_loads, vllm_loads = by_engine["hf"], by_engine["vllm"]
+        side = ["", "- Side by side, the same frames, one engine after the other: " + "; ".join(
+            f"{a.concurrency} client{'s' if a.concurrency > 1 else ''} vllm/hf {b.fps / a.fps:.2f}x FPS, "
+            f"{statistics.median(b.latencies) / statistics.median(a.latencies):.2f}x median latency"
+            for a, b in zip(hf_loads, vllm_loads)) + ". `mean batch` is, for hf, the requests in its generate call; for "
+            "vllm, the requests inside the engine when the frame went in (continuous batching: a frame joins the running "
+            "batch at the next step instead of waiting for the batch to end)."]
     one = loads[0]
     best = max(loads, key=lambda x: x.fps)
     frame_3b = prefill + decode
@@ -217,17 +248,18 @@ def main(argv: list[str] | None = None) -> int:
         f"{n_params / 1e6:.1f}M parameters, float32), one {args.image_size}x{args.image_size} corridor frame per request "
         f"({image_tokens} image tokens, {prompt.length} prompt tokens), {answer_tokens} answer tokens per frame "
         f"(the reference answer's length in the tiny vocabulary, + EOS), `--max-batch {args.max_batch} --max-wait-ms "
-        f"{args.max_wait_ms:g}`, {args.requests} frames per row, load average {load_avg:.1f} at the end. Latency is the "
+        f"{args.max_wait_ms:g}` (hf), {args.requests} frames per row, load average {load_avg:.1f} at the end. Latency is the "
         "client's: image in -> parsed action out.",
         "",
         *rows,
+        *side,
         "",
         f"- Batch 1: {one.fps:.2f} FPS, {statistics.median(one.latencies):.2f} s per frame; under load "
         f"{best.fps:.2f} FPS at {best.concurrency} clients ({best.fps / one.fps:.1f}x), the latency rising to "
-        f"{statistics.median(best.latencies):.2f} s: batching buys throughput, not latency. A frame that arrives while a "
-        "batch generates waits for it to finish (the batcher forms whole batches; there is no continuous batching), so "
-        "under load a frame takes about two batches' time. A robot acting on each frame as it comes is bound by the "
-        "batch-1 row.",
+        f"{statistics.median(best.latencies):.2f} s ({narrated} engine): batching buys throughput, not latency. With the hf "
+        "engine a frame that arrives while a batch generates waits for it to finish (the batcher forms whole batches), so "
+        "under load a frame takes about two batches' time; `--engine vllm` batches continuously. A robot acting on each "
+        "frame as it comes is bound by the batch-1 row.",
         f"- These figures are the serving path with a model {QWEN25_VL_3B['params'] / n_params:,.0f} times smaller than the paper's. "
         f"At batch 1 the server adds {statistics.median(one.latencies) - statistics.median(one.compute_ms) / 1e3:.2f} s to the "
         "generation (latency minus the reply's `compute_ms`); the rest is Hugging Face `generate`, one step per answer "
@@ -246,6 +278,9 @@ def main(argv: list[str] | None = None) -> int:
     print(text)
     print(f"SUMMARY student_fps batch1_fps={one.fps:.3f} batch1_latency_s={statistics.median(one.latencies):.3f} "
           f"best_fps={best.fps:.3f} best_concurrency={best.concurrency} bound_3b_frame_s={frame_3b:.1f}")
+    for engine, engine_loads in by_engine.items():
+        print(f"SUMMARY student_fps engine={engine} " + " ".join(
+            f"c{x.concurrency}_fps={x.fps:.3f} c{x.concurrency}_latency_s={statistics.median(x.latencies):.3f}" for x in engine_loads))
     if args.write:
         write_section(args.write, text, BEGIN, END)
         print(f"-> {args.write}")

@@ -66,10 +66,12 @@ $(VLLM_STAMP): pyproject.toml deploy/vllm/requirements-cpu.txt
 vllm-env: $(VLLM_STAMP)
 	@echo "vLLM venv ready: $(VLLM_PY)"
 
-# The tests that need vLLM (marked vllm; skipped elsewhere, never counted): one engine start-up
-# per module, in the vLLM venv, the engine kept in this process.
+# The tests that need vLLM (marked vllm; deselected elsewhere, never counted), in the vLLM venv,
+# the engine kept in the test's process; then sopd's own decode loop under that venv's older
+# transformers, which the engine benchmark compares vLLM with.
 test-vllm: $(VLLM_STAMP)
 	VLLM_ENABLE_V1_MULTIPROCESSING=0 $(VLLM_PY) -m pytest -q -m vllm
+	$(VLLM_PY) -m pytest -q tests/test_decode.py tests/test_engine_shared_prompt.py
 
 clean:
 	rm -rf $(VENV) $(VLLM_VENV) .pytest_cache build *.egg-info

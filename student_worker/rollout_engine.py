@@ -97,7 +97,8 @@ class VllmEngine:
     def __init__(self, model_dir: str, settings: vllm_engine.VllmSettings, *, hf, processor, sampling: SamplingConfig,
                  seed: int, device: torch.device, sync_every: int = 1, frozen_vision: bool = False):
         tokenizer = getattr(processor, "tokenizer", processor)
-        self.image_token_id = tokenizer.convert_tokens_to_ids("<|image_pad|>") if hasattr(processor, "image_processor") else None
+        self.image_processor = getattr(processor, "image_processor", None)  # vLLM resizes differently: resize first
+        self.image_token_id = tokenizer.convert_tokens_to_ids("<|image_pad|>") if self.image_processor is not None else None
         rows = hf.get_output_embeddings().weight.shape[0]
         self.allowed = vllm_engine.allowed_ids(rows, sampling.suppress_ids)
         self.sync_every, self.frozen_vision = sync_every, frozen_vision
@@ -110,7 +111,7 @@ class VllmEngine:
         requests, params = [], []
         for prompt, seed in zip(prompts, seeds):
             images = [load_image(b) for b in prompt.image_bytes]
-            request = vllm_engine.vllm_prompt(prompt.input_ids.tolist(), images, self.image_token_id)
+            request = vllm_engine.vllm_prompt(prompt.input_ids.tolist(), images, self.image_token_id, self.image_processor)
             for j in range(sampling.n):
                 requests.append(request)
                 params.append(vllm_engine.sampling_params(

@@ -98,4 +98,4 @@ def test_answers_follow_the_trainers_sampling_settings(engine_setup):
         mine = processed_logprobs(answer_logits(hf, batch), batch.targets, heavy.suppress_ids, heavy.temperature)
     theirs = torch.tensor([lp for lps in together.logprobs for lp in lps for lp in lp])
     assert theirs.shape[0] == sum(len(a) for a in flat)
-    assert float((mine - theirs).abs().mean()) < 1e-3 and float((mine - theirs).abs().max()) < 1e-2
+    assert float((mine - theirs).abs().max()) < 1e-3  # images resized as the trainer's processor does (some are)

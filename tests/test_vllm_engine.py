@@ -99,3 +99,15 @@ def test_answers_follow_the_trainers_sampling_settings(engine_setup):
     theirs = torch.tensor([lp for lps in together.logprobs for lp in lps for lp in lp])
     assert theirs.shape[0] == sum(len(a) for a in flat)
     assert float((mine - theirs).abs().max()) < 1e-3  # images resized as the trainer's processor does (some are)
+
+
+def test_a_batch_larger_than_one_steps_token_budget(engine_setup):
+    """400 seeded samples of ~40-token prompts exceed a scheduler step's token budget. With chunked
+    prefill vLLM rewinds the generator of a request prefilled in part, which a CPU generator
+    cannot do ("CPU Generator does not use offset"); whole prompts only, every sample is drawn."""
+    engine, hf, processor, sampling, prompts = engine_setup
+    one = dataclasses.replace(sampling, n=1, max_new_tokens=1)
+    out = engine.generate(hf, prompts * 50, one, list(range(400)))
+    assert len(out.answers) == 400 and all(len(a) == 1 and len(a[0]) == 1 for a in out.answers)
+    again = engine.generate(hf, prompts[:1], one, [8])  # request 8 was prompt 0 with seed 8
+    assert again.answers[0] == out.answers[8]

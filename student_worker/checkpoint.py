@@ -49,6 +49,7 @@ from student_worker import distributed as dist_utils
 STATE_FILE = "trainer_state.json"
 MANIFEST = "manifest.json"
 LATEST = "latest"
+MERGED = "merged"  # a LoRA checkpoint's whole student, adapters merged (`_write_merged`)
 
 
 class CheckpointError(RuntimeError):
@@ -180,12 +181,25 @@ def _write_files(tmp: Path, info, model, model_sd, optim_sd, scheduler, trainer_
         model.save_pretrained(tmp / "model", **save_kwargs)
         if processor is not None:
             processor.save_pretrained(tmp / "model")
+        if hasattr(model, "peft_config") and model_sd is None:
+            _write_merged(tmp / MERGED, model, processor)
         torch.save(optim_sd, tmp / "optimizer.pt")
         torch.save(scheduler.state_dict(), tmp / "scheduler.pt")
         config.save(tmp / "config.yaml", command)
         # "manifest" tells a resume that a missing manifest means a partial checkpoint, not an old one
         state = {**trainer_state, "step": step, "world_size": info.world_size, "saved_at": time.time(), "manifest": MANIFEST}
         (tmp / STATE_FILE).write_text(json.dumps(state, indent=2) + "\n")
+
+
+def _write_merged(folder: Path, model, processor) -> None:
+    """A LoRA checkpoint's `model/` holds the adapter only (what a resume reads), which neither
+    `LLM(DIR)` nor `sopd student serve` loads; `merged/` is the whole student, each base weight
+    plus its adapter's update, under the Hugging Face names: a model folder vLLM serves as it is."""
+    from student_worker.student import hf_weights
+
+    model.get_base_model().save_pretrained(folder, state_dict=dict(hf_weights(model)))
+    if processor is not None:
+        processor.save_pretrained(folder)
 
 
 def _commit(out: Path, tmp: Path, final: Path) -> None:

@@ -27,6 +27,7 @@ import torch
 from models import vllm_engine
 from models.sampling import mix_seed
 from student_worker.rollout import SamplingConfig, StudentPrompt, generate, load_image
+from student_worker.student import hf_weights
 
 @dataclass
 class Rollouts:
@@ -54,39 +55,6 @@ class HFEngine:
 def sample_seed(seed: int, j: int) -> int:
     """The vLLM request seed of sample j of the prompt whose rollout seed is `seed`."""
     return mix_seed(seed, j, 0x766C6C6D) % (2**63)
-
-
-def _lora_deltas(hf) -> dict[str, torch.Tensor]:
-    """A PEFT model's adapter updates (B A * scale, every active adapter), by the state-dict name
-    of the base weight each one adds to. Computed beside the base weights, never merged into them:
-    a merge and unmerge per sync would leave float drift in weights that must stay frozen."""
-    deltas = {}
-    for name, module in hf.named_modules():
-        if hasattr(module, "get_delta_weight") and hasattr(module, "base_layer"):
-            active = [a for a in module.active_adapters if a in getattr(module, "lora_A", {})]
-            if active:
-                deltas[f"{name}.base_layer.weight"] = sum(module.get_delta_weight(a) for a in active)
-    return deltas
-
-
-def hf_weights(hf, *, skip_frozen_vision: bool = False) -> Iterator[tuple[str, torch.Tensor]]:
-    """The model's weights under the names of its Hugging Face checkpoint, one tensor at a time:
-    a PEFT model's base weights with its adapters' updates added, FSDP's shards gathered
-    (`full_tensor`). skip_frozen_vision: leave out the vision tower's (they never change)."""
-    peft = hasattr(hf, "peft_config")
-    deltas = _lora_deltas(hf) if peft else {}
-    for name, tensor in hf.state_dict().items():
-        if peft:
-            if "lora_" in name or ".modules_to_save." in name:
-                continue
-            if name in deltas:
-                tensor = tensor + deltas[name]
-            name = name.removeprefix("base_model.model.").replace(".base_layer.", ".")
-        if skip_frozen_vision and ".visual." in f".{name}":
-            continue
-        if hasattr(tensor, "full_tensor"):  # an FSDP2 DTensor shard: every rank gathers it
-            tensor = tensor.full_tensor()
-        yield name, tensor.detach()
 
 
 class VllmEngine:

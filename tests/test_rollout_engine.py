@@ -14,7 +14,7 @@ from models.loading import load_model
 from models.sampling import processed_logprobs
 from student_worker.metrics import StepTotals
 from student_worker.rollout import MicroBatch, SamplingConfig
-from student_worker.rollout_engine import hf_weights
+from student_worker.student import hf_weights
 from student_worker.train import Recipe
 
 

@@ -145,3 +145,31 @@ def test_metrics_log_is_cut_back_on_resume(tmp_path):
     log.log({"kind": "train", "step": 3, "loss": 30.0})
     log.close()
     assert [(r["step"], r["loss"]) for r in read_jsonl(path)] == [(1, 1.0), (2, 2.0), (3, 30.0)]
+
+
+def test_a_lora_checkpoint_holds_the_merged_student_as_a_model_folder(tiny_student, tmp_path):
+    """model/ keeps the adapter (what a resume reads); merged/ is the whole student with the
+    adapters' updates in its weights, loadable as a plain model folder (vLLM's `LLM(DIR)`, either
+    engine of `sopd student serve`), and it computes what base + adapter computes."""
+    from peft import PeftModel
+
+    from student_fixtures import make_config, write_dataset
+    from student_worker.train import train
+
+    data = tmp_path / "data"
+    write_dataset(data, n=4)
+    cfg = make_config(tiny_student, None, data, tmp_path / "run", method="sft", lora=True, lora_r=4, lora_alpha=8, lr=3e-2,
+                      max_steps=2)
+    assert train(cfg) == 0
+    ckpt = tmp_path / "run" / "step_000002"
+    assert (ckpt / "model" / "adapter_config.json").is_file() and not (ckpt / "merged" / "adapter_config.json").exists()
+    assert (ckpt / "merged" / "preprocessor_config.json").is_file()
+    merged = load_model(str(ckpt / "merged")).eval()
+    adapted = PeftModel.from_pretrained(load_model(str(tiny_student)), str(ckpt / "model")).eval()
+    base = load_model(str(tiny_student)).eval()
+    x = torch.randint(0, 200, (1, 12))
+    with torch.no_grad():
+        want, got, before = adapted(input_ids=x).logits, merged(input_ids=x).logits, base(input_ids=x).logits
+    assert float((got - want).abs().max()) < 1e-4
+    assert float((before - want).abs().max()) > 1e-2  # the adapter trained: merged differs from the base
+    assert "merged/model.safetensors" in (ckpt / "manifest.json").read_text()

@@ -42,8 +42,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from protocol.auth import read_token
-from protocol.client import RetryPolicy, TeacherClient, TeacherUnavailable
-from protocol.errors import SopdError
+from protocol.client import RetryPolicy, TeacherClient
 from protocol.flags import add_tls_client_flags, add_token_file_flag
 from protocol.schema import GeneratedAnswer
 from sopd import score_store, vllm_flags
@@ -241,22 +240,13 @@ def _vllm_main(args: argparse.Namespace) -> int:
 def _main(args: argparse.Namespace) -> int:
     if args.engine == "vllm":
         return _vllm_main(args)
-    try:
-        summary = label(args.teacher, args.data, args.out, max_new_tokens=args.max_new_tokens, min_confidence=args.min_confidence,
-                        require_parse=args.require_parse, workers=args.workers or 16, timeout=args.timeout, token=read_token(args.teacher_token_file),
-                        ca_cert=args.ca_cert, allow_insecure=args.allow_insecure)
-    except TeacherUnavailable as e:
-        print(f"error: {e.message}", file=sys.stderr)
-        return 3
-    except SopdError as e:
-        print(f"error: {e.message}" + (f" (param: {e.param})" if e.param else ""), file=sys.stderr)
-        return 2
-    except (OSError, ValueError) as e:  # DataError is a ValueError
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(summary.line(args.out))
-    if args.store_distributions is None:
-        return 0
+    code = score_store.run_and_report(
+        lambda: label(args.teacher, args.data, args.out, max_new_tokens=args.max_new_tokens, min_confidence=args.min_confidence,
+                      require_parse=args.require_parse, workers=args.workers or 16, timeout=args.timeout,
+                      token=read_token(args.teacher_token_file), ca_cert=args.ca_cert, allow_insecure=args.allow_insecure),
+        lambda summary: summary.line(args.out))
+    if code != 0 or args.store_distributions is None:
+        return code
     store = default_path(args.out) if args.store_distributions == "beside" else Path(args.store_distributions)
     return score_store.run_and_report(
         lambda: score_store.score_store(args.teacher, args.out, store, temperature=args.temperature, top_k=args.top_k,

@@ -25,8 +25,8 @@ from dataclasses import dataclass
 import torch
 
 from models import vllm_engine
-from models.sampling import mix_seed
-from student_worker.rollout import SamplingConfig, StudentPrompt, generate, load_image
+from models.sampling import mix_seed, processed_logprobs
+from student_worker.rollout import MicroBatch, SamplingConfig, StudentPrompt, generate, load_image
 from student_worker.student import hf_weights
 
 @dataclass
@@ -120,6 +120,35 @@ class VllmEngine:
 
         self.llm = None
         gc.collect()
+
+
+def onpolicy_gap(mb: MicroBatch, logits: torch.Tensor, targets: torch.Tensor, sampling: SamplingConfig, totals, *,
+                 is_cap: float = 0.0) -> None:
+    """The on-policy check of an engine with weights of its own (vllm), on one micro-batch's
+    training forward: |log q_engine(y_i) - log q_trainer(y_i)| of every sampled token, under the
+    sampling distribution, summed into `totals` (`gap_sum`, `gap_tokens`). is_cap
+    (--rollout-is-cap): each sampled token's gradient is weighted by the truncated ratio
+    min(q_trainer / q_engine, cap) (the reported loss stays the unweighted one)."""
+    sampled, engine = [], []
+    start = 0
+    for answers, lps in zip(mb.answers, mb.engine_logprobs):
+        for j, a in enumerate(answers):
+            if lps is not None:
+                sampled.append(torch.arange(start, start + len(a)))
+                engine.extend(lps[j])
+            start += len(a)
+    if not sampled:
+        return
+    rows = torch.cat(sampled).to(logits.device)
+    with torch.no_grad():
+        mine = processed_logprobs(logits.detach()[rows], targets[rows], sampling.suppress_ids, sampling.temperature, sampling.top_p)
+    theirs = torch.tensor(engine, dtype=mine.dtype, device=mine.device)
+    totals.gap_sum += float((mine - theirs).abs().sum())
+    totals.gap_tokens += int(rows.numel())
+    if is_cap and logits.requires_grad:
+        weight = torch.ones(logits.shape[0], 1, dtype=logits.dtype, device=logits.device)
+        weight[rows, 0] = torch.exp(mine - theirs).clamp(max=is_cap).to(logits.dtype)
+        logits.register_hook(lambda grad: grad * weight)
 
 
 def engine_choice(cfg, device: torch.device) -> str:

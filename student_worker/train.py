@@ -53,7 +53,7 @@ from student_worker.heldout import HeldOut
 from student_worker.loss import METHODS, Objective, sft_loss
 from student_worker.metrics import MetricsLogger, NullLogger, StepTotals, plot_curves
 from student_worker.pipeline import RolloutAhead
-from student_worker.rollout_engine import HFEngine, build_engine
+from student_worker.rollout_engine import HFEngine, build_engine, onpolicy_gap
 from student_worker.rollout import (
     MicroBatch,
     PromptPrefetch,
@@ -66,7 +66,7 @@ from student_worker.rollout import (
     rollout_seed,
     tokenizer_of,
 )
-from models.sampling import mix_seed, processed_logprobs
+from models.sampling import mix_seed
 from student_worker.speculative import speculative_generate
 from student_worker.student import build_optimizer, clip_grad_norm, eos_and_pad, load_student, lr_factor, no_sync, set_cpu_threads, unsharded, wrap_student
 from student_worker.teacher import AttachError, StepAborted, TeacherScorer
@@ -407,7 +407,7 @@ class Recipe:
             n_roll = sum(len(a) for answers in mb.answers for a in answers)
             n_answers = sum(len(answers) for answers in mb.answers)
             if mb.engine_logprobs:
-                self._engine_gap(mb, logits, batch.targets, totals)
+                onpolicy_gap(mb, logits, batch.targets, self.sampling, totals, is_cap=self.cfg.rollout_is_cap)
             # 4. join the teacher, then the summed per-token divergence
             try:
                 targets = self.scorer.join(mb, totals) if self.scorer is not None else None
@@ -440,34 +440,6 @@ class Recipe:
         totals.n_tokens += result.n_tokens
         totals.entropy_sum += (result.mean_teacher_entropy or 0.0) * result.n_tokens
         totals.n_answers += n_answers
-
-    def _engine_gap(self, mb: MicroBatch, logits: torch.Tensor, targets: torch.Tensor, totals: StepTotals) -> None:
-        """The on-policy check of an engine with its own weights (vllm): |log q_engine(y_i) - log
-        q_trainer(y_i)| of every sampled token, under the sampling distribution, summed into
-        `totals`; with --rollout-is-cap, each sampled token's gradient is weighted by the truncated
-        ratio min(q_trainer / q_engine, cap) (the reported loss is the unweighted one)."""
-        sampled, engine = [], []
-        start = 0
-        for answers, lps in zip(mb.answers, mb.engine_logprobs):
-            for j, a in enumerate(answers):
-                if lps is not None:
-                    sampled.append(torch.arange(start, start + len(a)))
-                    engine.extend(lps[j])
-                start += len(a)
-        if not sampled:
-            return
-        rows = torch.cat(sampled).to(logits.device)
-        with torch.no_grad():
-            mine = processed_logprobs(logits.detach()[rows], targets[rows], self.sampling.suppress_ids,
-                                      self.sampling.temperature, self.sampling.top_p)
-        theirs = torch.tensor(engine, dtype=mine.dtype, device=mine.device)
-        totals.gap_sum += float((mine - theirs).abs().sum())
-        totals.gap_tokens += int(rows.numel())
-        cap = self.cfg.rollout_is_cap
-        if cap and logits.requires_grad:
-            weight = torch.ones(logits.shape[0], 1, dtype=logits.dtype, device=logits.device)
-            weight[rows, 0] = torch.exp(mine - theirs).clamp(max=cap).to(logits.dtype)
-            logits.register_hook(lambda grad: grad * weight)
 
     def _watch(self, g: StepTotals) -> tuple[list[str], bool]:
         if self.guard is None or not g.n_sampled:

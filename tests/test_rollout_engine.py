@@ -1,11 +1,10 @@
 """The parts of the vLLM rollout engine that need no vLLM: the weights it is given (names and
 values of a LoRA student, merged), and the trainer's on-policy check with its truncated
-importance weights (student_worker/rollout_engine.py, `Recipe._engine_gap`)."""
+importance weights (student_worker/rollout_engine.py, `onpolicy_gap`)."""
 
 from __future__ import annotations
 
 import math
-from types import SimpleNamespace
 
 import pytest
 import torch
@@ -14,8 +13,8 @@ from models.loading import load_model
 from models.sampling import processed_logprobs
 from student_worker.metrics import StepTotals
 from student_worker.rollout import MicroBatch, SamplingConfig
+from student_worker.rollout_engine import onpolicy_gap
 from student_worker.student import hf_weights
-from student_worker.train import Recipe
 
 
 def test_lora_weights_are_pushed_merged_under_the_base_names(tiny_student):
@@ -47,13 +46,6 @@ def test_frozen_vision_is_left_out_when_asked(tiny_student):
     assert not any(".visual." in f".{n}" for n in text) and len(text) < len(every)
 
 
-def _recipe(cap: float, sampling: SamplingConfig) -> Recipe:
-    recipe = Recipe.__new__(Recipe)
-    recipe.cfg = SimpleNamespace(rollout_is_cap=cap)
-    recipe.sampling = sampling
-    return recipe
-
-
 @pytest.mark.parametrize("cap", [0.0, 2.0])
 def test_gap_and_truncated_importance_weights(cap):
     """Two prompts: one sampled (engine log-probs off by known amounts), one a reference (no
@@ -68,7 +60,7 @@ def test_gap_and_truncated_importance_weights(cap):
     engine = [float(mine[i]) + o for i, o in enumerate(offsets)]
     mb = MicroBatch(prompts=[None, None], answers=[[[1, 4, 7]], [[2, 5]]], engine_logprobs=[[engine], None])
     totals = StepTotals()
-    _recipe(cap, sampling)._engine_gap(mb, logits, targets, totals)
+    onpolicy_gap(mb, logits, targets, sampling, totals, is_cap=cap)
     assert totals.gap_tokens == 3
     assert totals.gap_sum / totals.gap_tokens == pytest.approx(2 * math.log(4.0) / 3, abs=1e-5)
     (logits * torch.arange(1, 56, dtype=torch.float32).reshape(5, 11)).sum().backward()
